@@ -1,0 +1,5 @@
+//! One file per subcommand: argument parsing and printing only.
+pub mod bench;
+pub mod eval;
+pub mod info;
+pub mod run;

@@ -1,0 +1,216 @@
+//! Adapter choice and device creation: the real limits and optional features, negotiated once.
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use super::error::{GpuError, GpuResult};
+use super::pipelines::PipelineCache;
+use super::registry::{AdapterProfile, KernelRegistry};
+
+/// How the caller wants the adapter chosen. Empty fields fall back to `WGPU_BACKEND` /
+/// `WGPU_ADAPTER_NAME`, then to "prefer a discrete GPU, accept anything, software included".
+#[derive(Clone, Debug, Default)]
+pub struct AdapterChoice {
+    /// Comma list understood by wgpu: vulkan, metal, dx12, gl.
+    pub backend: Option<String>,
+    /// Case-insensitive substring of the adapter name, e.g. "llvmpipe" or "H100".
+    pub adapter_name: Option<String>,
+}
+
+impl AdapterChoice {
+    pub fn from_env() -> Self {
+        Self {
+            backend: std::env::var("WGPU_BACKEND").ok().filter(|s| !s.is_empty()),
+            adapter_name: std::env::var("WGPU_ADAPTER_NAME")
+                .ok()
+                .filter(|s| !s.is_empty()),
+        }
+    }
+
+    /// Flags win over the environment.
+    pub fn or_env(self) -> Self {
+        let env = Self::from_env();
+        Self {
+            backend: self.backend.or(env.backend),
+            adapter_name: self.adapter_name.or(env.adapter_name),
+        }
+    }
+
+    /// Backends to try, in order: what was asked for, else the primary ones (Vulkan, Metal,
+    /// DX12) and only then GL, whose EGL probing is slow and noisy on headless machines.
+    fn backend_tiers(&self) -> Vec<wgpu::Backends> {
+        match &self.backend {
+            Some(list) => vec![wgpu::Backends::from_comma_list(list)],
+            None => vec![wgpu::Backends::PRIMARY, wgpu::Backends::GL],
+        }
+    }
+
+    fn backends(&self) -> wgpu::Backends {
+        self.backend_tiers()
+            .into_iter()
+            .fold(wgpu::Backends::empty(), |a, b| a | b)
+    }
+}
+
+/// One row of `navagent-gpu info`.
+#[derive(Clone, Debug)]
+pub struct AdapterSummary {
+    pub info: wgpu::AdapterInfo,
+    pub limits: wgpu::Limits,
+    pub features: wgpu::Features,
+}
+
+fn instance_for(choice: &AdapterChoice) -> wgpu::Instance {
+    let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+    desc.backends = choice.backends();
+    wgpu::Instance::new(desc)
+}
+
+/// Every adapter wgpu sees for the chosen backends.
+pub fn list_adapters(choice: &AdapterChoice) -> Vec<AdapterSummary> {
+    let instance = instance_for(choice);
+    pollster::block_on(instance.enumerate_adapters(choice.backends()))
+        .into_iter()
+        .map(|a| AdapterSummary {
+            info: a.get_info(),
+            limits: a.limits(),
+            features: a.features(),
+        })
+        .collect()
+}
+
+fn type_rank(t: wgpu::DeviceType) -> u8 {
+    match t {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Other => 3,
+        wgpu::DeviceType::Cpu => 4,
+    }
+}
+
+/// Optional features we use when present; none is required.
+const WANTED_FEATURES: wgpu::Features = wgpu::Features::SHADER_F16
+    .union(wgpu::Features::SUBGROUP)
+    .union(wgpu::Features::TIMESTAMP_QUERY);
+
+/// The device, its queue, what it can do, and the compiled-pipeline cache.
+pub struct Gpu {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub info: wgpu::AdapterInfo,
+    pub limits: wgpu::Limits,
+    pub features: wgpu::Features,
+    pub registry: KernelRegistry,
+    pub(crate) pipelines: PipelineCache,
+    poison_new_tensors: AtomicBool,
+}
+
+impl std::fmt::Debug for Gpu {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Gpu({} on {:?})", self.info.name, self.info.backend)
+    }
+}
+
+impl Gpu {
+    /// Choose an adapter (flags, then environment, then preference order) and open a device
+    /// with the adapter's own limits and the optional features it has.
+    pub fn new(choice: &AdapterChoice) -> GpuResult<Arc<Gpu>> {
+        let choice = choice.clone().or_env();
+        let mut adapters = Vec::new();
+        for tier in choice.backend_tiers() {
+            let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+            desc.backends = tier;
+            let instance = wgpu::Instance::new(desc);
+            adapters = pollster::block_on(instance.enumerate_adapters(tier));
+            if !adapters.is_empty() {
+                break;
+            }
+        }
+        if adapters.is_empty() {
+            let detail = match &choice.backend {
+                Some(b) => format!(" for backend {b:?}"),
+                None => String::new(),
+            };
+            return Err(GpuError::NoAdapter { detail });
+        }
+        if let Some(wanted) = &choice.adapter_name {
+            let needle = wanted.to_lowercase();
+            let seen: Vec<String> = adapters.iter().map(|a| a.get_info().name).collect();
+            adapters.retain(|a| a.get_info().name.to_lowercase().contains(&needle));
+            if adapters.is_empty() {
+                return Err(GpuError::NoAdapter {
+                    detail: format!(
+                        " whose name contains {wanted:?} (seen: {})",
+                        seen.join(", ")
+                    ),
+                });
+            }
+        }
+        // Stable sort: ties keep wgpu's enumeration order.
+        adapters.sort_by_key(|a| type_rank(a.get_info().device_type));
+        let adapter = adapters.remove(0);
+        Self::open(adapter)
+    }
+
+    fn open(adapter: wgpu::Adapter) -> GpuResult<Arc<Gpu>> {
+        let info = adapter.get_info();
+        let limits = adapter.limits();
+        let features = adapter.features() & WANTED_FEATURES;
+        let desc = wgpu::DeviceDescriptor {
+            label: Some("navagent-gpu"),
+            required_features: features,
+            required_limits: limits.clone(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        };
+        let (device, queue) =
+            pollster::block_on(adapter.request_device(&desc)).map_err(|source| {
+                GpuError::DeviceRequest {
+                    adapter: info.name.clone(),
+                    source,
+                }
+            })?;
+        let profile = AdapterProfile::of(&info);
+        Ok(Arc::new(Gpu {
+            device,
+            queue,
+            registry: KernelRegistry::for_profile(profile),
+            info,
+            limits,
+            features,
+            pipelines: PipelineCache::default(),
+            poison_new_tensors: AtomicBool::new(false),
+        }))
+    }
+
+    /// Tests turn this on so every freshly allocated tensor starts as NaN: an element a kernel
+    /// forgot to write then fails the comparison instead of passing as zero.
+    pub fn set_poison_new_tensors(&self, on: bool) {
+        self.poison_new_tensors.store(on, Ordering::Relaxed);
+    }
+
+    pub(crate) fn poison_new_tensors(&self) -> bool {
+        self.poison_new_tensors.load(Ordering::Relaxed)
+    }
+
+    /// Largest buffer one storage binding may cover on this adapter.
+    pub fn max_binding_bytes(&self) -> u64 {
+        (self.limits.max_storage_buffer_binding_size as u64).min(self.limits.max_buffer_size)
+    }
+
+    pub fn profile(&self) -> AdapterProfile {
+        self.registry.profile
+    }
+
+    /// Block until all submitted work is done; surfaces device loss as an error.
+    pub fn wait_idle(&self) -> GpuResult<()> {
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map(|_| ())
+            .map_err(|e| GpuError::Validation {
+                what: "device poll".into(),
+                message: e.to_string(),
+            })
+    }
+}

@@ -1,0 +1,68 @@
+//! Launcher for shaders/gemv.wgsl: y = act(x · B + bias) for a single row x (decode steps).
+use super::matmul::{b_defines, check_operands, MatmulOptions, MatmulParams};
+use super::u32_of;
+use crate::gpu::error::{guard, GpuResult};
+use crate::gpu::{grid_1d, Access, DType, KernelSpec, Recorder, Tensor, Variant};
+
+const SOURCE: &str = include_str!("../../../shaders/gemv.wgsl");
+const KERNEL: &str = "gemv";
+
+/// x f32 [.., 1, k] (or [k]); B f32/f16 [k, n] or [n, k] with `transpose_b`; bias f32 [n].
+#[track_caller]
+pub fn gemv(
+    rec: &mut Recorder,
+    x: &Tensor,
+    b: &Tensor,
+    bias: Option<&Tensor>,
+    opts: MatmulOptions,
+) -> GpuResult<Tensor> {
+    let x2 = if x.rank() == 1 {
+        x.reshape(&[1, x.numel()])?
+    } else {
+        x.clone()
+    };
+    let s = check_operands(KERNEL, &x2, b, bias, opts.transpose_b)?;
+    guard(s.m == 1 && s.batch == 1 && !s.b_batched, KERNEL, || {
+        format!("gemv takes one row and one B; got x {x:?}, B {b:?} (use matmul)")
+    })?;
+    let gpu = rec.gpu();
+    let out_shape = if x.rank() == 1 {
+        vec![s.n]
+    } else {
+        s.out_shape.clone()
+    };
+    let out = Tensor::empty(gpu, &out_shape, DType::F32)?;
+    let params = MatmulParams {
+        m: 1,
+        n: u32_of(s.n, KERNEL, "n")?,
+        k: u32_of(s.k, KERNEL, "k")?,
+        batch: 1,
+        a_batch: 0,
+        b_batch: 0,
+        b_stride_k: if opts.transpose_b { 1 } else { s.n as u32 },
+        b_stride_n: if opts.transpose_b { s.k as u32 } else { 1 },
+        has_bias: bias.is_some() as u32,
+        act: opts.activation.code(),
+        _pad: [0; 2],
+    };
+    let (entry, outputs_per_group) = match (opts.transpose_b, gpu.registry.variant(KERNEL)) {
+        (true, Variant::Workgroup) => ("gemv_rows_workgroup", 1),
+        (true, Variant::Register) if b.dtype() == DType::F32 && s.k % 4 == 0 => {
+            ("gemv_rows_vec4", 256)
+        }
+        (true, Variant::Register) => ("gemv_rows", 256),
+        (false, _) => ("gemv_cols", 256),
+    };
+    let defines = b_defines(b.dtype());
+    let spec = KernelSpec {
+        family: KERNEL,
+        source: SOURCE,
+        entry,
+        defines: &defines,
+        bindings: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+    };
+    let bias = bias.unwrap_or(x);
+    let groups = grid_1d(gpu, s.n.div_ceil(outputs_per_group) as u32);
+    rec.dispatch(&spec, &params, &[&x2, b, bias, &out], groups)?;
+    Ok(out)
+}

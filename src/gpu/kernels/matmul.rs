@@ -1,0 +1,173 @@
+//! Launcher for shaders/matmul.wgsl: batched C = act(A·B + bias), B as [k,n] or transposed
+//! [n,k], f32 or f16 B. One-row products go to the GEMV launcher.
+use super::{u32_of, Activation, ACTIVATIONS_WGSL};
+use crate::gpu::error::{guard, GpuResult};
+use crate::gpu::{Access, DType, KernelSpec, Recorder, Tensor, Variant};
+
+const SOURCE: &str = include_str!("../../../shaders/matmul.wgsl");
+const KERNEL: &str = "matmul";
+
+#[derive(Clone, Copy, Debug, Default)]
+pub struct MatmulOptions {
+    /// B is stored [n, k] (a Linear layer's weight) instead of [k, n].
+    pub transpose_b: bool,
+    pub activation: Activation,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+pub(crate) struct MatmulParams {
+    pub m: u32,
+    pub n: u32,
+    pub k: u32,
+    pub batch: u32,
+    pub a_batch: u32,
+    pub b_batch: u32,
+    pub b_stride_k: u32,
+    pub b_stride_n: u32,
+    pub has_bias: u32,
+    pub act: u32,
+    pub _pad: [u32; 2],
+}
+
+/// The WGSL that reads one B element, by B's dtype.
+pub(crate) fn b_defines(dtype: DType) -> Vec<(&'static str, String)> {
+    let (word, load) = match dtype {
+        DType::F16 => ("u32", "return unpack2x16float(b[i >> 1u])[i & 1u];"),
+        _ => ("f32", "return b[i];"),
+    };
+    vec![
+        ("B_WORD", word.to_string()),
+        ("B_LOAD", load.to_string()),
+        ("ACTIVATIONS", ACTIVATIONS_WGSL.to_string()),
+    ]
+}
+
+/// Shapes resolved from the operands, shared with the GEMV launcher.
+pub(crate) struct ProductShape {
+    pub batch: usize,
+    pub m: usize,
+    pub k: usize,
+    pub n: usize,
+    pub b_batched: bool,
+    pub out_shape: Vec<usize>,
+}
+
+#[track_caller]
+pub(crate) fn check_operands(
+    kernel: &'static str,
+    a: &Tensor,
+    b: &Tensor,
+    bias: Option<&Tensor>,
+    transpose_b: bool,
+) -> GpuResult<ProductShape> {
+    guard(a.dtype() == DType::F32, kernel, || {
+        format!("A must be f32, got {a:?}")
+    })?;
+    guard(matches!(b.dtype(), DType::F32 | DType::F16), kernel, || {
+        format!("B must be f32 or f16, got {b:?}")
+    })?;
+    guard(a.rank() >= 2, kernel, || {
+        format!("A must be [.., m, k], got {a:?}")
+    })?;
+    guard(b.rank() == 2 || b.rank() == 3, kernel, || {
+        format!("B must be [k, n], [n, k] or batched [batch, .., ..], got {b:?}")
+    })?;
+    let m = a.dim(-2);
+    let k = a.dim(-1);
+    let batch: usize = a.shape()[..a.rank() - 2].iter().product();
+    let (bk, n) = if transpose_b {
+        (b.dim(-1), b.dim(-2))
+    } else {
+        (b.dim(-2), b.dim(-1))
+    };
+    guard(bk == k, kernel, || {
+        format!("inner sizes differ: A {a:?} has k = {k}, B {b:?} (transpose_b = {transpose_b}) has k = {bk}")
+    })?;
+    let b_batched = b.rank() == 3;
+    if b_batched {
+        guard(b.dim(0) == batch, kernel, || {
+            format!(
+                "B {b:?} has batch {} but A {a:?} has batch {batch}",
+                b.dim(0)
+            )
+        })?;
+    }
+    if let Some(bias) = bias {
+        guard(
+            bias.dtype() == DType::F32 && bias.numel() == n,
+            kernel,
+            || format!("bias must be f32 with n = {n} elements, got {bias:?}"),
+        )?;
+    }
+    let mut out_shape = a.shape()[..a.rank() - 1].to_vec();
+    out_shape.push(n);
+    Ok(ProductShape {
+        batch,
+        m,
+        k,
+        n,
+        b_batched,
+        out_shape,
+    })
+}
+
+/// C = act(A · B + bias). A f32 [.., m, k]; B f32/f16 [k, n] (or [n, k] with `transpose_b`),
+/// optionally batched [batch, .., ..]; bias f32 [n]. Returns f32 [.., m, n].
+#[track_caller]
+pub fn matmul(
+    rec: &mut Recorder,
+    a: &Tensor,
+    b: &Tensor,
+    bias: Option<&Tensor>,
+    opts: MatmulOptions,
+) -> GpuResult<Tensor> {
+    let s = check_operands(KERNEL, a, b, bias, opts.transpose_b)?;
+    if s.m == 1 && s.batch == 1 {
+        return super::gemv::gemv(rec, a, b, bias, opts);
+    }
+    let gpu = rec.gpu();
+    let out = Tensor::empty(gpu, &s.out_shape, DType::F32)?;
+    let (b_stride_k, b_stride_n) = if opts.transpose_b { (1, s.k) } else { (s.n, 1) };
+    let params = MatmulParams {
+        m: u32_of(s.m, KERNEL, "m")?,
+        n: u32_of(s.n, KERNEL, "n")?,
+        k: u32_of(s.k, KERNEL, "k")?,
+        batch: u32_of(s.batch, KERNEL, "batch")?,
+        a_batch: u32_of(s.m * s.k, KERNEL, "m*k")?,
+        b_batch: if s.b_batched {
+            u32_of(s.k * s.n, KERNEL, "k*n")?
+        } else {
+            0
+        },
+        b_stride_k: b_stride_k as u32,
+        b_stride_n: b_stride_n as u32,
+        has_bias: bias.is_some() as u32,
+        act: opts.activation.code(),
+        _pad: [0; 2],
+    };
+    let vec4_ok = b.dtype() == DType::F32 && s.k % 4 == 0 && (opts.transpose_b || s.n % 4 == 0);
+    let (entry, cols_per_group, rows_per_group) = match gpu.registry.variant(KERNEL) {
+        Variant::Workgroup => ("matmul_workgroup", 64, 64),
+        Variant::Register if vec4_ok && opts.transpose_b => ("matmul_register_vec4_bt", 32, 32),
+        Variant::Register if vec4_ok => ("matmul_register_vec4", 64, 32),
+        Variant::Register => ("matmul_register", 32, 32),
+    };
+    let defines = b_defines(b.dtype());
+    let spec = KernelSpec {
+        family: KERNEL,
+        source: SOURCE,
+        entry,
+        defines: &defines,
+        bindings: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+    };
+    // Without a bias, A stands in for the unused binding (both are read-only).
+    let bias = bias.unwrap_or(a);
+    let groups = [
+        s.n.div_ceil(cols_per_group) as u32,
+        s.m.div_ceil(rows_per_group) as u32,
+        s.batch as u32,
+    ];
+    rec.dispatch(&spec, &params, &[a, b, bias, &out], groups)?;
+    Ok(out)
+}

@@ -1,0 +1,15 @@
+//! The only layer that talks to wgpu: device, tensors, pipelines, kernel launchers.
+pub mod device;
+pub mod error;
+pub mod kernels;
+pub mod pipelines;
+pub mod recorder;
+pub mod registry;
+pub mod tensor;
+
+pub use device::{list_adapters, AdapterChoice, AdapterSummary, Gpu};
+pub use error::{GpuError, GpuResult};
+pub use pipelines::{Access, KernelSpec};
+pub use recorder::{grid_1d, Recorder};
+pub use registry::{AdapterProfile, KernelRegistry, Variant};
+pub use tensor::{DType, Tensor};

@@ -1,0 +1,126 @@
+//! Compiled compute pipelines, cached by (kernel family, entry point, template values).
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+/// How a storage binding is used; binding 0 is always the launcher's uniform parameters and
+/// bindings 1.. are the tensors in the order given here.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Access {
+    Read,
+    ReadWrite,
+}
+
+/// Everything needed to build one pipeline. `defines` replace `{{NAME}}` in the source, which
+/// is how a family's file is specialised (element type of a weight, tile sizes).
+pub struct KernelSpec<'a> {
+    pub family: &'static str,
+    pub source: &'static str,
+    pub entry: &'static str,
+    pub defines: &'a [(&'static str, String)],
+    pub bindings: &'a [Access],
+}
+
+#[derive(Clone, PartialEq, Eq, Hash)]
+struct PipelineKey {
+    family: &'static str,
+    entry: &'static str,
+    defines: Vec<(&'static str, String)>,
+    bindings: Vec<Access>,
+}
+
+pub(crate) struct CompiledKernel {
+    pub pipeline: wgpu::ComputePipeline,
+    pub layout: wgpu::BindGroupLayout,
+}
+
+#[derive(Default)]
+pub(crate) struct PipelineCache {
+    map: Mutex<HashMap<PipelineKey, Arc<CompiledKernel>>>,
+}
+
+/// Apply `{{NAME}}` substitutions; a placeholder left over is a bug in the launcher.
+pub fn expand_template(source: &str, defines: &[(&'static str, String)]) -> String {
+    let mut text = source.to_string();
+    for (name, value) in defines {
+        text = text.replace(&format!("{{{{{name}}}}}"), value);
+    }
+    if let Some(pos) = text.find("{{") {
+        let end = text[pos..].find("}}").map_or(text.len(), |e| pos + e + 2);
+        panic!(
+            "kernel template placeholder {} has no value",
+            &text[pos..end]
+        );
+    }
+    text
+}
+
+impl PipelineCache {
+    pub fn get(&self, device: &wgpu::Device, spec: &KernelSpec) -> Arc<CompiledKernel> {
+        let key = PipelineKey {
+            family: spec.family,
+            entry: spec.entry,
+            defines: spec.defines.to_vec(),
+            bindings: spec.bindings.to_vec(),
+        };
+        if let Some(hit) = self.map.lock().unwrap().get(&key) {
+            return hit.clone();
+        }
+        let compiled = Arc::new(Self::compile(device, spec));
+        self.map.lock().unwrap().insert(key, compiled.clone());
+        compiled
+    }
+
+    pub fn len(&self) -> usize {
+        self.map.lock().unwrap().len()
+    }
+
+    fn compile(device: &wgpu::Device, spec: &KernelSpec) -> CompiledKernel {
+        let source = expand_template(spec.source, spec.defines);
+        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(spec.family),
+            source: wgpu::ShaderSource::Wgsl(source.into()),
+        });
+        let mut entries = vec![wgpu::BindGroupLayoutEntry {
+            binding: 0,
+            visibility: wgpu::ShaderStages::COMPUTE,
+            ty: wgpu::BindingType::Buffer {
+                ty: wgpu::BufferBindingType::Uniform,
+                has_dynamic_offset: false,
+                min_binding_size: None,
+            },
+            count: None,
+        }];
+        for (i, access) in spec.bindings.iter().enumerate() {
+            entries.push(wgpu::BindGroupLayoutEntry {
+                binding: i as u32 + 1,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Storage {
+                        read_only: *access == Access::Read,
+                    },
+                    has_dynamic_offset: false,
+                    min_binding_size: None,
+                },
+                count: None,
+            });
+        }
+        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some(spec.entry),
+            entries: &entries,
+        });
+        let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some(spec.entry),
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
+        let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(spec.entry),
+            layout: Some(&pipeline_layout),
+            module: &module,
+            entry_point: Some(spec.entry),
+            compilation_options: Default::default(),
+            cache: None,
+        });
+        CompiledKernel { pipeline, layout }
+    }
+}

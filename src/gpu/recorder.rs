@@ -1,0 +1,151 @@
+//! Records many dispatches into one command encoder and submits them together: a model step
+//! is one submission, not a submit-and-wait per op.
+use wgpu::util::DeviceExt;
+
+use super::device::Gpu;
+use super::error::{shape_error, GpuResult};
+use super::pipelines::KernelSpec;
+use super::tensor::Tensor;
+
+pub struct Recorder<'g> {
+    gpu: &'g Gpu,
+    encoder: wgpu::CommandEncoder,
+    dispatches: usize,
+}
+
+impl<'g> Recorder<'g> {
+    pub fn new(gpu: &'g Gpu) -> Self {
+        let encoder = gpu
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("step"),
+            });
+        Self {
+            gpu,
+            encoder,
+            dispatches: 0,
+        }
+    }
+
+    pub fn gpu(&self) -> &'g Gpu {
+        self.gpu
+    }
+
+    pub fn dispatch_count(&self) -> usize {
+        self.dispatches
+    }
+
+    /// Record one dispatch: binding 0 gets `params` as a uniform, bindings 1.. the tensors.
+    #[track_caller]
+    pub fn dispatch<P: bytemuck::Pod>(
+        &mut self,
+        spec: &KernelSpec,
+        params: &P,
+        tensors: &[&Tensor],
+        workgroups: [u32; 3],
+    ) -> GpuResult<()> {
+        assert_eq!(
+            tensors.len(),
+            spec.bindings.len(),
+            "{}: launcher passed {} tensors for {} bindings",
+            spec.entry,
+            tensors.len(),
+            spec.bindings.len()
+        );
+        let max = self.gpu.limits.max_compute_workgroups_per_dimension;
+        if workgroups.iter().any(|&w| w > max) {
+            return Err(shape_error(
+                spec.family,
+                format!(
+                    "{} needs {workgroups:?} workgroups but the adapter allows {max} per dimension; \
+                     split the input into smaller batches",
+                    spec.entry
+                ),
+            ));
+        }
+        if workgroups.contains(&0) {
+            return Ok(());
+        }
+        let compiled = self.gpu.pipelines.get(&self.gpu.device, spec);
+        // Uniform bindings are read in 16-byte rows; pad so a short struct is still valid.
+        let mut bytes = bytemuck::bytes_of(params).to_vec();
+        bytes.resize(bytes.len().div_ceil(16).max(1) * 16, 0);
+        let uniform = self
+            .gpu
+            .device
+            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some("params"),
+                contents: &bytes,
+                usage: wgpu::BufferUsages::UNIFORM,
+            });
+        let mut entries = vec![wgpu::BindGroupEntry {
+            binding: 0,
+            resource: uniform.as_entire_binding(),
+        }];
+        for (i, t) in tensors.iter().enumerate() {
+            entries.push(wgpu::BindGroupEntry {
+                binding: i as u32 + 1,
+                resource: t.buffer.as_entire_binding(),
+            });
+        }
+        let bind_group = self
+            .gpu
+            .device
+            .create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some(spec.entry),
+                layout: &compiled.layout,
+                entries: &entries,
+            });
+        let mut pass = self
+            .encoder
+            .begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some(spec.entry),
+                timestamp_writes: None,
+            });
+        pass.set_pipeline(&compiled.pipeline);
+        pass.set_bind_group(0, &bind_group, &[]);
+        pass.dispatch_workgroups(workgroups[0], workgroups[1], workgroups[2]);
+        drop(pass);
+        self.dispatches += 1;
+        Ok(())
+    }
+
+    /// Copy `src` into `dst` at byte offsets (e.g. appending rows to a KV cache).
+    pub fn copy(
+        &mut self,
+        src: &Tensor,
+        src_offset: u64,
+        dst: &Tensor,
+        dst_offset: u64,
+        bytes: u64,
+    ) {
+        self.encoder
+            .copy_buffer_to_buffer(&src.buffer, src_offset, &dst.buffer, dst_offset, bytes);
+    }
+
+    pub fn submit(self) -> wgpu::SubmissionIndex {
+        self.gpu.queue.submit([self.encoder.finish()])
+    }
+}
+
+impl Gpu {
+    /// Record a batch of dispatches with `f`, then submit them as one command buffer.
+    pub fn record<T>(&self, f: impl FnOnce(&mut Recorder) -> GpuResult<T>) -> GpuResult<T> {
+        let mut rec = Recorder::new(self);
+        let out = f(&mut rec)?;
+        rec.submit();
+        Ok(out)
+    }
+}
+
+/// Spread `groups` workgroups over x and y so no dimension passes the adapter's limit;
+/// shaders recover the linear index as `wid.x + wid.y * nwg.x`.
+pub fn grid_1d(gpu: &Gpu, groups: u32) -> [u32; 3] {
+    let max = gpu.limits.max_compute_workgroups_per_dimension.max(1);
+    if groups <= max {
+        [groups, 1, 1]
+    } else {
+        let y = groups.div_ceil(max);
+        [groups.div_ceil(y), y, 1]
+    }
+}

@@ -1,0 +1,40 @@
+use clap::{Parser, Subcommand};
+
+mod cli;
+
+#[derive(Parser)]
+#[command(
+    name = "navagent-gpu",
+    version,
+    about = "NavAgent urban vision-and-language navigation on any GPU (wgpu + WGSL)"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// List every adapter, the chosen one, its limits and features.
+    Info(cli::info::InfoArgs),
+    /// Time each kernel against a CPU baseline measured in the same run.
+    Bench(cli::bench::BenchArgs),
+    /// Score predicted trajectories on a dataset split (TC, SPD, KPA, nDTW, SED).
+    Eval(cli::eval::EvalArgs),
+    /// Run agents over episodes of a split (with no arguments: the embedded sample).
+    Run(cli::run::RunArgs),
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Info(args) => cli::info::info(&args),
+        Command::Bench(args) => cli::bench::bench(&args),
+        Command::Eval(args) => cli::eval::eval(&args),
+        Command::Run(args) => cli::run::run(&args),
+    };
+    if let Err(err) = result {
+        eprintln!("error: {err:#}");
+        std::process::exit(1);
+    }
+}

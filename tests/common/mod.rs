@@ -1,0 +1,112 @@
+//! Shared by the kernel tests: one device per kernel variant, seeded inputs, f64 references
+//! and the comparison every test uses (relative Frobenius error, NaN never passes).
+#![allow(dead_code)]
+
+use std::sync::{Arc, OnceLock};
+
+use navagent_gpu::gpu::{AdapterChoice, Gpu, Variant};
+use navagent_gpu::rng::SplitMix64;
+
+fn open(variant: Variant) -> Arc<Gpu> {
+    let gpu = Gpu::new(&AdapterChoice::default()).unwrap_or_else(|e| panic!("{e}"));
+    gpu.registry.force_all(Some(variant));
+    gpu.set_poison_new_tensors(true);
+    eprintln!(
+        "testing on {} ({:?}), variant {}",
+        gpu.info.name,
+        gpu.info.backend,
+        variant.name()
+    );
+    gpu
+}
+
+/// A device whose launchers all record `variant`, whatever the adapter prefers, so both
+/// variants are checked on lavapipe here and on a real GPU where there is one.
+pub fn gpu_with(variant: Variant) -> Arc<Gpu> {
+    static REGISTER: OnceLock<Arc<Gpu>> = OnceLock::new();
+    static WORKGROUP: OnceLock<Arc<Gpu>> = OnceLock::new();
+    match variant {
+        Variant::Register => REGISTER.get_or_init(|| open(variant)).clone(),
+        Variant::Workgroup => WORKGROUP.get_or_init(|| open(variant)).clone(),
+    }
+}
+
+pub const VARIANTS: [Variant; 2] = [Variant::Register, Variant::Workgroup];
+
+/// Seeded inputs in [-1, 1): a fresh stream per (test, case) so cases don't share data.
+pub fn random(seed: u64, n: usize) -> Vec<f32> {
+    SplitMix64::new(seed).vec_f32(n)
+}
+
+pub fn to_f64(v: &[f32]) -> Vec<f64> {
+    v.iter().map(|&x| x as f64).collect()
+}
+
+/// Values rounded through f16, as the device sees an f16 tensor.
+pub fn round_f16(v: &[f32]) -> Vec<f32> {
+    v.iter().map(|&x| half::f16::from_f32(x).to_f32()).collect()
+}
+
+/// ||got - want||_F / max(||want||_F, tiny). Infinite when any element is NaN or infinite.
+pub fn rel_frobenius(got: &[f32], want: &[f64]) -> f64 {
+    assert_eq!(got.len(), want.len(), "length mismatch");
+    let mut num = 0.0;
+    let mut den = 0.0;
+    for (&g, &w) in got.iter().zip(want) {
+        if !g.is_finite() {
+            return f64::INFINITY;
+        }
+        num += (g as f64 - w) * (g as f64 - w);
+        den += w * w;
+    }
+    num.sqrt() / den.sqrt().max(1e-30)
+}
+
+/// Fails with the first unwritten (NaN) element and the worst element when over `tol`.
+#[track_caller]
+pub fn assert_close(what: &str, got: &[f32], want: &[f64], tol: f64) {
+    if let Some(i) = got.iter().position(|g| !g.is_finite()) {
+        panic!(
+            "{what}: element {i} is {} (unwritten or overflowed); want {}",
+            got[i], want[i]
+        );
+    }
+    let err = rel_frobenius(got, want);
+    if !(err <= tol) {
+        let (i, d) = got
+            .iter()
+            .zip(want)
+            .map(|(&g, &w)| (g as f64 - w).abs())
+            .enumerate()
+            .fold((0, 0.0), |acc, (i, d)| if d > acc.1 { (i, d) } else { acc });
+        panic!(
+            "{what}: relative Frobenius error {err:.3e} > {tol:.1e}; worst element {i}: got {} want {} (|diff| {d:.3e})",
+            got[i], want[i]
+        );
+    }
+}
+
+/// C[m,n] = sum_k A[m,k] B[k,n] in f64, B given row-major [k,n].
+pub fn matmul_f64(a: &[f64], b: &[f64], m: usize, k: usize, n: usize) -> Vec<f64> {
+    let mut c = vec![0.0; m * n];
+    for i in 0..m {
+        for p in 0..k {
+            let av = a[i * k + p];
+            for j in 0..n {
+                c[i * n + j] += av * b[p * n + j];
+            }
+        }
+    }
+    c
+}
+
+/// Row-major [r,c] -> [c,r].
+pub fn transpose<T: Copy>(x: &[T], rows: usize, cols: usize) -> Vec<T> {
+    let mut t = Vec::with_capacity(x.len());
+    for j in 0..cols {
+        for i in 0..rows {
+            t.push(x[i * cols + j]);
+        }
+    }
+    t
+}
