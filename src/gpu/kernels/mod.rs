@@ -5,8 +5,17 @@
 //!   recorder), bindings 1.. are tensors in `KernelSpec::bindings` order;
 //! - outputs are allocated with `Tensor::empty` (NaN-poisoned under test) and returned;
 //! - shape/dtype guards run before anything is recorded and name the caller's location.
+pub mod attention;
+pub mod elementwise;
+pub mod embedding;
+pub mod gcn;
 pub mod gemv;
+pub mod lora;
 pub mod matmul;
+pub mod norm;
+pub mod pool;
+pub mod rope;
+pub mod softmax;
 
 /// Epilogue activations; the codes are the `ACT_*` constants of shaders/activation.wgsl.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]

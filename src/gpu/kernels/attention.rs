@@ -1,0 +1,1 @@
+//! Launcher for shaders/attention.wgsl (being written).

@@ -1,0 +1,1 @@
+//! Launcher for shaders/elementwise.wgsl (being written).

@@ -1,0 +1,1 @@
+//! Launcher for shaders/embedding.wgsl (being written).

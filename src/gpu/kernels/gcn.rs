@@ -1,0 +1,1 @@
+//! Launcher for shaders/gcn.wgsl (being written).

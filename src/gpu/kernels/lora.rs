@@ -1,0 +1,1 @@
+//! Launcher for shaders/lora.wgsl (being written).

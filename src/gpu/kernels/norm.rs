@@ -1,0 +1,1 @@
+//! Launcher for shaders/norm.wgsl (being written).

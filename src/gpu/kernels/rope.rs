@@ -1,0 +1,1 @@
+//! Launcher for shaders/rope.wgsl (being written).
