@@ -1,7 +1,81 @@
-//! `navagent-gpu eval` (placeholder until the nav layer lands; replaced by its author)
-#[derive(clap::Args, Debug)]
-pub struct EvalArgs {}
+//! `navagent-gpu eval`: score predicted trajectories on a dataset split.
+use std::path::PathBuf;
 
-pub fn eval(_args: &EvalArgs) -> anyhow::Result<()> {
-    anyhow::bail!("eval is not wired yet")
+use anyhow::Context;
+use navagent_gpu::nav::metrics::AggregateMetrics;
+use navagent_gpu::nav::{output, predictions, sample, Dataset, DatasetName, Scenario};
+
+#[derive(clap::Args)]
+pub struct EvalArgs {
+    /// VELMA-layout datasets folder (`<dataset>_<scenario>/graph`, `/data`); the embedded
+    /// sample when left out.
+    #[arg(long, env = "NAVAGENT_DATA_DIR")]
+    pub data_dir: Option<PathBuf>,
+    /// touchdown or map2seq.
+    #[arg(long, default_value = "map2seq")]
+    pub dataset: DatasetName,
+    /// seen or unseen.
+    #[arg(long, default_value = "unseen")]
+    pub scenario: Scenario,
+    #[arg(long, default_value = "dev")]
+    pub split: String,
+    /// JSON Lines of {"id", "actions": [...]} (replayed from the start; Map2seq without the
+    /// automatic first forward) or {"id", "path": [panoid, ...]}.
+    #[arg(long)]
+    pub predictions: PathBuf,
+    /// Per-instance scores, JSON Lines of {"id", "path", "tc", "spd", "kpa"}.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Aggregate metrics as JSON.
+    #[arg(long)]
+    pub metrics_out: Option<PathBuf>,
+}
+
+pub fn load_dataset(
+    data_dir: Option<&std::path::Path>,
+    name: DatasetName,
+    scenario: Scenario,
+    split: &str,
+) -> anyhow::Result<Dataset> {
+    Ok(match data_dir {
+        Some(dir) => Dataset::load(dir, name, scenario, split)
+            .with_context(|| format!("loading {name}_{scenario}/{split} from {}", dir.display()))?,
+        None => {
+            sample::sample_dataset(name, scenario, split).context("loading the embedded sample")?
+        }
+    })
+}
+
+pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
+    let dataset = load_dataset(
+        args.data_dir.as_deref(),
+        args.dataset,
+        args.scenario,
+        &args.split,
+    )?;
+    let preds = predictions::read_predictions(&dataset, &args.predictions)
+        .with_context(|| format!("reading predictions {}", args.predictions.display()))?;
+    let scored = predictions::evaluate_predictions(&dataset, &preds)?;
+    let aggregate = AggregateMetrics::from_instances(scored.iter().map(|s| &s.2));
+    let missing = dataset.instances.len() - scored.len();
+    println!("{}: {} predictions", dataset.label(), scored.len());
+    if missing > 0 {
+        println!("note: {missing} instances of the split have no prediction and are not scored");
+    }
+    println!("{}", aggregate.table());
+    if let Some(out) = &args.out {
+        output::write_json_lines(
+            out,
+            scored
+                .iter()
+                .map(|(e, p, m)| output::score_line(&dataset, *e, p, m)),
+        )?;
+    }
+    if let Some(out) = &args.metrics_out {
+        output::write_json(
+            out,
+            &output::aggregate_json(&dataset, "predictions", &aggregate),
+        )?;
+    }
+    Ok(())
 }

@@ -1,7 +1,135 @@
-//! `navagent-gpu run` (placeholder until the nav layer lands; replaced by its author)
-#[derive(clap::Args, Debug)]
-pub struct RunArgs {}
+//! `navagent-gpu run`: run an agent over the episodes of a split with the batched scheduler.
+use std::path::PathBuf;
 
-pub fn run(_args: &RunArgs) -> anyhow::Result<()> {
-    anyhow::bail!("run is not wired yet")
+use anyhow::Context;
+use navagent_gpu::nav::{
+    output, plot, run_episodes, Agent, DatasetName, GoldAgent, RandomAgent, Scenario,
+    SchedulerConfig,
+};
+
+use super::eval::load_dataset;
+
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum AgentKind {
+    /// The gold-action teacher (follows the dataset route).
+    Gold,
+    /// Uniform random actions from a seed.
+    Random,
+}
+
+#[derive(clap::Args)]
+pub struct RunArgs {
+    /// VELMA-layout datasets folder; the embedded sample (Map2seq/Touchdown unseen dev) when
+    /// left out.
+    #[arg(long, env = "NAVAGENT_DATA_DIR")]
+    pub data_dir: Option<PathBuf>,
+    #[arg(long, default_value = "map2seq")]
+    pub dataset: DatasetName,
+    #[arg(long, default_value = "unseen")]
+    pub scenario: Scenario,
+    #[arg(long, default_value = "dev")]
+    pub split: String,
+    #[arg(long, value_enum, default_value = "gold")]
+    pub agent: AgentKind,
+    /// Seed of the random agent.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Episodes live at once (the agent's batch).
+    #[arg(long, default_value_t = 64)]
+    pub batch_size: usize,
+    /// Run only the first N instances.
+    #[arg(long)]
+    pub limit: Option<usize>,
+    /// Trajectories as JSON Lines ({"id", "actions", "path", "stopped", "tc", "spd", "kpa",
+    /// "ndtw", "sed"}).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Aggregate metrics as JSON.
+    #[arg(long)]
+    pub metrics_out: Option<PathBuf>,
+    /// Draw the gold and agent paths of one episode over the street graph (PNG).
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    /// Episode to plot (instance id); the first one when left out.
+    #[arg(long)]
+    pub plot_id: Option<String>,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+pub fn run(args: &RunArgs) -> anyhow::Result<()> {
+    let mut dataset = load_dataset(
+        args.data_dir.as_deref(),
+        args.dataset,
+        args.scenario,
+        &args.split,
+    )?;
+    if let Some(n) = args.limit {
+        dataset.truncate(n);
+    }
+    let mut agent: Box<dyn Agent> = match args.agent {
+        AgentKind::Gold => Box::new(GoldAgent),
+        AgentKind::Random => Box::new(RandomAgent::new(args.seed)),
+    };
+    let config = SchedulerConfig {
+        batch_size: args.batch_size,
+        progress: !args.quiet,
+    };
+    let summary = run_episodes(&dataset, agent.as_mut(), &config)?;
+    println!(
+        "{} with agent {}: {} episodes, {} steps in {:.3} s ({:.0} steps/s, {} batches)",
+        dataset.label(),
+        agent.name(),
+        summary.results.len(),
+        summary.steps,
+        summary.elapsed.as_secs_f64(),
+        summary.steps_per_second(),
+        summary.batches
+    );
+    println!("{}", summary.aggregate.table());
+    let capped: Vec<&str> = summary
+        .results
+        .iter()
+        .filter(|r| !r.stopped)
+        .map(|r| r.id.as_str())
+        .collect();
+    if !capped.is_empty() {
+        println!(
+            "ended by the {}-step cap without stop: {}",
+            navagent_gpu::nav::MAX_STEPS,
+            capped.join(", ")
+        );
+    }
+    if let Some(out) = &args.out {
+        output::write_json_lines(
+            out,
+            summary
+                .results
+                .iter()
+                .map(|r| output::trajectory_line(&dataset, r)),
+        )?;
+    }
+    if let Some(out) = &args.metrics_out {
+        output::write_json(
+            out,
+            &output::aggregate_json(&dataset, agent.name(), &summary.aggregate),
+        )?;
+    }
+    if let Some(png) = &args.plot {
+        let r = match &args.plot_id {
+            Some(id) => summary
+                .results
+                .iter()
+                .find(|r| &r.id == id)
+                .with_context(|| {
+                    format!("--plot-id {id} is not an instance of {}", dataset.label())
+                })?,
+            None => summary.results.first().context("no episodes to plot")?,
+        };
+        let gold = &dataset.instances[r.episode].route;
+        plot::plot_episode(&dataset.graph, gold, &r.path, png)?;
+        println!("plotted episode {} to {}", r.id, png.display());
+    }
+    Ok(())
 }

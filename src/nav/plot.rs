@@ -1,0 +1,132 @@
+//! A PNG of one episode: the street graph around it in grey, the gold route in green, the
+//! agent's path in red (drawn on top, thinner), the start in blue and the target in orange.
+use std::path::Path;
+
+use image::{Rgb, RgbImage};
+
+use super::error::{NavError, NavResult};
+use super::graph::{PanoIdx, StreetGraph};
+
+const SIZE_PX: u32 = 900;
+const MARGIN_FRACTION: f64 = 0.15;
+
+struct View {
+    min_x: f64,
+    max_y: f64,
+    scale: f64,
+    cos_lat: f64,
+}
+
+impl View {
+    fn px(&self, g: &StreetGraph, v: PanoIdx) -> (f64, f64) {
+        let p = g.panorama(v);
+        (
+            (p.lng * self.cos_lat - self.min_x) * self.scale,
+            (self.max_y - p.lat) * self.scale,
+        )
+    }
+}
+
+pub fn plot_episode(
+    graph: &StreetGraph,
+    gold: &[PanoIdx],
+    agent: &[PanoIdx],
+    out: &Path,
+) -> NavResult<()> {
+    let all: Vec<PanoIdx> = gold.iter().chain(agent).copied().collect();
+    let cos_lat = graph.panorama(all[0]).lat.to_radians().cos();
+    let xs: Vec<f64> = all
+        .iter()
+        .map(|&v| graph.panorama(v).lng * cos_lat)
+        .collect();
+    let ys: Vec<f64> = all.iter().map(|&v| graph.panorama(v).lat).collect();
+    let fold = |v: &[f64], f: fn(f64, f64) -> f64, init| v.iter().copied().fold(init, f);
+    let (mut x0, mut x1) = (fold(&xs, f64::min, f64::MAX), fold(&xs, f64::max, f64::MIN));
+    let (mut y0, mut y1) = (fold(&ys, f64::min, f64::MAX), fold(&ys, f64::max, f64::MIN));
+    let span = (x1 - x0).max(y1 - y0).max(1e-4) * (1.0 + 2.0 * MARGIN_FRACTION);
+    let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+    (x0, x1, y0, y1) = (
+        cx - span / 2.0,
+        cx + span / 2.0,
+        cy - span / 2.0,
+        cy + span / 2.0,
+    );
+    let view = View {
+        min_x: x0,
+        max_y: y1,
+        scale: SIZE_PX as f64 / span,
+        cos_lat,
+    };
+    let mut img = RgbImage::from_pixel(SIZE_PX, SIZE_PX, Rgb([255, 255, 255]));
+    for v in 0..graph.len() as PanoIdx {
+        let p = graph.panorama(v);
+        let x = p.lng * cos_lat;
+        if x < x0 || x > x1 || p.lat < y0 || p.lat > y1 {
+            continue;
+        }
+        for e in graph.out_edges(v) {
+            line(
+                &mut img,
+                view.px(graph, v),
+                view.px(graph, e.target),
+                1,
+                Rgb([190, 190, 190]),
+            );
+        }
+    }
+    draw_path(&mut img, &view, graph, gold, 4, Rgb([30, 160, 60]));
+    draw_path(&mut img, &view, graph, agent, 2, Rgb([210, 40, 40]));
+    dot(&mut img, view.px(graph, gold[0]), 7, Rgb([40, 80, 220]));
+    dot(
+        &mut img,
+        view.px(graph, *gold.last().unwrap()),
+        7,
+        Rgb([240, 150, 0]),
+    );
+    img.save(out).map_err(|e| NavError::Output {
+        path: out.to_path_buf(),
+        why: e.to_string(),
+    })
+}
+
+fn draw_path(
+    img: &mut RgbImage,
+    view: &View,
+    g: &StreetGraph,
+    path: &[PanoIdx],
+    width: i64,
+    c: Rgb<u8>,
+) {
+    for w in path.windows(2) {
+        line(img, view.px(g, w[0]), view.px(g, w[1]), width, c);
+    }
+    if path.len() == 1 {
+        dot(img, view.px(g, path[0]), width, c);
+    }
+}
+
+fn line(img: &mut RgbImage, a: (f64, f64), b: (f64, f64), width: i64, c: Rgb<u8>) {
+    let steps = ((b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil() as usize).max(1);
+    for s in 0..=steps {
+        let t = s as f64 / steps as f64;
+        dot(
+            img,
+            (a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t),
+            width,
+            c,
+        );
+    }
+}
+
+fn dot(img: &mut RgbImage, p: (f64, f64), width: i64, c: Rgb<u8>) {
+    let r = width / 2;
+    let (x, y) = (p.0.round() as i64, p.1.round() as i64);
+    for dy in -r..=r {
+        for dx in -r..=r {
+            let (px, py) = (x + dx, y + dy);
+            if px >= 0 && py >= 0 && (px as u32) < img.width() && (py as u32) < img.height() {
+                img.put_pixel(px as u32, py as u32, c);
+            }
+        }
+    }
+}
