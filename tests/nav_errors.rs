@@ -1,0 +1,201 @@
+//! Bad input fails with an error naming the file, the line and the offending value.
+use std::path::PathBuf;
+
+use navagent_gpu::nav::predictions::parse_predictions;
+use navagent_gpu::nav::sample::map2seq_sample;
+use navagent_gpu::nav::{Dataset, DatasetName, NavError, Scenario, StreetGraph};
+
+const NODES: &str = "A,0,40.0,-73.0,unseen\nB,0,40.001,-73.0,unseen\n";
+const LINKS: &str = "A,0,B\nB,180,A\n";
+
+fn graph() -> StreetGraph {
+    StreetGraph::parse("nodes.txt", NODES, "links.txt", LINKS).unwrap()
+}
+
+#[test]
+fn malformed_graph_lines_name_file_and_line() {
+    let e = StreetGraph::parse(
+        "nodes.txt",
+        "A,0,40.0,-73.0,unseen\nB,0,north,-73,seen\n",
+        "links.txt",
+        "",
+    )
+    .err()
+    .unwrap();
+    assert!(matches!(e, NavError::Malformed { line: 2, .. }), "{e}");
+    assert!(e.to_string().starts_with("nodes.txt:2:"), "{e}");
+    let e = StreetGraph::parse("nodes.txt", NODES, "links.txt", "A,0,B\nA;90;B\n")
+        .err()
+        .unwrap();
+    assert!(
+        e.to_string()
+            .starts_with("links.txt:2: malformed line (1 fields)"),
+        "{e}"
+    );
+    let e = StreetGraph::parse("nodes.txt", NODES, "links.txt", "A,0,B\nB,180,Z\n")
+        .err()
+        .unwrap();
+    match &e {
+        NavError::UnknownPanorama {
+            file, line, panoid, ..
+        } => assert_eq!(
+            (file.as_str(), *line, panoid.as_str()),
+            ("links.txt", 2, "Z")
+        ),
+        other => panic!("{other}"),
+    }
+}
+
+#[test]
+fn unknown_route_panorama_names_file_line_and_id() {
+    let text = "{\"id\": 1, \"route_panoids\": [\"A\", \"B\"], \"start_heading\": 0}\n\
+                {\"id\": 2, \"route_panoids\": [\"A\", \"nope\"], \"start_heading\": 0}\n";
+    let e = Dataset::parse(
+        DatasetName::Map2seq,
+        Scenario::Unseen,
+        "dev",
+        graph(),
+        "dev.json",
+        text,
+    )
+    .err()
+    .unwrap();
+    let msg = e.to_string();
+    assert!(
+        msg.starts_with("dev.json:2: unknown panorama id \"nope\""),
+        "{msg}"
+    );
+}
+
+#[test]
+fn malformed_instance_lines() {
+    let e = Dataset::parse(
+        DatasetName::Map2seq,
+        Scenario::Unseen,
+        "dev",
+        graph(),
+        "dev.json",
+        "{\"id\": 1,\n",
+    )
+    .err()
+    .unwrap();
+    assert!(
+        e.to_string()
+            .starts_with("dev.json:1: malformed line (invalid JSON"),
+        "{e}"
+    );
+    // Touchdown instances are keyed by route_id.
+    let e = Dataset::parse(
+        DatasetName::Touchdown,
+        Scenario::Unseen,
+        "dev",
+        graph(),
+        "dev.json",
+        "{\"id\": 1, \"route_panoids\": [\"A\"], \"start_heading\": 0.0}\n",
+    )
+    .err()
+    .unwrap();
+    assert!(e.to_string().contains("no \"route_id\" field"), "{e}");
+}
+
+#[test]
+fn touchdown_start_heading_snaps_to_the_closest_out_edge() {
+    let text = "{\"route_id\": 9, \"route_panoids\": [\"B\", \"A\"], \"start_heading\": 0.0}\n";
+    let ds = Dataset::parse(
+        DatasetName::Touchdown,
+        Scenario::Unseen,
+        "dev",
+        graph(),
+        "dev.json",
+        text,
+    )
+    .unwrap();
+    assert_eq!(ds.get("9").unwrap().start_heading_deg, 180.0);
+    assert_eq!(ds.get("9").unwrap().file_start_heading_deg, 0.0);
+}
+
+#[test]
+fn missing_split_and_dataset_folder() {
+    let dir = std::env::temp_dir().join(format!("navagent_nav_errors_{}", std::process::id()));
+    let ds_dir = dir.join("map2seq_unseen");
+    std::fs::create_dir_all(ds_dir.join("data")).unwrap();
+    std::fs::create_dir_all(ds_dir.join("graph")).unwrap();
+    std::fs::write(ds_dir.join("data/dev.json"), "").unwrap();
+    let e = Dataset::load(&dir, DatasetName::Map2seq, Scenario::Unseen, "test")
+        .err()
+        .unwrap();
+    match &e {
+        NavError::MissingSplit {
+            split,
+            path,
+            present,
+        } => {
+            assert_eq!(split, "test");
+            assert_eq!(path, &ds_dir.join("data/test.json"));
+            assert_eq!(present, "dev");
+        }
+        other => panic!("{other}"),
+    }
+    let e = Dataset::load(&dir, DatasetName::Touchdown, Scenario::Seen, "dev")
+        .err()
+        .unwrap();
+    assert!(
+        matches!(&e, NavError::MissingDataset { path } if path == &dir.join("touchdown_seen")),
+        "{e}"
+    );
+    // The graph files are missing: an I/O error naming nodes.txt.
+    let e = Dataset::load(&dir, DatasetName::Map2seq, Scenario::Unseen, "dev")
+        .err()
+        .unwrap();
+    assert!(
+        matches!(&e, NavError::Io { path, .. } if path == &PathBuf::from(ds_dir.join("graph/nodes.txt"))),
+        "{e}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn predictions_with_unknown_ids_or_panoramas() {
+    let ds = map2seq_sample();
+    let e = parse_predictions(
+        &ds,
+        "p.jsonl",
+        "{\"id\": 6918, \"actions\": []}\n{\"id\": 123456789, \"actions\": []}\n",
+    )
+    .err()
+    .unwrap();
+    assert_eq!(
+        e.to_string(),
+        "p.jsonl:2: instance id 123456789 is not in the split map2seq_unseen/dev"
+    );
+    let e = parse_predictions(
+        &ds,
+        "p.jsonl",
+        "{\"id\": \"6918\", \"path\": [\"qcM5oGilI9E3lU_j0nf_3Q\", \"zzz\"]}\n",
+    )
+    .err()
+    .unwrap();
+    assert!(
+        e.to_string()
+            .starts_with("p.jsonl:1: unknown panorama id \"zzz\""),
+        "{e}"
+    );
+    let e = parse_predictions(&ds, "p.jsonl", "{\"id\": 6918}\n")
+        .err()
+        .unwrap();
+    assert!(
+        e.to_string().contains("neither \"actions\" nor \"path\""),
+        "{e}"
+    );
+    let e = parse_predictions(
+        &ds,
+        "p.jsonl",
+        "{\"id\": 6918, \"actions\": []}\n{\"id\": 6918, \"actions\": []}\n",
+    )
+    .err()
+    .unwrap();
+    assert!(
+        matches!(e, NavError::DuplicateInstance { line: 2, .. }),
+        "{e}"
+    );
+}
