@@ -110,3 +110,49 @@ pub fn transpose<T: Copy>(x: &[T], rows: usize, cols: usize) -> Vec<T> {
     }
     t
 }
+
+/// The cases of `kind` in tests/fixtures/`file` (written by scripts/reference/*.py), after
+/// checking the file says how it was made.
+pub fn fixture_cases(file: &str, kind: &str) -> Vec<serde_json::Value> {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(file);
+    let text = std::fs::read_to_string(&path)
+        .unwrap_or_else(|e| panic!("reading fixture {}: {e}", path.display()));
+    let doc: serde_json::Value = serde_json::from_str(&text)
+        .unwrap_or_else(|e| panic!("parsing fixture {}: {e}", path.display()));
+    assert!(doc.get("made_by").is_some(), "{file} has no made_by field");
+    let cases: Vec<serde_json::Value> = doc["cases"]
+        .as_array()
+        .unwrap_or_else(|| panic!("{file} has no cases array"))
+        .iter()
+        .filter(|c| c["kind"] == kind)
+        .cloned()
+        .collect();
+    assert!(!cases.is_empty(), "{file} has no {kind:?} cases");
+    cases
+}
+
+/// A fixture field as numbers (f64 exactly as written).
+pub fn json_f64(case: &serde_json::Value, key: &str) -> Vec<f64> {
+    case[key]
+        .as_array()
+        .unwrap_or_else(|| panic!("fixture case {} has no array {key:?}", case["name"]))
+        .iter()
+        .map(|v| {
+            v.as_f64()
+                .unwrap_or_else(|| panic!("{key}: {v} is not a number"))
+        })
+        .collect()
+}
+
+pub fn json_f32(case: &serde_json::Value, key: &str) -> Vec<f32> {
+    json_f64(case, key).into_iter().map(|v| v as f32).collect()
+}
+
+pub fn json_usize(case: &serde_json::Value, key: &str) -> Vec<usize> {
+    json_f64(case, key)
+        .into_iter()
+        .map(|v| v as usize)
+        .collect()
+}

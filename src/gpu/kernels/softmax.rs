@@ -1,1 +1,125 @@
-//! Launcher for shaders/softmax.wgsl (being written).
+//! Launcher for shaders/softmax.wgsl: row-wise, numerically stable softmax over the last dim
+//! with an optional scale, additive mask and causal rule.
+//!
+//! For x [.., q, cols] (rows = every leading index flattened) the logit of element (i, j) is
+//! `scale * x[i, j] + mask[(i / mask_group) % mask_rows, j]`:
+//! - a mask [cols] or [1, cols] applies to every row (padding of one sequence);
+//! - a mask [q, cols] applied with `mask_group = 1` repeats per head of x [heads, q, cols];
+//! - a mask [batch, cols] with `mask_group = heads * q` gives each batch entry of
+//!   x [batch, heads, q, cols] its own padding row.
+//! With `causal`, column j of a row whose index in dim -2 is `qi` is masked when
+//! `j > qi + causal_offset` (offset = the number of cached KV rows before the first query).
+//! A logit at or below -1e30 (-inf, f32::MIN) counts as masked; a row whose every element is
+//! masked comes out as zeros, never NaN.
+use super::u32_of;
+use crate::gpu::error::{guard, GpuResult};
+use crate::gpu::{grid_1d, Access, DType, KernelSpec, Recorder, Tensor, Variant};
+
+const SOURCE: &str = include_str!("../../../shaders/softmax.wgsl");
+const KERNEL: &str = "softmax";
+
+#[derive(Clone, Copy, Debug)]
+pub struct SoftmaxOptions<'a> {
+    /// Multiplies x before the mask is added (e.g. 1/sqrt(head_dim)).
+    pub scale: f32,
+    /// Additive f32 mask whose last dim is x's; its rows repeat as described above.
+    pub mask: Option<&'a Tensor>,
+    /// Consecutive rows of x that share one mask row (default 1).
+    pub mask_group: usize,
+    pub causal: bool,
+    /// Position of the first query row among the keys (KV-cache length before this step).
+    pub causal_offset: usize,
+}
+
+impl Default for SoftmaxOptions<'_> {
+    fn default() -> Self {
+        Self {
+            scale: 1.0,
+            mask: None,
+            mask_group: 1,
+            causal: false,
+            causal_offset: 0,
+        }
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct SoftmaxParams {
+    rows: u32,
+    cols: u32,
+    mask_rows: u32,
+    mask_group: u32,
+    has_mask: u32,
+    causal: u32,
+    causal_rows: u32,
+    causal_offset: u32,
+    scale: f32,
+    _pad: [u32; 3],
+}
+
+/// Softmax over the last dim of f32 x [.., cols]; returns f32 of x's shape.
+#[track_caller]
+pub fn softmax(rec: &mut Recorder, x: &Tensor, opts: SoftmaxOptions) -> GpuResult<Tensor> {
+    guard(x.dtype() == DType::F32 && x.rank() >= 1, KERNEL, || {
+        format!("x must be f32 [.., cols], got {x:?}")
+    })?;
+    let cols = x.dim(-1);
+    guard(cols > 0, KERNEL, || format!("x {x:?} has no columns"))?;
+    let rows = x.numel() / cols;
+    let causal_rows = if x.rank() >= 2 { x.dim(-2) } else { 1 };
+    let mask_rows = match opts.mask {
+        Some(mask) => {
+            guard(
+                mask.dtype() == DType::F32 && mask.rank() >= 1 && mask.dim(-1) == cols,
+                KERNEL,
+                || format!("mask must be f32 [.., {cols}] to match x {x:?}, got {mask:?}"),
+            )?;
+            let mask_rows = mask.numel() / cols;
+            guard(
+                opts.mask_group >= 1 && rows % (mask_rows * opts.mask_group) == 0,
+                KERNEL,
+                || {
+                    format!(
+                        "x {x:?} has {rows} rows, not a multiple of the mask's {mask_rows} rows \
+                         times mask_group {} (mask {mask:?})",
+                        opts.mask_group
+                    )
+                },
+            )?;
+            mask_rows
+        }
+        None => 1,
+    };
+    let gpu = rec.gpu();
+    let out = Tensor::empty(gpu, x.shape(), DType::F32)?;
+    let params = SoftmaxParams {
+        rows: u32_of(rows, KERNEL, "rows")?,
+        cols: u32_of(cols, KERNEL, "cols")?,
+        mask_rows: mask_rows as u32,
+        mask_group: u32_of(opts.mask_group, KERNEL, "mask_group")?,
+        has_mask: opts.mask.is_some() as u32,
+        causal: opts.causal as u32,
+        causal_rows: causal_rows as u32,
+        causal_offset: u32_of(opts.causal_offset, KERNEL, "causal_offset")?,
+        scale: opts.scale,
+        _pad: [0; 3],
+    };
+    let (entry, rows_per_group) = match gpu.registry.variant(KERNEL) {
+        Variant::Workgroup => ("softmax_workgroup", 1),
+        Variant::Register if cols % 4 == 0 => ("softmax_register_vec4", 64),
+        Variant::Register => ("softmax_register", 64),
+    };
+    let spec = KernelSpec {
+        family: KERNEL,
+        source: SOURCE,
+        entry,
+        defines: &[],
+        bindings: &[Access::Read, Access::Read, Access::ReadWrite],
+    };
+    // Without a mask, x stands in for the unused binding (both are read-only).
+    let mask = opts.mask.unwrap_or(x);
+    let groups = grid_1d(gpu, rows.div_ceil(rows_per_group) as u32);
+    rec.dispatch(&spec, &params, &[x, mask, &out], groups)?;
+    Ok(out)
+}
