@@ -26,6 +26,8 @@ enum Command {
 }
 
 fn main() {
+    // A benchmark may re-invoke this binary to time its CPU baseline in a separate process.
+    navagent_gpu::bench::serve_baseline_request();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Info(args) => cli::info::info(&args),
