@@ -1,1 +1,326 @@
-//! Launcher for shaders/attention.wgsl (being written).
+//! Launcher for shaders/attention.wgsl: scaled dot-product attention with an online softmax
+//! (causal or key-length masks, grouped-query heads, cross-attention, batches of sequences of
+//! different lengths), and the [`KvCache`] that decode steps append to.
+//!
+//! Layouts (row-major, f32):
+//! - q and the output: `[batch, q_len, n_heads, head_dim]`;
+//! - k and v: `[batch, kv_cap, n_kv_heads, head_dim]` (a [`KvCache`] holds them with
+//!   `kv_cap = max_len`); `n_heads` is a multiple of `n_kv_heads` and query head `h` reads KV
+//!   head `h / (n_heads / n_kv_heads)`;
+//! - `seq` (optional): u32 `[batch, 2]` holding `(kv_len, q_offset)` per sequence: query row
+//!   `i` sits at position `q_offset + i`, sees keys `j < kv_len` and, when causal, only
+//!   `j <= q_offset + i`. Without `seq` every sequence has `kv_len = kv_cap`, `q_offset = 0`.
+//! - log-sum-exp (optional, for a later backward pass): f32 `[batch, q_len, n_heads]`,
+//!   `ln Σ_j exp(scale · q·k_j)` over the visible keys. A row that sees no key gets output 0
+//!   and log-sum-exp -inf.
+use super::u32_of;
+use crate::gpu::error::{guard, GpuResult};
+use crate::gpu::{grid_1d, Access, DType, Gpu, KernelSpec, Recorder, Tensor, Variant};
+
+const SOURCE: &str = include_str!("../../../shaders/attention.wgsl");
+const KERNEL: &str = "attention";
+
+#[derive(Clone, Copy, Debug, Default)]
+pub struct AttentionOptions {
+    /// Query row i sees only keys at positions <= q_offset + i.
+    pub causal: bool,
+    /// Score scale; `None` is 1/sqrt(head_dim).
+    pub scale: Option<f32>,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct AttentionParams {
+    batch: u32,
+    q_len: u32,
+    n_heads: u32,
+    n_kv_heads: u32,
+    kv_cap: u32,
+    causal: u32,
+    has_seq: u32,
+    write_lse: u32,
+    scale: f32,
+    group: u32,
+    _pad: [u32; 2],
+}
+
+/// The three load helpers of the register variant, vec4 when head_dim allows it.
+fn load_fns(head_dim: usize) -> String {
+    let mut text = String::new();
+    for (name, buf) in [("q", "q"), ("k", "k"), ("v", "v")] {
+        let body = if head_dim % 4 == 0 {
+            format!("return {buf}4[(base >> 2u) + c];")
+        } else {
+            format!(
+                "var r = vec4<f32>(0.0);\n    for (var t = 0u; t < 4u; t = t + 1u) {{\n        \
+                 let d = c * 4u + t;\n        if (d < D) {{ r[t] = {buf}[base + d]; }}\n    }}\n    return r;"
+            )
+        };
+        text.push_str(&format!(
+            "fn load_{name}4(base: u32, c: u32) -> vec4<f32> {{\n    {body}\n}}\n"
+        ));
+    }
+    text
+}
+
+/// Per-sequence `(kv_len, q_offset)` as the u32 `[batch, 2]` tensor `attention` reads.
+pub fn seq_info(gpu: &Gpu, kv_lens: &[usize], q_offsets: &[usize]) -> GpuResult<Tensor> {
+    guard(kv_lens.len() == q_offsets.len(), KERNEL, || {
+        format!(
+            "seq_info: {} kv lengths but {} query offsets",
+            kv_lens.len(),
+            q_offsets.len()
+        )
+    })?;
+    let mut words = Vec::with_capacity(2 * kv_lens.len());
+    for (&l, &o) in kv_lens.iter().zip(q_offsets) {
+        words.push(u32_of(l, KERNEL, "kv_len")?);
+        words.push(u32_of(o, KERNEL, "q_offset")?);
+    }
+    Tensor::from_u32(gpu, &[kv_lens.len(), 2], &words)
+}
+
+/// softmax(scale · q kᵀ + mask) v, per sequence and head. See the module docs for layouts.
+#[track_caller]
+pub fn attention(
+    rec: &mut Recorder,
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    seq: Option<&Tensor>,
+    opts: AttentionOptions,
+) -> GpuResult<Tensor> {
+    Ok(record(rec, q, k, v, seq, opts, false)?.0)
+}
+
+/// [`attention`] that also returns the per-row log-sum-exp `[batch, q_len, n_heads]`.
+#[track_caller]
+pub fn attention_with_lse(
+    rec: &mut Recorder,
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    seq: Option<&Tensor>,
+    opts: AttentionOptions,
+) -> GpuResult<(Tensor, Tensor)> {
+    let (out, lse) = record(rec, q, k, v, seq, opts, true)?;
+    Ok((out, lse.expect("lse requested")))
+}
+
+#[track_caller]
+fn record(
+    rec: &mut Recorder,
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    seq: Option<&Tensor>,
+    opts: AttentionOptions,
+    want_lse: bool,
+) -> GpuResult<(Tensor, Option<Tensor>)> {
+    for (name, t) in [("q", q), ("k", k), ("v", v)] {
+        guard(t.dtype() == DType::F32 && t.rank() == 4, KERNEL, || {
+            format!("{name} must be f32 [batch, len, heads, head_dim], got {t:?}")
+        })?;
+    }
+    let (batch, q_len, n_heads, head_dim) = (q.dim(0), q.dim(1), q.dim(2), q.dim(3));
+    let (kv_cap, n_kv_heads) = (k.dim(1), k.dim(2));
+    guard(k.shape() == v.shape(), KERNEL, || {
+        format!("k {k:?} and v {v:?} must have the same shape")
+    })?;
+    guard(k.dim(0) == batch, KERNEL, || {
+        format!(
+            "q {q:?} has batch {batch} but k {k:?} has batch {}",
+            k.dim(0)
+        )
+    })?;
+    guard(k.dim(3) == head_dim && head_dim > 0, KERNEL, || {
+        format!(
+            "head_dim differs: q {q:?} has {head_dim}, k {k:?} has {}",
+            k.dim(3)
+        )
+    })?;
+    guard(n_kv_heads > 0 && n_heads % n_kv_heads == 0, KERNEL, || {
+        format!("n_heads = {n_heads} (q {q:?}) must be a multiple of n_kv_heads = {n_kv_heads} (k {k:?})")
+    })?;
+    if let Some(s) = seq {
+        guard(
+            s.dtype() == DType::U32 && s.shape() == [batch, 2],
+            KERNEL,
+            || format!("seq must be u32 [batch = {batch}, 2] (kv_len, q_offset), got {s:?}"),
+        )?;
+    }
+    let gpu = rec.gpu();
+    let out = Tensor::empty(gpu, q.shape(), DType::F32)?;
+    let lse = if want_lse {
+        Tensor::empty(gpu, &[batch, q_len, n_heads], DType::F32)?
+    } else {
+        // The binding must exist; one word nobody writes.
+        Tensor::empty(gpu, &[1], DType::F32)?
+    };
+    let rows = u32_of(batch * q_len * n_heads, KERNEL, "batch*q_len*n_heads")?;
+    u32_of(batch * kv_cap * n_kv_heads * head_dim, KERNEL, "k elements")?;
+    u32_of(batch * q_len * n_heads * head_dim, KERNEL, "q elements")?;
+    let params = AttentionParams {
+        batch: batch as u32,
+        q_len: q_len as u32,
+        n_heads: n_heads as u32,
+        n_kv_heads: n_kv_heads as u32,
+        kv_cap: kv_cap as u32,
+        causal: opts.causal as u32,
+        has_seq: seq.is_some() as u32,
+        write_lse: want_lse as u32,
+        scale: opts.scale.unwrap_or(1.0 / (head_dim as f32).sqrt()),
+        group: (n_heads / n_kv_heads) as u32,
+        _pad: [0; 2],
+    };
+    let defines = vec![
+        ("HEAD_DIM", head_dim.to_string()),
+        ("HEAD_DIM4", head_dim.div_ceil(4).to_string()),
+        ("HEAD_CHUNKS", head_dim.div_ceil(64).to_string()),
+        ("LOAD_FNS", load_fns(head_dim)),
+    ];
+    let (entry, groups) = match gpu.registry.variant(KERNEL) {
+        Variant::Register => ("attention_register", rows.div_ceil(64)),
+        Variant::Workgroup => ("attention_workgroup", rows),
+    };
+    let spec = KernelSpec {
+        family: KERNEL,
+        source: SOURCE,
+        entry,
+        defines: &defines,
+        bindings: &[
+            Access::Read,
+            Access::Read,
+            Access::Read,
+            Access::Read,
+            Access::ReadWrite,
+            Access::ReadWrite,
+        ],
+    };
+    // Without seq, q stands in for the unused (read-only) binding.
+    let seq_t = seq.unwrap_or(q);
+    rec.dispatch(
+        &spec,
+        &params,
+        &[q, k, v, seq_t, &out, &lse],
+        grid_1d(gpu, groups),
+    )?;
+    Ok((out, want_lse.then_some(lse)))
+}
+
+/// Keys and values of `batch` sequences with room for `max_len` rows each, in the layout
+/// `attention` reads (`[batch, max_len, n_kv_heads, head_dim]` f32). The host keeps each
+/// sequence's length; `append` records copies of new rows at those lengths.
+pub struct KvCache {
+    pub k: Tensor,
+    pub v: Tensor,
+    lens: Vec<usize>,
+}
+
+impl KvCache {
+    pub fn new(
+        gpu: &Gpu,
+        batch: usize,
+        max_len: usize,
+        n_kv_heads: usize,
+        head_dim: usize,
+    ) -> GpuResult<KvCache> {
+        let shape = [batch, max_len, n_kv_heads, head_dim];
+        Ok(KvCache {
+            k: Tensor::empty(gpu, &shape, DType::F32)?,
+            v: Tensor::empty(gpu, &shape, DType::F32)?,
+            lens: vec![0; batch],
+        })
+    }
+
+    pub fn batch(&self) -> usize {
+        self.k.dim(0)
+    }
+    pub fn max_len(&self) -> usize {
+        self.k.dim(1)
+    }
+    /// Rows held per sequence.
+    pub fn lens(&self) -> &[usize] {
+        &self.lens
+    }
+
+    /// Forget sequence `b` (its slot is reused by the next episode); rows are overwritten later.
+    pub fn reset(&mut self, b: usize) {
+        self.lens[b] = 0;
+    }
+
+    /// Record copies of `rows[b]` new rows of sequence b (the first ones of `k_new[b]`,
+    /// `v_new[b]`, both `[batch, t, n_kv_heads, head_dim]` f32) to its current length, and
+    /// advance the lengths. Returns the `seq` tensor for attention of the new rows as queries:
+    /// `(kv_len, q_offset) = (new length, old length)`.
+    #[track_caller]
+    pub fn append(
+        &mut self,
+        rec: &mut Recorder,
+        k_new: &Tensor,
+        v_new: &Tensor,
+        rows: &[usize],
+    ) -> GpuResult<Tensor> {
+        const KV: &str = "kv_cache_append";
+        let (batch, max_len) = (self.batch(), self.max_len());
+        let row_shape = &self.k.shape()[2..];
+        for (name, t) in [("k_new", k_new), ("v_new", v_new)] {
+            guard(
+                t.dtype() == DType::F32
+                    && t.rank() == 4
+                    && t.dim(0) == batch
+                    && &t.shape()[2..] == row_shape,
+                KV,
+                || {
+                    format!(
+                        "{name} must be f32 [batch = {batch}, t, {}, {}], got {t:?}",
+                        row_shape[0], row_shape[1]
+                    )
+                },
+            )?;
+        }
+        guard(k_new.shape() == v_new.shape(), KV, || {
+            format!("k_new {k_new:?} and v_new {v_new:?} differ")
+        })?;
+        guard(rows.len() == batch, KV, || {
+            format!("{} row counts for a batch of {batch}", rows.len())
+        })?;
+        let t = k_new.dim(1);
+        for (b, &n) in rows.iter().enumerate() {
+            guard(n <= t, KV, || {
+                format!("sequence {b}: {n} new rows but k_new {k_new:?} holds {t}")
+            })?;
+            guard(self.lens[b] + n <= max_len, KV, || {
+                format!(
+                    "sequence {b}: {} rows + {n} new exceed the cache's max_len = {max_len}",
+                    self.lens[b]
+                )
+            })?;
+        }
+        let row_bytes = (row_shape[0] * row_shape[1] * 4) as u64;
+        let old = self.lens.clone();
+        for (b, &n) in rows.iter().enumerate() {
+            if n == 0 {
+                continue;
+            }
+            let src = (b * t) as u64 * row_bytes;
+            let dst = (b * max_len + old[b]) as u64 * row_bytes;
+            rec.copy(k_new, src, &self.k, dst, n as u64 * row_bytes);
+            rec.copy(v_new, src, &self.v, dst, n as u64 * row_bytes);
+            self.lens[b] += n;
+        }
+        seq_info(rec.gpu(), &self.lens, &old)
+    }
+
+    /// The `seq` tensor for queries at the current lengths minus `q_rows` (e.g. 1 after a
+    /// decode append), for layers after the first that share this cache's lengths.
+    pub fn seq_for_last(&self, gpu: &Gpu, q_rows: &[usize]) -> GpuResult<Tensor> {
+        let offsets: Vec<usize> = self
+            .lens
+            .iter()
+            .zip(q_rows)
+            .map(|(&l, &q)| l.saturating_sub(q))
+            .collect();
+        seq_info(gpu, &self.lens, &offsets)
+    }
+}
