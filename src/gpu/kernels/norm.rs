@@ -1,1 +1,88 @@
-//! Launcher for shaders/norm.wgsl (being written).
+//! Launcher for shaders/norm.wgsl: RMSNorm (LLaMA) and LayerNorm (BERT) over the last dim.
+use super::u32_of;
+use crate::gpu::error::{guard, GpuResult};
+use crate::gpu::{grid_1d, Access, DType, KernelSpec, Recorder, Tensor, Variant};
+
+const SOURCE: &str = include_str!("../../../shaders/norm.wgsl");
+const KERNEL: &str = "norm";
+
+const MODE_RMS: u32 = 0;
+const MODE_LAYER: u32 = 1;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct NormParams {
+    rows: u32,
+    d: u32,
+    eps: f32,
+    mode: u32,
+}
+
+/// y = x / sqrt(mean(x²) + eps) · weight over the last dim. x f32 [.., d], weight f32 [d].
+#[track_caller]
+pub fn rms_norm(rec: &mut Recorder, x: &Tensor, weight: &Tensor, eps: f32) -> GpuResult<Tensor> {
+    check(x, weight, "weight")?;
+    record(rec, x, weight, weight, eps, MODE_RMS)
+}
+
+/// y = (x - mean) / sqrt(var + eps) · weight + bias over the last dim (biased variance, as
+/// PyTorch). x f32 [.., d], weight and bias f32 [d].
+#[track_caller]
+pub fn layer_norm(
+    rec: &mut Recorder,
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    eps: f32,
+) -> GpuResult<Tensor> {
+    check(x, weight, "weight")?;
+    check(x, bias, "bias")?;
+    record(rec, x, weight, bias, eps, MODE_LAYER)
+}
+
+#[track_caller]
+fn check(x: &Tensor, v: &Tensor, what: &str) -> GpuResult<()> {
+    guard(x.dtype() == DType::F32 && x.rank() >= 1, KERNEL, || {
+        format!("x must be f32 [.., d], got {x:?}")
+    })?;
+    let d = x.dim(-1);
+    guard(d > 0, KERNEL, || format!("x {x:?} has an empty last dim"))?;
+    guard(v.dtype() == DType::F32 && v.numel() == d, KERNEL, || {
+        format!("{what} must be f32 with d = {d} elements to match x {x:?}, got {v:?}")
+    })
+}
+
+fn record(
+    rec: &mut Recorder,
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    eps: f32,
+    mode: u32,
+) -> GpuResult<Tensor> {
+    let d = x.dim(-1);
+    let rows = x.numel() / d;
+    let gpu = rec.gpu();
+    let out = Tensor::empty(gpu, x.shape(), DType::F32)?;
+    let params = NormParams {
+        rows: u32_of(rows, KERNEL, "rows")?,
+        d: u32_of(d, KERNEL, "d")?,
+        eps,
+        mode,
+    };
+    let (entry, rows_per_group) = match gpu.registry.variant(KERNEL) {
+        Variant::Workgroup => ("norm_workgroup", 1),
+        Variant::Register if d % 4 == 0 => ("norm_register_vec4", 64),
+        Variant::Register => ("norm_register", 64),
+    };
+    let spec = KernelSpec {
+        family: KERNEL,
+        source: SOURCE,
+        entry,
+        defines: &[],
+        bindings: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+    };
+    let groups = grid_1d(gpu, rows.div_ceil(rows_per_group) as u32);
+    rec.dispatch(&spec, &params, &[x, weight, bias, &out], groups)?;
+    Ok(out)
+}
