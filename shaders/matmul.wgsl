@@ -241,3 +241,98 @@ fn matmul_workgroup(
         }
     }
 }
+
+// ---- Texture variant (CPU adapters). Mesa's lavapipe turns each storage-buffer load into a
+// bounds-checked per-lane loop; texel fetches of rgba32float are cheaper per four floats.
+// Operands are first packed into textures: texel (x, y) holds row y, columns 4x..4x+3.
+@group(0) @binding(1) var a_tex: texture_2d<f32>;
+@group(0) @binding(2) var b_tex: texture_2d<f32>;
+@group(0) @binding(2) var packed_out: texture_storage_2d<rgba32float, write>;
+
+// Pack a row-major [rows, cols] f32 buffer (bound as `a`) into a texture; p.m = rows,
+// p.k = cols; columns past the end are zero.
+@compute @workgroup_size(8, 8, 1)
+fn pack_rows_rgba(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let x = gid.x;
+    let y = gid.y;
+    let width = (p.k + 3u) / 4u;
+    if (x >= width || y >= p.m) {
+        return;
+    }
+    var v = vec4<f32>(0.0);
+    for (var j = 0u; j < 4u; j = j + 1u) {
+        let col = x * 4u + j;
+        if (col < p.k) {
+            v[j] = a[y * p.k + col];
+        }
+    }
+    textureStore(packed_out, vec2<u32>(x, y), v);
+}
+
+// 8 rows x 8 columns per invocation: per 4 values of k, 8 A texels + 8 B texels feed 256 FMAs.
+@compute @workgroup_size(8, 8, 1)
+fn matmul_texture(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let row0 = gid.y * 8u;
+    let col0 = gid.x * 8u;
+    if (row0 >= p.m || col0 >= p.n) {
+        return;
+    }
+    let k4 = (p.k + 3u) / 4u;
+    let nb0 = col0 / 4u;
+    let nb1 = min(nb0 + 1u, (p.n + 3u) / 4u - 1u);
+    let last_row = p.m - 1u;
+    var c00 = vec4<f32>(0.0); var c01 = vec4<f32>(0.0);
+    var c10 = vec4<f32>(0.0); var c11 = vec4<f32>(0.0);
+    var c20 = vec4<f32>(0.0); var c21 = vec4<f32>(0.0);
+    var c30 = vec4<f32>(0.0); var c31 = vec4<f32>(0.0);
+    var c40 = vec4<f32>(0.0); var c41 = vec4<f32>(0.0);
+    var c50 = vec4<f32>(0.0); var c51 = vec4<f32>(0.0);
+    var c60 = vec4<f32>(0.0); var c61 = vec4<f32>(0.0);
+    var c70 = vec4<f32>(0.0); var c71 = vec4<f32>(0.0);
+    // Unrolled by hand: a private array indexed in a loop spills on lavapipe.
+    for (var kb = 0u; kb < k4; kb = kb + 1u) {
+        let ky = kb * 4u;
+        let kl = p.k - 1u;
+        let b00 = textureLoad(b_tex, vec2<u32>(nb0, ky), 0);
+        let b01 = textureLoad(b_tex, vec2<u32>(nb1, ky), 0);
+        let b10 = textureLoad(b_tex, vec2<u32>(nb0, min(ky + 1u, kl)), 0);
+        let b11 = textureLoad(b_tex, vec2<u32>(nb1, min(ky + 1u, kl)), 0);
+        let b20 = textureLoad(b_tex, vec2<u32>(nb0, min(ky + 2u, kl)), 0);
+        let b21 = textureLoad(b_tex, vec2<u32>(nb1, min(ky + 2u, kl)), 0);
+        let b30 = textureLoad(b_tex, vec2<u32>(nb0, min(ky + 3u, kl)), 0);
+        let b31 = textureLoad(b_tex, vec2<u32>(nb1, min(ky + 3u, kl)), 0);
+        // Padded A columns are zero, so clamped B rows past k contribute nothing.
+        let x0 = textureLoad(a_tex, vec2<u32>(kb, min(row0 + 0u, last_row)), 0);
+        c00 = fma(vec4<f32>(x0.x), b00, fma(vec4<f32>(x0.y), b10, fma(vec4<f32>(x0.z), b20, fma(vec4<f32>(x0.w), b30, c00))));
+        c01 = fma(vec4<f32>(x0.x), b01, fma(vec4<f32>(x0.y), b11, fma(vec4<f32>(x0.z), b21, fma(vec4<f32>(x0.w), b31, c01))));
+        let x1 = textureLoad(a_tex, vec2<u32>(kb, min(row0 + 1u, last_row)), 0);
+        c10 = fma(vec4<f32>(x1.x), b00, fma(vec4<f32>(x1.y), b10, fma(vec4<f32>(x1.z), b20, fma(vec4<f32>(x1.w), b30, c10))));
+        c11 = fma(vec4<f32>(x1.x), b01, fma(vec4<f32>(x1.y), b11, fma(vec4<f32>(x1.z), b21, fma(vec4<f32>(x1.w), b31, c11))));
+        let x2 = textureLoad(a_tex, vec2<u32>(kb, min(row0 + 2u, last_row)), 0);
+        c20 = fma(vec4<f32>(x2.x), b00, fma(vec4<f32>(x2.y), b10, fma(vec4<f32>(x2.z), b20, fma(vec4<f32>(x2.w), b30, c20))));
+        c21 = fma(vec4<f32>(x2.x), b01, fma(vec4<f32>(x2.y), b11, fma(vec4<f32>(x2.z), b21, fma(vec4<f32>(x2.w), b31, c21))));
+        let x3 = textureLoad(a_tex, vec2<u32>(kb, min(row0 + 3u, last_row)), 0);
+        c30 = fma(vec4<f32>(x3.x), b00, fma(vec4<f32>(x3.y), b10, fma(vec4<f32>(x3.z), b20, fma(vec4<f32>(x3.w), b30, c30))));
+        c31 = fma(vec4<f32>(x3.x), b01, fma(vec4<f32>(x3.y), b11, fma(vec4<f32>(x3.z), b21, fma(vec4<f32>(x3.w), b31, c31))));
+        let x4 = textureLoad(a_tex, vec2<u32>(kb, min(row0 + 4u, last_row)), 0);
+        c40 = fma(vec4<f32>(x4.x), b00, fma(vec4<f32>(x4.y), b10, fma(vec4<f32>(x4.z), b20, fma(vec4<f32>(x4.w), b30, c40))));
+        c41 = fma(vec4<f32>(x4.x), b01, fma(vec4<f32>(x4.y), b11, fma(vec4<f32>(x4.z), b21, fma(vec4<f32>(x4.w), b31, c41))));
+        let x5 = textureLoad(a_tex, vec2<u32>(kb, min(row0 + 5u, last_row)), 0);
+        c50 = fma(vec4<f32>(x5.x), b00, fma(vec4<f32>(x5.y), b10, fma(vec4<f32>(x5.z), b20, fma(vec4<f32>(x5.w), b30, c50))));
+        c51 = fma(vec4<f32>(x5.x), b01, fma(vec4<f32>(x5.y), b11, fma(vec4<f32>(x5.z), b21, fma(vec4<f32>(x5.w), b31, c51))));
+        let x6 = textureLoad(a_tex, vec2<u32>(kb, min(row0 + 6u, last_row)), 0);
+        c60 = fma(vec4<f32>(x6.x), b00, fma(vec4<f32>(x6.y), b10, fma(vec4<f32>(x6.z), b20, fma(vec4<f32>(x6.w), b30, c60))));
+        c61 = fma(vec4<f32>(x6.x), b01, fma(vec4<f32>(x6.y), b11, fma(vec4<f32>(x6.z), b21, fma(vec4<f32>(x6.w), b31, c61))));
+        let x7 = textureLoad(a_tex, vec2<u32>(kb, min(row0 + 7u, last_row)), 0);
+        c70 = fma(vec4<f32>(x7.x), b00, fma(vec4<f32>(x7.y), b10, fma(vec4<f32>(x7.z), b20, fma(vec4<f32>(x7.w), b30, c70))));
+        c71 = fma(vec4<f32>(x7.x), b01, fma(vec4<f32>(x7.y), b11, fma(vec4<f32>(x7.z), b21, fma(vec4<f32>(x7.w), b31, c71))));
+    }
+    store_row(0u, row0 + 0u, col0, c00); store_row(0u, row0 + 0u, col0 + 4u, c01);
+    store_row(0u, row0 + 1u, col0, c10); store_row(0u, row0 + 1u, col0 + 4u, c11);
+    store_row(0u, row0 + 2u, col0, c20); store_row(0u, row0 + 2u, col0 + 4u, c21);
+    store_row(0u, row0 + 3u, col0, c30); store_row(0u, row0 + 3u, col0 + 4u, c31);
+    store_row(0u, row0 + 4u, col0, c40); store_row(0u, row0 + 4u, col0 + 4u, c41);
+    store_row(0u, row0 + 5u, col0, c50); store_row(0u, row0 + 5u, col0 + 4u, c51);
+    store_row(0u, row0 + 6u, col0, c60); store_row(0u, row0 + 6u, col0 + 4u, c61);
+    store_row(0u, row0 + 7u, col0, c70); store_row(0u, row0 + 7u, col0 + 4u, c71);
+}

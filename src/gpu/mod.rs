@@ -10,6 +10,6 @@ pub mod tensor;
 pub use device::{list_adapters, AdapterChoice, AdapterSummary, Gpu};
 pub use error::{GpuError, GpuResult};
 pub use pipelines::{Access, KernelSpec};
-pub use recorder::{grid_1d, Recorder};
+pub use recorder::{grid_1d, Binding, Recorder};
 pub use registry::{AdapterProfile, KernelRegistry, Variant};
 pub use tensor::{DType, Tensor};

@@ -8,6 +8,10 @@ use std::sync::{Arc, Mutex};
 pub enum Access {
     Read,
     ReadWrite,
+    /// A 2-D float texture read with textureLoad (lavapipe loads these cheaper than buffers).
+    Texture,
+    /// A write-only rgba32float storage texture (packs a tensor into a texture).
+    TextureWrite,
 }
 
 /// Everything needed to build one pipeline. `defines` replace `{{NAME}}` in the source, which
@@ -91,16 +95,29 @@ impl PipelineCache {
             count: None,
         }];
         for (i, access) in spec.bindings.iter().enumerate() {
-            entries.push(wgpu::BindGroupLayoutEntry {
-                binding: i as u32 + 1,
-                visibility: wgpu::ShaderStages::COMPUTE,
-                ty: wgpu::BindingType::Buffer {
+            let ty = match access {
+                Access::Read | Access::ReadWrite => wgpu::BindingType::Buffer {
                     ty: wgpu::BufferBindingType::Storage {
                         read_only: *access == Access::Read,
                     },
                     has_dynamic_offset: false,
                     min_binding_size: None,
                 },
+                Access::Texture => wgpu::BindingType::Texture {
+                    sample_type: wgpu::TextureSampleType::Float { filterable: false },
+                    view_dimension: wgpu::TextureViewDimension::D2,
+                    multisampled: false,
+                },
+                Access::TextureWrite => wgpu::BindingType::StorageTexture {
+                    access: wgpu::StorageTextureAccess::WriteOnly,
+                    format: wgpu::TextureFormat::Rgba32Float,
+                    view_dimension: wgpu::TextureViewDimension::D2,
+                },
+            };
+            entries.push(wgpu::BindGroupLayoutEntry {
+                binding: i as u32 + 1,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty,
                 count: None,
             });
         }

@@ -7,6 +7,12 @@ use super::error::{shape_error, GpuResult};
 use super::pipelines::KernelSpec;
 use super::tensor::Tensor;
 
+/// What one binding of a dispatch refers to.
+pub enum Binding<'a> {
+    Tensor(&'a Tensor),
+    Texture(&'a wgpu::TextureView),
+}
+
 pub struct Recorder<'g> {
     gpu: &'g Gpu,
     encoder: wgpu::CommandEncoder,
@@ -42,6 +48,19 @@ impl<'g> Recorder<'g> {
         spec: &KernelSpec,
         params: &P,
         tensors: &[&Tensor],
+        workgroups: [u32; 3],
+    ) -> GpuResult<()> {
+        let bindings: Vec<Binding> = tensors.iter().map(|t| Binding::Tensor(t)).collect();
+        self.dispatch_bindings(spec, params, &bindings, workgroups)
+    }
+
+    /// `dispatch` for kernels that also bind textures.
+    #[track_caller]
+    pub fn dispatch_bindings<P: bytemuck::Pod>(
+        &mut self,
+        spec: &KernelSpec,
+        params: &P,
+        tensors: &[Binding],
         workgroups: [u32; 3],
     ) -> GpuResult<()> {
         assert_eq!(
@@ -85,7 +104,10 @@ impl<'g> Recorder<'g> {
         for (i, t) in tensors.iter().enumerate() {
             entries.push(wgpu::BindGroupEntry {
                 binding: i as u32 + 1,
-                resource: t.buffer.as_entire_binding(),
+                resource: match t {
+                    Binding::Tensor(t) => t.buffer.as_entire_binding(),
+                    Binding::Texture(view) => wgpu::BindingResource::TextureView(view),
+                },
             });
         }
         let bind_group = self

@@ -2,7 +2,7 @@
 //! [n,k], f32 or f16 B. One-row products go to the GEMV launcher.
 use super::{u32_of, Activation, ACTIVATIONS_WGSL};
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{Access, DType, KernelSpec, Recorder, Tensor, Variant};
+use crate::gpu::{Access, Binding, DType, KernelSpec, Recorder, Tensor, Variant};
 
 const SOURCE: &str = include_str!("../../../shaders/matmul.wgsl");
 const KERNEL: &str = "matmul";
@@ -146,6 +146,15 @@ pub fn matmul(
         act: opts.activation.code(),
         _pad: [0; 2],
     };
+    let texture_ok = b.dtype() == DType::F32
+        && !opts.transpose_b
+        && s.batch == 1
+        && s.k.div_ceil(4).max(s.n.div_ceil(4)).max(s.m).max(s.k)
+            <= gpu.limits.max_texture_dimension_2d as usize;
+    if texture_ok && gpu.registry.variant(KERNEL) == Variant::Register {
+        // Texel fetches cost lavapipe fewer instructions than storage loads (BENCHMARKS.md).
+        return matmul_texture(rec, a, b, bias, &s, params, out);
+    }
     let vec4_ok = b.dtype() == DType::F32 && s.k % 4 == 0 && (opts.transpose_b || s.n % 4 == 0);
     let (entry, cols_per_group, rows_per_group) = match gpu.registry.variant(KERNEL) {
         Variant::Workgroup => ("matmul_workgroup", 64, 64),
@@ -169,5 +178,92 @@ pub fn matmul(
         s.batch as u32,
     ];
     rec.dispatch(&spec, &params, &[a, b, bias, &out], groups)?;
+    Ok(out)
+}
+
+/// A row-major f32 matrix packed into an rgba32float texture, four columns per texel.
+fn pack_texture(
+    rec: &mut Recorder,
+    src: &Tensor,
+    rows: usize,
+    cols: usize,
+) -> GpuResult<wgpu::TextureView> {
+    let gpu = rec.gpu();
+    let width = cols.div_ceil(4) as u32;
+    let texture = gpu.device.create_texture(&wgpu::TextureDescriptor {
+        label: Some("matmul operand"),
+        size: wgpu::Extent3d {
+            width,
+            height: rows as u32,
+            depth_or_array_layers: 1,
+        },
+        mip_level_count: 1,
+        sample_count: 1,
+        dimension: wgpu::TextureDimension::D2,
+        format: wgpu::TextureFormat::Rgba32Float,
+        usage: wgpu::TextureUsages::STORAGE_BINDING | wgpu::TextureUsages::TEXTURE_BINDING,
+        view_formats: &[],
+    });
+    let view = texture.create_view(&Default::default());
+    let params = MatmulParams {
+        m: rows as u32,
+        k: cols as u32,
+        ..bytemuck::Zeroable::zeroed()
+    };
+    let defines = b_defines(DType::F32);
+    let spec = KernelSpec {
+        family: KERNEL,
+        source: SOURCE,
+        entry: "pack_rows_rgba",
+        defines: &defines,
+        bindings: &[Access::Read, Access::TextureWrite],
+    };
+    let groups = [width.div_ceil(8), (rows as u32).div_ceil(8), 1];
+    rec.dispatch_bindings(
+        &spec,
+        &params,
+        &[Binding::Tensor(src), Binding::Texture(&view)],
+        groups,
+    )?;
+    Ok(view)
+}
+
+fn matmul_texture(
+    rec: &mut Recorder,
+    a: &Tensor,
+    b: &Tensor,
+    bias: Option<&Tensor>,
+    s: &ProductShape,
+    params: MatmulParams,
+    out: Tensor,
+) -> GpuResult<Tensor> {
+    let a_view = pack_texture(rec, a, s.m, s.k)?;
+    let b_view = pack_texture(rec, b, s.k, s.n)?;
+    let defines = b_defines(DType::F32);
+    let spec = KernelSpec {
+        family: KERNEL,
+        source: SOURCE,
+        entry: "matmul_texture",
+        defines: &defines,
+        bindings: &[
+            Access::Texture,
+            Access::Texture,
+            Access::Read,
+            Access::ReadWrite,
+        ],
+    };
+    let bias = bias.unwrap_or(a);
+    let groups = [s.n.div_ceil(64) as u32, s.m.div_ceil(64) as u32, 1];
+    rec.dispatch_bindings(
+        &spec,
+        &params,
+        &[
+            Binding::Texture(&a_view),
+            Binding::Texture(&b_view),
+            Binding::Tensor(bias),
+            Binding::Tensor(&out),
+        ],
+        groups,
+    )?;
     Ok(out)
 }
