@@ -36,8 +36,7 @@ fn attention_f64(
     let group = s.n_heads / s.n_kv_heads;
     let mut out = vec![0.0; s.batch * s.q_len * s.n_heads * d];
     let mut lse = vec![f64::NEG_INFINITY; s.batch * s.q_len * s.n_heads];
-    for b in 0..s.batch {
-        let (kv_len, q_off) = seq[b];
+    for (b, &(kv_len, q_off)) in seq.iter().enumerate().take(s.batch) {
         for i in 0..s.q_len {
             let n = if causal {
                 kv_len.min(q_off + i + 1)

@@ -48,7 +48,7 @@ struct AttentionParams {
 fn load_fns(head_dim: usize) -> String {
     let mut text = String::new();
     for (name, buf) in [("q", "q"), ("k", "k"), ("v", "v")] {
-        let body = if head_dim % 4 == 0 {
+        let body = if head_dim.is_multiple_of(4) {
             format!("return {buf}4[(base >> 2u) + c];")
         } else {
             format!(
