@@ -1,1 +1,90 @@
-//! Launcher for shaders/pool.wgsl (being written).
+//! Launcher for shaders/pool.wgsl: masked mean pool (sentence embeddings) and max pool
+//! (recognizer scores over regions) over the rows of x [batch, rows, d] -> [batch, d].
+//!
+//! The mask is [batch, rows], u32 (nonzero keeps the row) or f32 (the row's weight; the mean
+//! is sum(m·x) / sum(m), as sentence-transformers computes it). A batch entry whose mask is all
+//! zero gives zeros for mean and also zeros for max (not -inf, so nothing downstream sees an
+//! infinity). Without a mask every row is kept.
+use super::u32_of;
+use crate::gpu::error::{guard, GpuResult};
+use crate::gpu::{grid_1d, Access, DType, KernelSpec, Recorder, Tensor};
+
+const SOURCE: &str = include_str!("../../../shaders/pool.wgsl");
+const KERNEL: &str = "pool";
+
+const MODE_MEAN: u32 = 0;
+const MODE_MAX: u32 = 1;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct PoolParams {
+    batch: u32,
+    rows: u32,
+    d: u32,
+    mode: u32,
+    has_mask: u32,
+    mask_f32: u32,
+    _pad: [u32; 2],
+}
+
+/// Masked mean over rows: x f32 [batch, rows, d], mask u32/f32 [batch, rows] -> f32 [batch, d].
+#[track_caller]
+pub fn mean_pool(rec: &mut Recorder, x: &Tensor, mask: Option<&Tensor>) -> GpuResult<Tensor> {
+    check(x, mask)?;
+    record(rec, x, mask, MODE_MEAN)
+}
+
+/// Max over the kept rows: x f32 [batch, rows, d], mask u32/f32 [batch, rows] -> f32 [batch, d].
+#[track_caller]
+pub fn max_pool(rec: &mut Recorder, x: &Tensor, mask: Option<&Tensor>) -> GpuResult<Tensor> {
+    check(x, mask)?;
+    record(rec, x, mask, MODE_MAX)
+}
+
+#[track_caller]
+fn check(x: &Tensor, mask: Option<&Tensor>) -> GpuResult<()> {
+    guard(x.dtype() == DType::F32 && x.rank() == 3, KERNEL, || {
+        format!("x must be f32 [batch, rows, d], got {x:?}")
+    })?;
+    if let Some(mask) = mask {
+        let (batch, rows) = (x.dim(0), x.dim(1));
+        guard(
+            matches!(mask.dtype(), DType::U32 | DType::F32) && mask.shape() == [batch, rows],
+            KERNEL,
+            || format!("mask must be u32 or f32 [{batch}, {rows}] to match x {x:?}, got {mask:?}"),
+        )?;
+    }
+    Ok(())
+}
+
+fn record(rec: &mut Recorder, x: &Tensor, mask: Option<&Tensor>, mode: u32) -> GpuResult<Tensor> {
+    let (batch, rows, d) = (x.dim(0), x.dim(1), x.dim(2));
+    let gpu = rec.gpu();
+    let out = Tensor::empty(gpu, &[batch, d], DType::F32)?;
+    let (entry, width) = if d % 4 == 0 {
+        ("pool_vec4", 4)
+    } else {
+        ("pool", 1)
+    };
+    u32_of(x.numel(), KERNEL, "batch*rows*d")?;
+    let params = PoolParams {
+        batch: batch as u32,
+        rows: rows as u32,
+        d: (d / width) as u32,
+        mode,
+        has_mask: mask.is_some() as u32,
+        mask_f32: mask.is_some_and(|m| m.dtype() == DType::F32) as u32,
+        _pad: [0; 2],
+    };
+    let spec = KernelSpec {
+        family: KERNEL,
+        source: SOURCE,
+        entry,
+        defines: &[],
+        bindings: &[Access::Read, Access::Read, Access::ReadWrite],
+    };
+    let mask = mask.unwrap_or(x);
+    let groups = grid_1d(gpu, (batch * d / width).div_ceil(64) as u32);
+    rec.dispatch(&spec, &params, &[x, mask, &out], groups)?;
+    Ok(out)
+}
