@@ -7,6 +7,7 @@
 //! - a mask [q, cols] applied with `mask_group = 1` repeats per head of x [heads, q, cols];
 //! - a mask [batch, cols] with `mask_group = heads * q` gives each batch entry of
 //!   x [batch, heads, q, cols] its own padding row.
+//!
 //! With `causal`, column j of a row whose index in dim -2 is `qi` is masked when
 //! `j > qi + causal_offset` (offset = the number of cached KV rows before the first query).
 //! A logit at or below -1e30 (-inf, f32::MIN) counts as masked; a row whose every element is
