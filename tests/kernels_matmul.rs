@@ -238,3 +238,53 @@ fn matmul_rejects_mismatched_shapes_with_the_sizes_named() {
         "error should name the caller: {msg}"
     );
 }
+
+#[test]
+fn matmul_and_gemv_match_numpy_fixtures() {
+    for variant in VARIANTS {
+        let gpu = gpu_with(variant);
+        for c in fixture_cases("matmul_gemv.json", "matmul") {
+            let dims = |k: &str| c[k].as_u64().unwrap() as usize;
+            let flag = |k: &str| c[k].as_bool().unwrap();
+            let (batch, m, k, n) = (dims("batch"), dims("m"), dims("k"), dims("n"));
+            let (transpose_b, f16_b, batched_b) =
+                (flag("transpose_b"), flag("f16_b"), flag("batched_b"));
+            let act = match c["activation"].as_str().unwrap() {
+                "none" => Activation::None,
+                "silu" => Activation::Silu,
+                "gelu_erf" => Activation::GeluErf,
+                "gelu_tanh" => Activation::GeluTanh,
+                "relu" => Activation::Relu,
+                "relu6" => Activation::Relu6,
+                other => panic!("unknown activation {other}"),
+            };
+            let mut b_shape = if transpose_b { vec![n, k] } else { vec![k, n] };
+            if batched_b {
+                b_shape.insert(0, batch);
+            }
+            let a = Tensor::from_f32(&gpu, &[batch, m, k], &json_f32(&c, "a")).unwrap();
+            let b_vals = json_f32(&c, "b");
+            let b = if f16_b {
+                Tensor::from_f32_as_f16(&gpu, &b_shape, &b_vals)
+            } else {
+                Tensor::from_f32(&gpu, &b_shape, &b_vals)
+            }
+            .unwrap();
+            let bias = Tensor::from_f32(&gpu, &[n], &json_f32(&c, "bias_values")).unwrap();
+            let opts = MatmulOptions {
+                transpose_b,
+                activation: act,
+            };
+            let out = gpu
+                .record(|rec| matmul(rec, &a, &b, flag("bias").then_some(&bias), opts))
+                .unwrap();
+            let label = format!("numpy fixture {} [{}]", c["name"], variant.name());
+            assert_close(
+                &label,
+                &out.read_f32(&gpu).unwrap(),
+                &json_f64(&c, "out"),
+                TOL_F32,
+            );
+        }
+    }
+}
