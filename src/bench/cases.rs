@@ -1,7 +1,14 @@
 //! The benchmark case table: one entry per kernel and shape, each with its host baseline.
 use super::{BenchCase, DeviceWork, HostWork};
+use crate::gpu::kernels::attention::{attention, seq_info, AttentionOptions};
+use crate::gpu::kernels::elementwise::add;
+use crate::gpu::kernels::gcn::{gcn_layer, Adjacency, GcnOptions};
 use crate::gpu::kernels::gemv::gemv;
 use crate::gpu::kernels::matmul::{matmul, MatmulOptions};
+use crate::gpu::kernels::norm::{layer_norm, rms_norm};
+use crate::gpu::kernels::rope::{rope, RopeOptions};
+use crate::gpu::kernels::softmax::{softmax, SoftmaxOptions};
+use crate::gpu::kernels::Activation;
 use crate::gpu::{Gpu, GpuResult, Tensor};
 use crate::rng::SplitMix64;
 
@@ -92,8 +99,405 @@ macro_rules! product_case {
     };
 }
 
+/// Plain single-threaded Rust versions of the row kernels: the host baselines.
+mod host {
+    pub fn softmax(x: &[f32], out: &mut [f32], cols: usize) {
+        for (row, o) in x.chunks(cols).zip(out.chunks_mut(cols)) {
+            let max = row.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+            let mut sum = 0.0;
+            for (v, &xi) in o.iter_mut().zip(row) {
+                *v = (xi - max).exp();
+                sum += *v;
+            }
+            o.iter_mut().for_each(|v| *v /= sum);
+        }
+    }
+
+    pub fn rms_norm(x: &[f32], w: &[f32], out: &mut [f32], d: usize) {
+        for (row, o) in x.chunks(d).zip(out.chunks_mut(d)) {
+            let ms = row.iter().map(|v| v * v).sum::<f32>() / d as f32;
+            let r = 1.0 / (ms + 1e-5).sqrt();
+            for ((v, &xi), &wi) in o.iter_mut().zip(row).zip(w) {
+                *v = xi * r * wi;
+            }
+        }
+    }
+
+    pub fn layer_norm(x: &[f32], w: &[f32], b: &[f32], out: &mut [f32], d: usize) {
+        for (row, o) in x.chunks(d).zip(out.chunks_mut(d)) {
+            let mean = row.iter().sum::<f32>() / d as f32;
+            let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
+            let r = 1.0 / (var + 1e-12).sqrt();
+            for (j, v) in o.iter_mut().enumerate() {
+                *v = (row[j] - mean) * r * w[j] + b[j];
+            }
+        }
+    }
+
+    /// Interleaved-pair rotation of [tokens, heads, head_dim] at positions 0..tokens.
+    pub fn rope(x: &mut [f32], heads: usize, head_dim: usize, theta: f32) {
+        for (t, tok) in x.chunks_mut(heads * head_dim).enumerate() {
+            for head in tok.chunks_mut(head_dim) {
+                for i in 0..head_dim / 2 {
+                    let angle = t as f32 * theta.powf(-2.0 * i as f32 / head_dim as f32);
+                    let (s, c) = angle.sin_cos();
+                    let (a, b) = (head[2 * i], head[2 * i + 1]);
+                    head[2 * i] = a * c - b * s;
+                    head[2 * i + 1] = a * s + b * c;
+                }
+            }
+        }
+    }
+
+    /// Causal grouped-query attention over one sequence: q [t, h, d], k/v [t, kvh, d].
+    pub fn attention(
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        out: &mut [f32],
+        t_q: usize,
+        t_k: usize,
+        h: usize,
+        kvh: usize,
+        d: usize,
+        offset: usize,
+    ) {
+        let scale = 1.0 / (d as f32).sqrt();
+        let mut scores = vec![0f32; t_k];
+        for i in 0..t_q {
+            for head in 0..h {
+                let kh = head / (h / kvh);
+                let qrow = &q[(i * h + head) * d..][..d];
+                let visible = (offset + i + 1).min(t_k);
+                let mut max = f32::NEG_INFINITY;
+                for j in 0..visible {
+                    let krow = &k[(j * kvh + kh) * d..][..d];
+                    scores[j] = qrow.iter().zip(krow).map(|(a, b)| a * b).sum::<f32>() * scale;
+                    max = max.max(scores[j]);
+                }
+                let o = &mut out[(i * h + head) * d..][..d];
+                o.iter_mut().for_each(|x| *x = 0.0);
+                let mut sum = 0.0;
+                for j in 0..visible {
+                    let p = (scores[j] - max).exp();
+                    sum += p;
+                    let vrow = &v[(j * kvh + kh) * d..][..d];
+                    o.iter_mut().zip(vrow).for_each(|(x, &vv)| *x += p * vv);
+                }
+                o.iter_mut().for_each(|x| *x /= sum);
+            }
+        }
+    }
+}
+
+fn row_case(
+    kernel: &'static str,
+    rows: usize,
+    cols: usize,
+    device: fn(&Gpu) -> GpuResult<DeviceWork>,
+    baseline: fn() -> HostWork,
+    flops_per_elem: f64,
+) -> BenchCase {
+    BenchCase {
+        kernel,
+        shape: format!("{rows}x{cols}"),
+        flops: flops_per_elem * (rows * cols) as f64,
+        bytes: 8.0 * (rows * cols) as f64,
+        device,
+        baseline_name: "rust-scalar",
+        baseline,
+    }
+}
+
+const ROWS: usize = 4096;
+const SOFTMAX_COLS: usize = 512;
+const NORM_D: usize = 576;
+const ROPE_TOKENS: usize = 512;
+const ROPE_HEADS: usize = 9;
+const HEAD_DIM: usize = 64;
+
+fn softmax_case() -> BenchCase {
+    row_case(
+        "softmax",
+        ROWS,
+        SOFTMAX_COLS,
+        |gpu| {
+            let x = Tensor::from_f32(gpu, &[ROWS, SOFTMAX_COLS], &data(3, ROWS * SOFTMAX_COLS))?;
+            Ok(Box::new(move |rec| {
+                softmax(rec, &x, SoftmaxOptions::default()).map(drop)
+            }))
+        },
+        || {
+            let x = data(3, ROWS * SOFTMAX_COLS);
+            let mut out = vec![0f32; x.len()];
+            Box::new(move || host::softmax(&x, &mut out, SOFTMAX_COLS))
+        },
+        4.0,
+    )
+}
+
+fn rms_norm_case() -> BenchCase {
+    row_case(
+        "rms_norm",
+        ROWS,
+        NORM_D,
+        |gpu| {
+            let x = Tensor::from_f32(gpu, &[ROWS, NORM_D], &data(4, ROWS * NORM_D))?;
+            let w = Tensor::from_f32(gpu, &[NORM_D], &data(5, NORM_D))?;
+            Ok(Box::new(move |rec| rms_norm(rec, &x, &w, 1e-5).map(drop)))
+        },
+        || {
+            let (x, w) = (data(4, ROWS * NORM_D), data(5, NORM_D));
+            let mut out = vec![0f32; x.len()];
+            Box::new(move || host::rms_norm(&x, &w, &mut out, NORM_D))
+        },
+        4.0,
+    )
+}
+
+fn layer_norm_case() -> BenchCase {
+    row_case(
+        "layer_norm",
+        ROWS,
+        NORM_D,
+        |gpu| {
+            let x = Tensor::from_f32(gpu, &[ROWS, NORM_D], &data(4, ROWS * NORM_D))?;
+            let w = Tensor::from_f32(gpu, &[NORM_D], &data(5, NORM_D))?;
+            let b = Tensor::from_f32(gpu, &[NORM_D], &data(6, NORM_D))?;
+            Ok(Box::new(move |rec| {
+                layer_norm(rec, &x, &w, &b, 1e-12).map(drop)
+            }))
+        },
+        || {
+            let (x, w, b) = (data(4, ROWS * NORM_D), data(5, NORM_D), data(6, NORM_D));
+            let mut out = vec![0f32; x.len()];
+            Box::new(move || host::layer_norm(&x, &w, &b, &mut out, NORM_D))
+        },
+        7.0,
+    )
+}
+
+fn rope_case() -> BenchCase {
+    let n = ROPE_TOKENS * ROPE_HEADS * HEAD_DIM;
+    BenchCase {
+        kernel: "rope",
+        shape: format!("{ROPE_TOKENS}x{ROPE_HEADS}x{HEAD_DIM}"),
+        flops: 6.0 * n as f64 / 2.0,
+        bytes: 8.0 * n as f64,
+        device: |gpu| {
+            let n = ROPE_TOKENS * ROPE_HEADS * HEAD_DIM;
+            let x = Tensor::from_f32(gpu, &[ROPE_TOKENS, ROPE_HEADS, HEAD_DIM], &data(7, n))?;
+            let pos: Vec<u32> = (0..ROPE_TOKENS as u32).collect();
+            let pos = Tensor::from_u32(gpu, &[ROPE_TOKENS], &pos)?;
+            Ok(Box::new(move |rec| {
+                rope(
+                    rec,
+                    &x,
+                    &pos,
+                    RopeOptions {
+                        theta: 100000.0,
+                        ..Default::default()
+                    },
+                )
+                .map(drop)
+            }))
+        },
+        baseline_name: "rust-scalar",
+        baseline: || {
+            let mut x = data(7, ROPE_TOKENS * ROPE_HEADS * HEAD_DIM);
+            Box::new(move || host::rope(&mut x, ROPE_HEADS, HEAD_DIM, 100000.0))
+        },
+    }
+}
+
+/// (q_len, kv_len): a 128-token causal prefill and one decode row over 512 cached keys.
+fn attention_case(q_len: usize, kv_len: usize) -> BenchCase {
+    let (h, kvh, d) = (9usize, 3usize, HEAD_DIM);
+    let visible: usize = (0..q_len)
+        .map(|i| (kv_len - q_len + i + 1).min(kv_len))
+        .sum();
+    BenchCase {
+        kernel: "attention",
+        shape: format!("q{q_len} kv{kv_len} h{h}/{kvh} d{d}"),
+        flops: 4.0 * (visible * h * d) as f64,
+        bytes: 4.0 * (2 * kv_len * kvh * d + 2 * q_len * h * d) as f64,
+        device: if q_len == 1 {
+            |gpu| attention_device(gpu, 1, 512)
+        } else {
+            |gpu| attention_device(gpu, 128, 128)
+        },
+        baseline_name: "rust-scalar",
+        baseline: if q_len == 1 {
+            || attention_host(1, 512)
+        } else {
+            || attention_host(128, 128)
+        },
+    }
+}
+
+fn attention_device(gpu: &Gpu, q_len: usize, kv_len: usize) -> GpuResult<DeviceWork> {
+    let (h, kvh, d) = (9, 3, HEAD_DIM);
+    let q = Tensor::from_f32(gpu, &[1, q_len, h, d], &data(8, q_len * h * d))?;
+    let k = Tensor::from_f32(gpu, &[1, kv_len, kvh, d], &data(9, kv_len * kvh * d))?;
+    let v = Tensor::from_f32(gpu, &[1, kv_len, kvh, d], &data(10, kv_len * kvh * d))?;
+    let seq = seq_info(gpu, &[kv_len], &[kv_len - q_len])?;
+    let opts = AttentionOptions {
+        causal: true,
+        scale: None,
+    };
+    Ok(Box::new(move |rec| {
+        attention(rec, &q, &k, &v, Some(&seq), opts).map(drop)
+    }))
+}
+
+fn attention_host(q_len: usize, kv_len: usize) -> HostWork {
+    let (h, kvh, d) = (9, 3, HEAD_DIM);
+    let q = data(8, q_len * h * d);
+    let k = data(9, kv_len * kvh * d);
+    let v = data(10, kv_len * kvh * d);
+    let mut out = vec![0f32; q.len()];
+    Box::new(move || {
+        host::attention(
+            &q,
+            &k,
+            &v,
+            &mut out,
+            q_len,
+            kv_len,
+            h,
+            kvh,
+            d,
+            kv_len - q_len,
+        )
+    })
+}
+
+const GCN_NODES: usize = 256;
+const GCN_F: usize = 128;
+
+fn gcn_case() -> BenchCase {
+    BenchCase {
+        kernel: "gcn",
+        shape: format!("dense n{GCN_NODES} f{GCN_F}->{GCN_F}"),
+        flops: 2.0 * (GCN_NODES * GCN_NODES * GCN_F + GCN_NODES * GCN_F * GCN_F) as f64,
+        bytes: 4.0 * (GCN_NODES * GCN_NODES + 2 * GCN_NODES * GCN_F + GCN_F * GCN_F) as f64,
+        device: |gpu| {
+            let adj: Vec<f32> = data(11, GCN_NODES * GCN_NODES)
+                .iter()
+                .map(|&x| (x > 0.9) as u32 as f32)
+                .collect();
+            let a = Tensor::from_f32(gpu, &[GCN_NODES, GCN_NODES], &adj)?;
+            let h = Tensor::from_f32(gpu, &[GCN_NODES, GCN_F], &data(12, GCN_NODES * GCN_F))?;
+            let w = Tensor::from_f32(gpu, &[GCN_F, GCN_F], &data(13, GCN_F * GCN_F))?;
+            let opts = GcnOptions {
+                add_self_loops: true,
+                activation: Activation::Relu,
+                transpose_w: false,
+            };
+            Ok(Box::new(move |rec| {
+                gcn_layer(rec, &Adjacency::Dense(&a), &h, &w, None, opts).map(drop)
+            }))
+        },
+        baseline_name: "matrixmultiply-sgemm",
+        baseline: || {
+            // Same work on the host: normalise, then two sgemm calls.
+            let adj: Vec<f32> = data(11, GCN_NODES * GCN_NODES)
+                .iter()
+                .map(|&x| (x > 0.9) as u32 as f32)
+                .collect();
+            let (h, w) = (data(12, GCN_NODES * GCN_F), data(13, GCN_F * GCN_F));
+            let n = GCN_NODES;
+            let mut norm = vec![0f32; n * n];
+            let mut hw = vec![0f32; n * GCN_F];
+            let mut out = vec![0f32; n * GCN_F];
+            Box::new(move || {
+                let deg: Vec<f32> = (0..n)
+                    .map(|i| 1.0 + adj[i * n..][..n].iter().sum::<f32>())
+                    .collect();
+                for i in 0..n {
+                    for j in 0..n {
+                        let a = adj[i * n + j] + (i == j) as u32 as f32;
+                        norm[i * n + j] = a / (deg[i] * deg[j]).sqrt();
+                    }
+                }
+                unsafe {
+                    matrixmultiply::sgemm(
+                        n,
+                        GCN_F,
+                        GCN_F,
+                        1.0,
+                        h.as_ptr(),
+                        GCN_F as isize,
+                        1,
+                        w.as_ptr(),
+                        GCN_F as isize,
+                        1,
+                        0.0,
+                        hw.as_mut_ptr(),
+                        GCN_F as isize,
+                        1,
+                    );
+                    matrixmultiply::sgemm(
+                        n,
+                        n,
+                        GCN_F,
+                        1.0,
+                        norm.as_ptr(),
+                        n as isize,
+                        1,
+                        hw.as_ptr(),
+                        GCN_F as isize,
+                        1,
+                        0.0,
+                        out.as_mut_ptr(),
+                        GCN_F as isize,
+                        1,
+                    );
+                }
+                out.iter_mut().for_each(|x| *x = x.max(0.0));
+                std::hint::black_box(&out);
+            })
+        },
+    }
+}
+
+const ADD_N: usize = 1 << 20;
+
+fn add_case() -> BenchCase {
+    BenchCase {
+        kernel: "add",
+        shape: format!("{ADD_N}"),
+        flops: ADD_N as f64,
+        bytes: 12.0 * ADD_N as f64,
+        device: |gpu| {
+            let a = Tensor::from_f32(gpu, &[ADD_N], &data(14, ADD_N))?;
+            let b = Tensor::from_f32(gpu, &[ADD_N], &data(15, ADD_N))?;
+            Ok(Box::new(move |rec| add(rec, &a, &b).map(drop)))
+        },
+        baseline_name: "rust-scalar",
+        baseline: || {
+            let (a, b) = (data(14, ADD_N), data(15, ADD_N));
+            let mut out = vec![0f32; ADD_N];
+            Box::new(move || {
+                out.iter_mut()
+                    .zip(a.iter().zip(&b))
+                    .for_each(|(o, (x, y))| *o = x + y);
+                std::hint::black_box(&out);
+            })
+        },
+    }
+}
+
 pub fn all_cases() -> Vec<BenchCase> {
     vec![
+        softmax_case(),
+        rms_norm_case(),
+        layer_norm_case(),
+        rope_case(),
+        attention_case(128, 128),
+        attention_case(1, 512),
+        gcn_case(),
+        add_case(),
         product_case!("matmul", 1024, 1024, 1024, false, false),
         product_case!("matmul", 1024, 1024, 1024, true, false),
         product_case!("matmul", 1024, 1024, 1024, true, true),
