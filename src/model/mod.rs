@@ -1,1 +1,2 @@
-
+//! Weights and networks, built only from `gpu::kernels`.
+pub mod bert;

@@ -1,0 +1,177 @@
+//! The BertModel forward pass on the device: embeddings -> LayerNorm -> N post-norm layers ->
+//! token features, then masked mean pooling and L2 normalisation (sentence-transformers).
+//! A batch of sequences of different lengths is padded to the longest and recorded as one
+//! command buffer; padding keys are masked in attention and padding rows in pooling.
+use std::sync::Arc;
+
+use super::weights::{BertLayerWeights, BertWeights, Linear, Norm};
+use super::{BertConfig, BertError};
+use crate::gpu::kernels::attention::{attention, seq_info, AttentionOptions};
+use crate::gpu::kernels::elementwise::add;
+use crate::gpu::kernels::embedding::embedding;
+use crate::gpu::kernels::matmul::{matmul, MatmulOptions};
+use crate::gpu::kernels::norm::{layer_norm, rms_norm};
+use crate::gpu::kernels::pool::mean_pool;
+use crate::gpu::kernels::Activation;
+use crate::gpu::{Gpu, GpuResult, Recorder, Tensor};
+
+/// What one forward returns, per input sequence in input order.
+#[derive(Clone, Debug, Default)]
+pub struct BertOutput {
+    pub hidden_size: usize,
+    pub token_ids: Vec<Vec<u32>>,
+    /// Last hidden state, [len, hidden] row-major per sequence (padding rows dropped); empty
+    /// vectors when the forward was asked for embeddings only.
+    pub token_features: Vec<Vec<f32>>,
+    /// Masked mean of the token features, L2-normalised: [hidden] per sequence.
+    pub embeddings: Vec<Vec<f32>>,
+}
+
+/// A BertModel on one device.
+pub struct BertModel {
+    pub gpu: Arc<Gpu>,
+    pub config: BertConfig,
+    pub weights: BertWeights,
+    activation: Activation,
+    /// [hidden] filled with 1/sqrt(hidden): RMSNorm with this weight is x / ||x||₂.
+    l2_weight: Tensor,
+}
+
+impl BertModel {
+    pub fn new(gpu: Arc<Gpu>, config: BertConfig, weights: BertWeights) -> Result<Self, BertError> {
+        let activation = config.activation().expect("validated with the config");
+        let h = config.hidden_size;
+        let l2_weight = Tensor::from_f32(&gpu, &[h], &vec![1.0 / (h as f32).sqrt(); h])?;
+        Ok(BertModel {
+            gpu,
+            config,
+            weights,
+            activation,
+            l2_weight,
+        })
+    }
+
+    /// Run token id sequences (each with its [CLS] ... [SEP]) through the encoder in one
+    /// batch; `with_tokens` also reads back the token features.
+    pub fn forward(&self, ids: &[Vec<u32>], with_tokens: bool) -> Result<BertOutput, BertError> {
+        let h = self.config.hidden_size;
+        let max = self.config.max_position_embeddings;
+        for (index, seq) in ids.iter().enumerate() {
+            if seq.is_empty() {
+                return Err(BertError::EmptySequence { index });
+            }
+            if seq.len() > max {
+                return Err(BertError::SequenceTooLong {
+                    index,
+                    tokens: seq.len(),
+                    max,
+                });
+            }
+        }
+        let mut out = BertOutput {
+            hidden_size: h,
+            token_ids: ids.to_vec(),
+            ..Default::default()
+        };
+        if ids.is_empty() {
+            return Ok(out);
+        }
+        let batch = ids.len();
+        let len = ids.iter().map(Vec::len).max().unwrap_or(0);
+        let lens: Vec<usize> = ids.iter().map(Vec::len).collect();
+        // Padding takes id 0 ([PAD] in BERT vocabularies; any in-range id would do, it is masked).
+        let mut flat_ids = vec![0u32; batch * len];
+        let mut mask = vec![0u32; batch * len];
+        for (b, seq) in ids.iter().enumerate() {
+            flat_ids[b * len..b * len + seq.len()].copy_from_slice(seq);
+            mask[b * len..b * len + seq.len()].fill(1);
+        }
+        let positions: Vec<u32> = (0..batch).flat_map(|_| 0..len as u32).collect();
+        let gpu = &*self.gpu;
+        let mask_t = Tensor::from_u32(gpu, &[batch, len], &mask)?;
+        let seq_t = seq_info(gpu, &lens, &vec![0; batch])?;
+
+        let (features, embeddings) = gpu.record(|rec| {
+            let mut x = self.embed(rec, &flat_ids, &positions)?;
+            for layer in &self.weights.layers {
+                x = self.layer(rec, &x, layer, batch, len, &seq_t)?;
+            }
+            let features = x.reshape(&[batch, len, h])?;
+            let pooled = mean_pool(rec, &features, Some(&mask_t))?;
+            // x / sqrt(Σx² + h·eps) with eps tiny: F.normalize's x / max(||x||, 1e-12) for
+            // every non-zero pooled vector.
+            let embeddings = rms_norm(rec, &pooled, &self.l2_weight, 1e-24 / h as f32)?;
+            Ok((features, embeddings))
+        })?;
+
+        let emb = embeddings.read_f32(gpu)?;
+        out.embeddings = emb.chunks_exact(h).map(<[f32]>::to_vec).collect();
+        if with_tokens {
+            let all = features.read_f32(gpu)?;
+            out.token_features = lens
+                .iter()
+                .enumerate()
+                .map(|(b, &n)| all[b * len * h..(b * len + n) * h].to_vec())
+                .collect();
+        } else {
+            out.token_features = vec![Vec::new(); batch];
+        }
+        Ok(out)
+    }
+
+    /// word + (position + token type 0) embeddings, LayerNorm: [batch·len, hidden].
+    fn embed(&self, rec: &mut Recorder, ids: &[u32], positions: &[u32]) -> GpuResult<Tensor> {
+        let w = &self.weights;
+        let words = embedding(rec, &w.word_embeddings, ids)?;
+        let pos = embedding(rec, &w.position_and_type0, positions)?;
+        let x = add(rec, &words, &pos)?;
+        self.norm(rec, &x, &w.embedding_norm)
+    }
+
+    fn layer(
+        &self,
+        rec: &mut Recorder,
+        x: &Tensor,
+        w: &BertLayerWeights,
+        batch: usize,
+        len: usize,
+        seq: &Tensor,
+    ) -> GpuResult<Tensor> {
+        let heads = self.config.num_attention_heads;
+        let hd = self.config.head_dim();
+        let h = self.config.hidden_size;
+        let split = |t: Tensor| t.reshape(&[batch, len, heads, hd]);
+        let q = split(linear(rec, x, &w.query, Activation::None)?)?;
+        let k = split(linear(rec, x, &w.key, Activation::None)?)?;
+        let v = split(linear(rec, x, &w.value, Activation::None)?)?;
+        // Non-causal; keys past each sequence's length (padding) are masked by `seq`.
+        let ctx = attention(rec, &q, &k, &v, Some(seq), AttentionOptions::default())?;
+        let ctx = ctx.reshape(&[batch * len, h])?;
+        let a = linear(rec, &ctx, &w.attention_output, Activation::None)?;
+        let res = add(rec, &a, x)?;
+        let x = self.norm(rec, &res, &w.attention_norm)?;
+        let inter = linear(rec, &x, &w.intermediate, self.activation)?;
+        let o = linear(rec, &inter, &w.output, Activation::None)?;
+        let res = add(rec, &o, &x)?;
+        self.norm(rec, &res, &w.output_norm)
+    }
+
+    fn norm(&self, rec: &mut Recorder, x: &Tensor, n: &Norm) -> GpuResult<Tensor> {
+        layer_norm(
+            rec,
+            x,
+            &n.weight,
+            &n.bias,
+            self.config.layer_norm_eps as f32,
+        )
+    }
+}
+
+/// act(x · Wᵀ + b) with W stored [out, in].
+fn linear(rec: &mut Recorder, x: &Tensor, l: &Linear, activation: Activation) -> GpuResult<Tensor> {
+    let opts = MatmulOptions {
+        transpose_b: true,
+        activation,
+    };
+    matmul(rec, x, &l.weight, Some(&l.bias), opts)
+}
