@@ -8,13 +8,28 @@ use super::error::{GpuError, GpuResult};
 
 /// Element types on the device. F16 is stored two to a u32 (element `i` in word `i / 2`, low
 /// half first) and read with `unpack2x16float`, so no `shader-f16` feature is needed.
-/// Quantized block formats (GGUF) are added beside these by the LLM loaders.
+///
+/// The quantized dtypes hold GGUF (ggml) blocks of 32 consecutive elements of a row, repacked
+/// on upload so the kernels can use 16-byte loads: a *quant plane* (block `b` owns
+/// `quant_words()` u32 words at `b * quant_words()`, the block's bytes in ggml order), then a
+/// *scale plane* (one u32 per block at `blocks * quant_words() + b`): Q8_0 and Q4_0 hold the
+/// scale `d` as f32, Q4_1 holds `d` (low half) and the minimum `m` (high half) as two f16.
+/// A row's length must be a multiple of 32 so blocks never straddle rows.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum DType {
     F32,
     F16,
     U32,
+    /// x = d · q, q a signed byte.
+    Q8_0,
+    /// x = d · (q - 8), q a nibble: byte j of a block holds element j (low) and j + 16 (high).
+    Q4_0,
+    /// x = d · q + m, nibbles as in Q4_0.
+    Q4_1,
 }
+
+/// Elements per quantized block (ggml's QK8_0 = QK4_0 = QK4_1 = 32).
+pub const QUANT_BLOCK: usize = 32;
 
 impl DType {
     /// Bytes a buffer needs for `numel` elements (rounded up to whole u32 words).
@@ -22,6 +37,11 @@ impl DType {
         let bytes = match self {
             DType::F32 | DType::U32 => numel * 4,
             DType::F16 => numel.div_ceil(2) * 4,
+            // Quant plane + scale plane, padded to whole vec4<u32> for 16-byte loads.
+            DType::Q8_0 | DType::Q4_0 | DType::Q4_1 => {
+                let blocks = numel.div_ceil(QUANT_BLOCK);
+                (blocks * (self.quant_words() + 1)).div_ceil(4) * 16
+            }
         };
         // wgpu refuses zero-sized bindings; keep one word.
         bytes.max(4) as u64
@@ -33,6 +53,32 @@ impl DType {
             DType::F32 => 0x7fc0_0000,
             DType::F16 => 0x7e00_7e00,
             DType::U32 => 0xffff_ffff,
+            // NaN scales (f32, or both f16 halves) poison every element of the block.
+            DType::Q8_0 | DType::Q4_0 => 0x7fc0_0000,
+            DType::Q4_1 => 0x7e00_7e00,
+        }
+    }
+
+    pub fn is_quantized(self) -> bool {
+        matches!(self, DType::Q8_0 | DType::Q4_0 | DType::Q4_1)
+    }
+
+    /// u32 words of one block in the quant plane (0 for unquantized dtypes).
+    pub fn quant_words(self) -> usize {
+        match self {
+            DType::Q8_0 => 8,
+            DType::Q4_0 | DType::Q4_1 => 4,
+            _ => 0,
+        }
+    }
+
+    /// Bytes of one block in a GGUF file (d and m are f16 there).
+    pub fn ggml_block_bytes(self) -> usize {
+        match self {
+            DType::Q8_0 => 34,
+            DType::Q4_0 => 18,
+            DType::Q4_1 => 20,
+            _ => 0,
         }
     }
 
@@ -41,6 +87,9 @@ impl DType {
             DType::F32 => "f32",
             DType::F16 => "f16",
             DType::U32 => "u32",
+            DType::Q8_0 => "q8_0",
+            DType::Q4_0 => "q4_0",
+            DType::Q4_1 => "q4_1",
         }
     }
 }
@@ -217,6 +266,36 @@ impl Tensor {
         Self::from_f16(gpu, shape, &h)
     }
 
+    /// Upload GGUF blocks (`dtype` quantized, `ggml` the tensor's bytes as in the file, rows of
+    /// `shape`'s last dim, a multiple of 32) repacked into the device layout described at
+    /// [`DType`]. Stays quantized on the device.
+    pub fn from_ggml_blocks(
+        gpu: &Gpu,
+        shape: &[usize],
+        dtype: DType,
+        ggml: &[u8],
+    ) -> GpuResult<Tensor> {
+        let numel: usize = shape.iter().product();
+        let row = shape.last().copied().unwrap_or(0);
+        if !dtype.is_quantized()
+            || row % QUANT_BLOCK != 0
+            || ggml.len() != numel / QUANT_BLOCK * dtype.ggml_block_bytes()
+        {
+            return Err(super::error::shape_error(
+                "upload",
+                format!(
+                    "{} blocks for shape {shape:?}: rows must be a multiple of {QUANT_BLOCK} and \
+                     the data {} bytes ({} expected)",
+                    dtype.name(),
+                    ggml.len(),
+                    numel / QUANT_BLOCK * dtype.ggml_block_bytes().max(1)
+                ),
+            ));
+        }
+        let words = repack_ggml_blocks(dtype, ggml);
+        Self::from_words(gpu, "quantized upload", shape, dtype, &words)
+    }
+
     /// Overwrite the first elements from the host (the queue orders it before later work).
     pub fn write_f32(&self, gpu: &Gpu, offset_elems: usize, data: &[f32]) -> GpuResult<()> {
         if self.dtype != DType::F32 || offset_elems + data.len() > self.numel() {
@@ -283,6 +362,7 @@ impl Tensor {
             DType::F32 => bytemuck::cast_slice(&words)[..n].to_vec(),
             DType::F16 => unpack_f16(&words, n).into_iter().map(f32::from).collect(),
             DType::U32 => words[..n].iter().map(|&w| w as f32).collect(),
+            DType::Q8_0 | DType::Q4_0 | DType::Q4_1 => dequantize_words(self.dtype, &words, n),
         })
     }
 
@@ -307,4 +387,70 @@ pub fn unpack_f16(words: &[u32], n: usize) -> Vec<half::f16> {
     (0..n)
         .map(|i| half::f16::from_bits((words[i / 2] >> (16 * (i % 2))) as u16))
         .collect()
+}
+
+fn f16_bits(lo: u8, hi: u8) -> f32 {
+    half::f16::from_bits(u16::from_le_bytes([lo, hi])).to_f32()
+}
+
+/// GGUF block bytes to the device layout of [`DType`] (quant plane, then scale plane, padded
+/// to whole vec4<u32>).
+pub fn repack_ggml_blocks(dtype: DType, ggml: &[u8]) -> Vec<u32> {
+    let bb = dtype.ggml_block_bytes();
+    let qw = dtype.quant_words();
+    assert!(bb > 0, "repack_ggml_blocks: {} is not a block format", dtype.name());
+    let blocks = ggml.len() / bb;
+    let mut words = vec![0u32; (blocks * (qw + 1)).div_ceil(4) * 4];
+    let (quants, scales) = words.split_at_mut(blocks * qw);
+    for (b, blk) in ggml.chunks_exact(bb).enumerate() {
+        let (scale_word, qs) = match dtype {
+            DType::Q4_1 => (u32::from_le_bytes([blk[0], blk[1], blk[2], blk[3]]), &blk[4..]),
+            _ => (f16_bits(blk[0], blk[1]).to_bits(), &blk[2..]),
+        };
+        scales[b] = scale_word;
+        for (w, q) in quants[b * qw..(b + 1) * qw].iter_mut().zip(qs.chunks_exact(4)) {
+            *w = u32::from_le_bytes([q[0], q[1], q[2], q[3]]);
+        }
+    }
+    words
+}
+
+/// The first `n` values of a device-layout quantized tensor, dequantized on the host.
+pub fn dequantize_words(dtype: DType, words: &[u32], n: usize) -> Vec<f32> {
+    let qw = dtype.quant_words();
+    let blocks = n.div_ceil(QUANT_BLOCK);
+    let scale_base = blocks * qw;
+    let mut out = Vec::with_capacity(blocks * QUANT_BLOCK);
+    for b in 0..blocks {
+        let bytes: Vec<u8> = words[b * qw..(b + 1) * qw]
+            .iter()
+            .flat_map(|w| w.to_le_bytes())
+            .collect();
+        let s = words[scale_base + b];
+        match dtype {
+            DType::Q8_0 => {
+                let d = f32::from_bits(s);
+                out.extend(bytes.iter().map(|&q| d * (q as i8) as f32));
+            }
+            DType::Q4_0 | DType::Q4_1 => {
+                let (d, m) = if dtype == DType::Q4_1 {
+                    (
+                        half::f16::from_bits(s as u16).to_f32(),
+                        half::f16::from_bits((s >> 16) as u16).to_f32(),
+                    )
+                } else {
+                    (f32::from_bits(s), -8.0 * f32::from_bits(s))
+                };
+                for half_sel in 0..2 {
+                    for &q in &bytes {
+                        let nib = if half_sel == 0 { q & 0xf } else { q >> 4 };
+                        out.push(d * nib as f32 + m);
+                    }
+                }
+            }
+            _ => unreachable!("dequantize_words: {} is not quantized", dtype.name()),
+        }
+    }
+    out.truncate(n);
+    out
 }
