@@ -15,6 +15,7 @@ pub mod lora;
 pub mod matmul;
 pub mod norm;
 pub mod pool;
+pub mod qmatmul;
 pub mod rope;
 pub mod softmax;
 
