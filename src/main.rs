@@ -23,6 +23,8 @@ enum Command {
     Eval(cli::eval::EvalArgs),
     /// Run agents over episodes of a split (with no arguments: the embedded sample).
     Run(cli::run::RunArgs),
+    /// Print the L2-normalised BERT sentence embedding of each text as a JSON array.
+    Embed(cli::embed::EmbedArgs),
 }
 
 fn main() {
@@ -34,6 +36,7 @@ fn main() {
         Command::Bench(args) => cli::bench::bench(&args),
         Command::Eval(args) => cli::eval::eval(&args),
         Command::Run(args) => cli::run::run(&args),
+        Command::Embed(args) => cli::embed::embed(&args),
     };
     if let Err(err) = result {
         eprintln!("error: {err:#}");

@@ -205,3 +205,39 @@ fn a_phrase_longer_than_the_context_is_named() {
     assert_eq!(enc.tokenize(&fits).unwrap().len(), 512);
     assert_eq!(enc.embed(&[&fits]).unwrap().len(), 1);
 }
+
+#[test]
+fn embed_cli_prints_one_json_array_per_text() {
+    let cases = cases();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_navagent-gpu"))
+        .arg("embed")
+        .arg("--model")
+        .arg(model_dir())
+        .args([&cases[0].text, &cases[2].text])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "embed failed: {stderr}");
+    let lines: Vec<Vec<f32>> = String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{l:?}: {e}")))
+        .collect();
+    assert_eq!(lines.len(), 2);
+    assert_abs("cli embedding 0", &lines[0], &cases[0].embedding, TOL_ABS);
+    assert_abs("cli embedding 1", &lines[1], &cases[2].embedding, TOL_ABS);
+
+    let long = "stop ".repeat(600);
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_navagent-gpu"))
+        .args(["embed", "--model"])
+        .arg(model_dir())
+        .arg(&long)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && out.stdout.is_empty());
+    assert!(
+        stderr.contains("602 tokens") && stderr.contains("\"stop stop"),
+        "{stderr}"
+    );
+}

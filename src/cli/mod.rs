@@ -1,5 +1,6 @@
 //! One file per subcommand: argument parsing and printing only.
 pub mod bench;
+pub mod embed;
 pub mod eval;
 pub mod info;
 pub mod run;

@@ -42,9 +42,9 @@ fn default_position_type() -> String {
 
 impl BertConfig {
     pub fn from_file(path: &Path) -> Result<BertConfig, BertError> {
-        let text = std::fs::read_to_string(path).map_err(|source| BertError::Io {
+        let text = std::fs::read_to_string(path).map_err(|error| BertError::Io {
             path: path.to_path_buf(),
-            source,
+            error,
         })?;
         Self::from_json(&text, path)
     }

@@ -21,11 +21,10 @@ pub use weights::{BertWeights, SafetensorsFile};
 /// What can go wrong loading or running a BERT encoder. Each names the file, tensor or phrase.
 #[derive(Debug, thiserror::Error)]
 pub enum BertError {
-    #[error("cannot read {path}: {source}{hint}", hint = fetch_hint(path))]
+    #[error("cannot read {path}: {error}{hint}", hint = fetch_hint(path))]
     Io {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        error: std::io::Error,
     },
 
     #[error("{path}: not a usable BERT config: {message}")]
@@ -82,8 +81,9 @@ pub enum BertError {
     },
 
     #[error(
-        "the phrase {phrase:?} is {tokens} tokens long (with [CLS] and [SEP]) but the text \
-         encoder reads at most {max} (max_position_embeddings); shorten or split it"
+        "the phrase {shown} is {tokens} tokens long (with [CLS] and [SEP]) but the text \
+         encoder reads at most {max} (max_position_embeddings); shorten or split it",
+        shown = preview(phrase)
     )]
     PhraseTooLong {
         phrase: String,
@@ -103,6 +103,18 @@ pub enum BertError {
 
     #[error(transparent)]
     Gpu(#[from] GpuError),
+}
+
+/// The phrase quoted, cut to its first 80 characters when longer.
+fn preview(phrase: &str) -> String {
+    const SHOWN_CHARS: usize = 80;
+    let n = phrase.chars().count();
+    if n <= SHOWN_CHARS {
+        format!("{phrase:?}")
+    } else {
+        let head: String = phrase.chars().take(SHOWN_CHARS).collect();
+        format!("{head:?}... ({n} characters)")
+    }
 }
 
 fn fetch_hint(path: &Path) -> &'static str {
@@ -129,7 +141,7 @@ impl BertTokenizer {
         if !path.exists() {
             return Err(BertError::Io {
                 path: path.to_path_buf(),
-                source: std::io::ErrorKind::NotFound.into(),
+                error: std::io::ErrorKind::NotFound.into(),
             });
         }
         let mut inner = tokenizers::Tokenizer::from_file(path).map_err(|e| err(e.to_string()))?;

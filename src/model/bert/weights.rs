@@ -47,9 +47,9 @@ pub struct SafetensorsFile {
 
 impl SafetensorsFile {
     pub fn read(path: &Path) -> Result<SafetensorsFile, BertError> {
-        let bytes = std::fs::read(path).map_err(|source| BertError::Io {
+        let bytes = std::fs::read(path).map_err(|error| BertError::Io {
             path: path.to_path_buf(),
-            source,
+            error,
         })?;
         let file = SafetensorsFile {
             path: path.to_path_buf(),
