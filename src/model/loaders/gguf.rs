@@ -133,9 +133,10 @@ fn ggml_type_name(code: u32) -> String {
         "F32", "F16", "Q4_0", "Q4_1", "Q4_2", "Q4_3", "Q5_0", "Q5_1", "Q8_0", "Q8_1", "Q2_K",
         "Q3_K", "Q4_K", "Q5_K", "Q6_K", "Q8_K",
     ];
-    known
-        .get(code as usize)
-        .map_or_else(|| format!("ggml type {code}"), |s| format!("{s} (ggml type {code})"))
+    known.get(code as usize).map_or_else(
+        || format!("ggml type {code}"),
+        |s| format!("{s} (ggml type {code})"),
+    )
 }
 
 #[derive(Clone, Debug)]
@@ -408,7 +409,10 @@ impl GgufFile {
             .as_array()
             .ok_or_else(|| self.meta_err(key, "not an array"))?;
         arr.iter()
-            .map(|v| v.as_str().ok_or_else(|| self.meta_err(key, "not all strings")))
+            .map(|v| {
+                v.as_str()
+                    .ok_or_else(|| self.meta_err(key, "not all strings"))
+            })
             .collect()
     }
 
@@ -447,7 +451,9 @@ pub fn dequantize_ggml(ty: GgmlType, bytes: &[u8]) -> Vec<f32> {
         match ty {
             GgmlType::F32 => out.push(f32::from_le_bytes(blk.try_into().unwrap())),
             GgmlType::F16 => out.push(f16_at(blk, 0)),
-            GgmlType::BF16 => out.push(f32::from_bits((u16::from_le_bytes([blk[0], blk[1]]) as u32) << 16)),
+            GgmlType::BF16 => out.push(f32::from_bits(
+                (u16::from_le_bytes([blk[0], blk[1]]) as u32) << 16,
+            )),
             GgmlType::Q8_0 => {
                 let d = f16_at(blk, 0);
                 out.extend(blk[2..].iter().map(|&q| (q as i8) as f32 * d));
