@@ -4,3 +4,4 @@ pub mod error;
 pub mod llama;
 pub mod loaders;
 pub mod tokenizer;
+pub mod topo_encoder;
