@@ -1,5 +1,6 @@
 //! Weights and networks, built only from `gpu::kernels`.
 pub mod bert;
+pub mod efficientnet;
 pub mod error;
 pub mod llama;
 pub mod loaders;
