@@ -25,6 +25,8 @@ enum Command {
     Run(cli::run::RunArgs),
     /// Print the L2-normalised BERT sentence embedding of each text as a JSON array.
     Embed(cli::embed::EmbedArgs),
+    /// Print the top-5 ImageNet classes of each image (EfficientNet-Lite0).
+    Classify(cli::classify::ClassifyArgs),
 }
 
 fn main() {
@@ -37,6 +39,7 @@ fn main() {
         Command::Eval(args) => cli::eval::eval(&args),
         Command::Run(args) => cli::run::run(&args),
         Command::Embed(args) => cli::embed::embed(&args),
+        Command::Classify(args) => cli::classify::classify(&args),
     };
     if let Err(err) = result {
         eprintln!("error: {err:#}");

@@ -1,5 +1,6 @@
 //! One file per subcommand: argument parsing and printing only.
 pub mod bench;
+pub mod classify;
 pub mod embed;
 pub mod eval;
 pub mod info;
