@@ -164,7 +164,11 @@ pub fn qmatmul(
 /// Rows of `gate` and `up` (`[n, row_bytes]` each, row-major, any element or block format)
 /// interleaved as (gate_0, up_0, gate_1, up_1, ..) for [`QMatmulOptions::swiglu`].
 pub fn interleave_rows(gate: &[u8], up: &[u8], row_bytes: usize) -> Vec<u8> {
-    assert_eq!(gate.len(), up.len(), "interleave_rows: gate and up differ in size");
+    assert_eq!(
+        gate.len(),
+        up.len(),
+        "interleave_rows: gate and up differ in size"
+    );
     let mut out = Vec::with_capacity(gate.len() * 2);
     for (g, u) in gate.chunks_exact(row_bytes).zip(up.chunks_exact(row_bytes)) {
         out.extend_from_slice(g);

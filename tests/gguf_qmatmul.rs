@@ -1,0 +1,122 @@
+//! qmatmul (weights dequantized in-kernel, f32 accumulation) against an f64 product with the
+//! weights dequantized on the host by this file's own code (ggml's block formats written out
+//! independently of src/), for every dtype, row count, and the fused epilogues.
+mod common;
+
+use common::{assert_close, gpu_with, random, VARIANTS};
+use navagent_gpu::gpu::kernels::qmatmul::{interleave_rows, qmatmul, QMatmulOptions};
+use navagent_gpu::gpu::{DType, Tensor};
+use navagent_gpu::rng::SplitMix64;
+
+/// Random ggml blocks of `ty` for an [n, k] weight, and their values in f64.
+fn random_blocks(ty: DType, n: usize, k: usize, seed: u64) -> (Vec<u8>, Vec<f64>) {
+    let mut rng = SplitMix64::new(seed);
+    let mut bytes = Vec::new();
+    let mut vals = Vec::new();
+    for _ in 0..n * k / 32 {
+        let d = half::f16::from_f32(rng.uniform(0.001, 0.05) as f32);
+        bytes.extend(d.to_le_bytes());
+        let df = d.to_f64();
+        match ty {
+            DType::Q8_0 => {
+                let qs: Vec<i8> = (0..32).map(|_| (rng.below(256) as i32 - 128) as i8).collect();
+                bytes.extend(qs.iter().map(|&q| q as u8));
+                vals.extend(qs.iter().map(|&q| q as f64 * df));
+            }
+            DType::Q4_0 | DType::Q4_1 => {
+                let m = half::f16::from_f32(rng.uniform(-0.2, 0.2) as f32);
+                if ty == DType::Q4_1 {
+                    bytes.extend(m.to_le_bytes());
+                }
+                let nib: Vec<u8> = (0..32).map(|_| rng.below(16) as u8).collect();
+                for j in 0..16 {
+                    bytes.push(nib[j] | (nib[j + 16] << 4));
+                }
+                vals.extend(nib.iter().map(|&q| match ty {
+                    DType::Q4_0 => (q as f64 - 8.0) * df,
+                    _ => q as f64 * df + m.to_f64(),
+                }));
+            }
+            _ => unreachable!(),
+        }
+    }
+    (bytes, vals)
+}
+
+fn reference(x: &[f32], w: &[f64], m: usize, n: usize, k: usize) -> Vec<f64> {
+    let mut y = vec![0.0; m * n];
+    for r in 0..m {
+        for c in 0..n {
+            y[r * n + c] = (0..k).map(|i| x[r * k + i] as f64 * w[c * k + i]).sum();
+        }
+    }
+    y
+}
+
+#[test]
+fn quantized_products_match_host_dequantization() {
+    // n not a multiple of 4 * 64 and m not a multiple of the row tile exercise the edges.
+    let (n, k) = (300, 160);
+    for variant in VARIANTS {
+        let gpu = gpu_with(variant);
+        for (ti, ty) in [DType::Q8_0, DType::Q4_0, DType::Q4_1].into_iter().enumerate() {
+            let (bytes, w) = random_blocks(ty, n, k, 10 + ti as u64);
+            let wt = Tensor::from_ggml_blocks(&gpu, &[n, k], ty, &bytes).unwrap();
+            // The device layout dequantizes back to the same values on the host.
+            let back = wt.read_f32(&gpu).unwrap();
+            assert_close(&format!("{} readback", ty.name()), &back, &w, 1e-7);
+            for m in [1, 3, 8, 13] {
+                let x = random(100 + m as u64, m * k);
+                let xt = Tensor::from_f32(&gpu, &[m, k], &x).unwrap();
+                let got = gpu.record(|rec| qmatmul(rec, &xt, &wt, QMatmulOptions::default())).unwrap();
+                assert_close(&format!("{} m={m} {variant:?}", ty.name()), &got.read_f32(&gpu).unwrap(), &reference(&x, &w, m, n, k), 1e-5);
+            }
+        }
+    }
+}
+
+#[test]
+fn dense_rows_residual_and_fused_swiglu() {
+    let gpu = gpu_with(VARIANTS[0]);
+    let (n, k, m) = (96, 64, 5);
+    let w = random(1, n * k);
+    let x = random(2, m * k);
+    let res = random(3, m * n);
+    let xt = Tensor::from_f32(&gpu, &[m, k], &x).unwrap();
+    let w64: Vec<f64> = w.iter().map(|&v| v as f64).collect();
+    let mut want = reference(&x, &w64, m, n, k);
+    for (a, r) in want.iter_mut().zip(&res) {
+        *a += *r as f64;
+    }
+    let rt = Tensor::from_f32(&gpu, &[m, n], &res).unwrap();
+    for (name, wt, tol) in [
+        ("f32", Tensor::from_f32(&gpu, &[n, k], &w).unwrap(), 1e-6),
+        ("f16", Tensor::from_f32_as_f16(&gpu, &[n, k], &w).unwrap(), 2e-3),
+    ] {
+        let got = gpu
+            .record(|rec| qmatmul(rec, &xt, &wt, QMatmulOptions { residual: Some(&rt), ..Default::default() }))
+            .unwrap();
+        assert_close(&format!("{name} + residual"), &got.read_f32(&gpu).unwrap(), &want, tol);
+    }
+    // SwiGLU over interleaved Q4_1 gate/up rows: silu(x·gᵀ) · (x·uᵀ).
+    let inter = 64;
+    let (gb, gv) = random_blocks(DType::Q4_1, inter, k, 7);
+    let (ub, uv) = random_blocks(DType::Q4_1, inter, k, 8);
+    let row_bytes = k / 32 * 20;
+    let wt = Tensor::from_ggml_blocks(&gpu, &[2 * inter, k], DType::Q4_1, &interleave_rows(&gb, &ub, row_bytes)).unwrap();
+    let (g, u) = (reference(&x, &gv, m, inter, k), reference(&x, &uv, m, inter, k));
+    let want: Vec<f64> = g.iter().zip(&u).map(|(&g, &u)| g / (1.0 + (-g).exp()) * u).collect();
+    let got = gpu.record(|rec| qmatmul(rec, &xt, &wt, QMatmulOptions { swiglu: true, ..Default::default() })).unwrap();
+    assert_eq!(got.shape(), [m, inter]);
+    assert_close("swiglu q4_1", &got.read_f32(&gpu).unwrap(), &want, 1e-5);
+}
+
+#[test]
+fn shape_errors_are_reported_before_recording() {
+    let gpu = gpu_with(VARIANTS[0]);
+    let x = Tensor::from_f32(&gpu, &[2, 48], &random(1, 96)).unwrap();
+    let w = Tensor::from_f32(&gpu, &[8, 48], &random(2, 384)).unwrap();
+    let err = gpu.record(|rec| qmatmul(rec, &x, &w, QMatmulOptions::default())).unwrap_err();
+    assert!(err.to_string().contains("multiple of 32"), "{err}");
+    assert!(Tensor::from_ggml_blocks(&gpu, &[2, 32], DType::Q4_1, &[0u8; 20]).is_err());
+}
