@@ -4,5 +4,6 @@ pub mod efficientnet;
 pub mod error;
 pub mod llama;
 pub mod loaders;
+pub mod panorama;
 pub mod tokenizer;
 pub mod topo_encoder;

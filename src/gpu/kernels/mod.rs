@@ -13,6 +13,7 @@ pub mod gcn;
 pub mod gemv;
 pub mod lora;
 pub mod matmul;
+pub mod panorama;
 pub mod norm;
 pub mod pool;
 pub mod qmatmul;

@@ -1,0 +1,132 @@
+//! Touchdown panoramas (`<panoid>.jpg`, equirectangular, 2:1) and the three 60-degree
+//! perspective views the agent sees: left, front and right of its heading.
+//!
+//! Orientation: the panorama's centre column faces its yaw (`pano_yaw_angle` in Touchdown's
+//! nodes.txt, degrees clockwise from north), columns to the right face further clockwise
+//! (Touchdown's own slicing rolls the image by `(yaw - heading) / 360` of its width).
+use std::path::{Path, PathBuf};
+
+use crate::gpu::kernels::panorama::{gnomonic_views, pack_rgb8, GnomonicOptions};
+use crate::gpu::{Gpu, GpuError, Recorder, Tensor};
+use crate::model::error::{ModelError, ModelResult};
+
+/// Horizontal field of view of each view (the NavAgent paper: three 60-degree views).
+pub const VIEW_FOV_DEG: f64 = 60.0;
+
+/// The agent's three views, in output order.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum View {
+    Left,
+    Front,
+    Right,
+}
+
+impl View {
+    pub const ALL: [View; 3] = [View::Left, View::Front, View::Right];
+
+    /// Heading of the view's centre relative to the agent's heading, degrees clockwise.
+    pub fn offset_deg(self) -> f64 {
+        match self {
+            View::Left => -VIEW_FOV_DEG,
+            View::Front => 0.0,
+            View::Right => VIEW_FOV_DEG,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            View::Left => "left",
+            View::Front => "front",
+            View::Right => "right",
+        }
+    }
+}
+
+/// A decoded panorama, pixels packed for the gnomonic kernel.
+pub struct Panorama {
+    pub panoid: String,
+    pub width: usize,
+    pub height: usize,
+    packed: Vec<u32>,
+}
+
+impl Panorama {
+    /// Load `<dir>/<panoid>.jpg`. A missing, unreadable or non-2:1 file is an error naming it.
+    pub fn load(dir: &Path, panoid: &str) -> ModelResult<Panorama> {
+        let path = dir.join(format!("{panoid}.jpg"));
+        let fail = |message: String| ModelError::Format {
+            path: path.clone(),
+            format: "equirectangular panorama",
+            message,
+        };
+        let reader = image::ImageReader::open(&path)
+            .map_err(|e| fail(format!("cannot open: {e}")))?
+            .with_guessed_format()
+            .map_err(|e| fail(format!("cannot read: {e}")))?;
+        let img = reader
+            .decode()
+            .map_err(|e| fail(format!("cannot decode (truncated or not an image?): {e}")))?;
+        Self::from_rgb(panoid, &path, img.to_rgb8())
+    }
+
+    /// Wrap decoded pixels; `path` only names the source in errors.
+    pub fn from_rgb(panoid: &str, path: &Path, rgb: image::RgbImage) -> ModelResult<Panorama> {
+        let (w, h) = (rgb.width() as usize, rgb.height() as usize);
+        if h == 0 || w != 2 * h {
+            return Err(ModelError::Format {
+                path: PathBuf::from(path),
+                format: "equirectangular panorama",
+                message: format!(
+                    "{w}x{h} is not 2:1 (an equirectangular panorama spans 360 x 180 degrees)"
+                ),
+            });
+        }
+        Ok(Panorama {
+            panoid: panoid.to_string(),
+            width: w,
+            height: h,
+            packed: pack_rgb8(rgb.as_raw()),
+        })
+    }
+
+    pub fn upload(&self, gpu: &Gpu) -> Result<Tensor, GpuError> {
+        Tensor::from_u32(gpu, &[self.height, self.width], &self.packed)
+    }
+}
+
+/// Record the left, front and right views of an uploaded panorama for an agent at
+/// `heading_deg` (clockwise from north) in a panorama of yaw `pano_yaw_deg`:
+/// f32 [3, size, size, 3], scaled as `opts` says (default: 0..255).
+pub fn agent_views(
+    rec: &mut Recorder,
+    pano: &Tensor,
+    heading_deg: f64,
+    pano_yaw_deg: f64,
+    opts: GnomonicOptions,
+) -> Result<Tensor, GpuError> {
+    let headings: Vec<f64> = View::ALL
+        .iter()
+        .map(|v| heading_deg + v.offset_deg() - pano_yaw_deg)
+        .collect();
+    gnomonic_views(
+        rec,
+        pano,
+        &headings,
+        GnomonicOptions {
+            fov_deg: VIEW_FOV_DEG,
+            ..opts
+        },
+    )
+}
+
+/// Options that make [`agent_views`] produce EfficientNet-Lite0 input directly: 224x224,
+/// (x - 127) / 128.
+pub fn encoder_view_options() -> GnomonicOptions {
+    GnomonicOptions {
+        out_w: 224,
+        out_h: 224,
+        fov_deg: VIEW_FOV_DEG,
+        scale: 255.0 / 128.0,
+        offset: -127.0 / 128.0,
+    }
+}
