@@ -19,7 +19,9 @@ fn random_blocks(ty: DType, n: usize, k: usize, seed: u64) -> (Vec<u8>, Vec<f64>
         let df = d.to_f64();
         match ty {
             DType::Q8_0 => {
-                let qs: Vec<i8> = (0..32).map(|_| (rng.below(256) as i32 - 128) as i8).collect();
+                let qs: Vec<i8> = (0..32)
+                    .map(|_| (rng.below(256) as i32 - 128) as i8)
+                    .collect();
                 bytes.extend(qs.iter().map(|&q| q as u8));
                 vals.extend(qs.iter().map(|&q| q as f64 * df));
             }
@@ -59,7 +61,10 @@ fn quantized_products_match_host_dequantization() {
     let (n, k) = (300, 160);
     for variant in VARIANTS {
         let gpu = gpu_with(variant);
-        for (ti, ty) in [DType::Q8_0, DType::Q4_0, DType::Q4_1].into_iter().enumerate() {
+        for (ti, ty) in [DType::Q8_0, DType::Q4_0, DType::Q4_1]
+            .into_iter()
+            .enumerate()
+        {
             let (bytes, w) = random_blocks(ty, n, k, 10 + ti as u64);
             let wt = Tensor::from_ggml_blocks(&gpu, &[n, k], ty, &bytes).unwrap();
             // The device layout dequantizes back to the same values on the host.
@@ -68,8 +73,15 @@ fn quantized_products_match_host_dequantization() {
             for m in [1, 3, 8, 13] {
                 let x = random(100 + m as u64, m * k);
                 let xt = Tensor::from_f32(&gpu, &[m, k], &x).unwrap();
-                let got = gpu.record(|rec| qmatmul(rec, &xt, &wt, QMatmulOptions::default())).unwrap();
-                assert_close(&format!("{} m={m} {variant:?}", ty.name()), &got.read_f32(&gpu).unwrap(), &reference(&x, &w, m, n, k), 1e-5);
+                let got = gpu
+                    .record(|rec| qmatmul(rec, &xt, &wt, QMatmulOptions::default()))
+                    .unwrap();
+                assert_close(
+                    &format!("{} m={m} {variant:?}", ty.name()),
+                    &got.read_f32(&gpu).unwrap(),
+                    &reference(&x, &w, m, n, k),
+                    1e-5,
+                );
             }
         }
     }
@@ -91,22 +103,66 @@ fn dense_rows_residual_and_fused_swiglu() {
     let rt = Tensor::from_f32(&gpu, &[m, n], &res).unwrap();
     for (name, wt, tol) in [
         ("f32", Tensor::from_f32(&gpu, &[n, k], &w).unwrap(), 1e-6),
-        ("f16", Tensor::from_f32_as_f16(&gpu, &[n, k], &w).unwrap(), 2e-3),
+        (
+            "f16",
+            Tensor::from_f32_as_f16(&gpu, &[n, k], &w).unwrap(),
+            2e-3,
+        ),
     ] {
         let got = gpu
-            .record(|rec| qmatmul(rec, &xt, &wt, QMatmulOptions { residual: Some(&rt), ..Default::default() }))
+            .record(|rec| {
+                qmatmul(
+                    rec,
+                    &xt,
+                    &wt,
+                    QMatmulOptions {
+                        residual: Some(&rt),
+                        ..Default::default()
+                    },
+                )
+            })
             .unwrap();
-        assert_close(&format!("{name} + residual"), &got.read_f32(&gpu).unwrap(), &want, tol);
+        assert_close(
+            &format!("{name} + residual"),
+            &got.read_f32(&gpu).unwrap(),
+            &want,
+            tol,
+        );
     }
     // SwiGLU over interleaved Q4_1 gate/up rows: silu(x·gᵀ) · (x·uᵀ).
     let inter = 64;
     let (gb, gv) = random_blocks(DType::Q4_1, inter, k, 7);
     let (ub, uv) = random_blocks(DType::Q4_1, inter, k, 8);
     let row_bytes = k / 32 * 20;
-    let wt = Tensor::from_ggml_blocks(&gpu, &[2 * inter, k], DType::Q4_1, &interleave_rows(&gb, &ub, row_bytes)).unwrap();
-    let (g, u) = (reference(&x, &gv, m, inter, k), reference(&x, &uv, m, inter, k));
-    let want: Vec<f64> = g.iter().zip(&u).map(|(&g, &u)| g / (1.0 + (-g).exp()) * u).collect();
-    let got = gpu.record(|rec| qmatmul(rec, &xt, &wt, QMatmulOptions { swiglu: true, ..Default::default() })).unwrap();
+    let wt = Tensor::from_ggml_blocks(
+        &gpu,
+        &[2 * inter, k],
+        DType::Q4_1,
+        &interleave_rows(&gb, &ub, row_bytes),
+    )
+    .unwrap();
+    let (g, u) = (
+        reference(&x, &gv, m, inter, k),
+        reference(&x, &uv, m, inter, k),
+    );
+    let want: Vec<f64> = g
+        .iter()
+        .zip(&u)
+        .map(|(&g, &u)| g / (1.0 + (-g).exp()) * u)
+        .collect();
+    let got = gpu
+        .record(|rec| {
+            qmatmul(
+                rec,
+                &xt,
+                &wt,
+                QMatmulOptions {
+                    swiglu: true,
+                    ..Default::default()
+                },
+            )
+        })
+        .unwrap();
     assert_eq!(got.shape(), [m, inter]);
     assert_close("swiglu q4_1", &got.read_f32(&gpu).unwrap(), &want, 1e-5);
 }
@@ -116,7 +172,9 @@ fn shape_errors_are_reported_before_recording() {
     let gpu = gpu_with(VARIANTS[0]);
     let x = Tensor::from_f32(&gpu, &[2, 48], &random(1, 96)).unwrap();
     let w = Tensor::from_f32(&gpu, &[8, 48], &random(2, 384)).unwrap();
-    let err = gpu.record(|rec| qmatmul(rec, &x, &w, QMatmulOptions::default())).unwrap_err();
+    let err = gpu
+        .record(|rec| qmatmul(rec, &x, &w, QMatmulOptions::default()))
+        .unwrap_err();
     assert!(err.to_string().contains("multiple of 32"), "{err}");
     assert!(Tensor::from_ggml_blocks(&gpu, &[2, 32], DType::Q4_1, &[0u8; 20]).is_err());
 }
