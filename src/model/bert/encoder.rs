@@ -13,7 +13,7 @@ use crate::gpu::kernels::matmul::{matmul, MatmulOptions};
 use crate::gpu::kernels::norm::{layer_norm, rms_norm};
 use crate::gpu::kernels::pool::mean_pool;
 use crate::gpu::kernels::Activation;
-use crate::gpu::{Gpu, GpuResult, Recorder, Tensor};
+use crate::gpu::{Gpu, GpuResult, Recorder, Tensor, Variant};
 
 /// What one forward returns, per input sequence in input order.
 #[derive(Clone, Debug, Default)]
@@ -167,11 +167,24 @@ impl BertModel {
     }
 }
 
-/// act(x · Wᵀ + b) with W stored [out, in].
+/// Rows from which a product reads the [in, out] weight when there is one. Measured on
+/// lavapipe (benches/text_encoder.rs): 7 rows take 2.6x longer through the texture path than
+/// with the [out, in] weight (packing the weight dominates), 900 rows 1.4x shorter.
+const IN_OUT_MIN_ROWS: usize = 32;
+
+/// act(x · Wᵀ + b).
 fn linear(rec: &mut Recorder, x: &Tensor, l: &Linear, activation: Activation) -> GpuResult<Tensor> {
+    let rows = x.numel() / x.dim(-1);
+    let in_out = l.weight_in_out.as_ref().filter(|_| {
+        rows >= IN_OUT_MIN_ROWS && rec.gpu().registry.variant("matmul") == Variant::Register
+    });
+    let (weight, transpose_b) = match in_out {
+        Some(w) => (w, false),
+        None => (&l.weight, true),
+    };
     let opts = MatmulOptions {
-        transpose_b: true,
+        transpose_b,
         activation,
     };
-    matmul(rec, x, &l.weight, Some(&l.bias), opts)
+    matmul(rec, x, weight, Some(&l.bias), opts)
 }
