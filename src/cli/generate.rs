@@ -1,0 +1,96 @@
+//! `navagent-gpu generate`: continue a prompt with a LLaMA-family model (GGUF file or HF folder).
+use std::path::PathBuf;
+
+use anyhow::Context;
+use navagent_gpu::gpu::Gpu;
+use navagent_gpu::model::llama::{GenerateOptions, Llama, LoadOptions, Sampling};
+
+#[derive(clap::Args, Debug)]
+pub struct GenerateArgs {
+    /// A .gguf file (llama architecture) or a Hugging Face folder (config.json, model.safetensors).
+    #[arg(long)]
+    pub model: PathBuf,
+    #[arg(long)]
+    pub prompt: String,
+    /// Wrap the prompt in the model's chat template (ChatML) as one user message.
+    #[arg(long)]
+    pub chat: bool,
+    #[arg(long, default_value_t = 64)]
+    pub max_tokens: usize,
+    /// 0 = greedy and deterministic.
+    #[arg(long, default_value_t = 0.0)]
+    pub temperature: f32,
+    /// Keep the k most likely tokens when sampling (0 = all).
+    #[arg(long, default_value_t = 0)]
+    pub top_k: usize,
+    /// Nucleus sampling threshold (1 = off).
+    #[arg(long, default_value_t = 1.0)]
+    pub top_p: f32,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// A PEFT LoRA adapter folder, as NAME=DIR (repeatable).
+    #[arg(long = "lora", value_name = "NAME=DIR")]
+    pub lora: Vec<String>,
+    /// Which loaded LoRA adapter this request uses (default: the first one given).
+    #[arg(long)]
+    pub use_lora: Option<String>,
+    /// Fold the (single) LoRA adapter into the weights on load.
+    #[arg(long)]
+    pub merge_lora: bool,
+    #[command(flatten)]
+    pub adapter: super::info::AdapterArgs,
+}
+
+pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
+    let gpu = Gpu::new(&args.adapter.choice())?;
+    let adapters = args
+        .lora
+        .iter()
+        .map(|s| {
+            let (name, dir) = s.split_once('=').unwrap_or(("lora", s));
+            (name.to_string(), PathBuf::from(dir))
+        })
+        .collect::<Vec<_>>();
+    let first = adapters.first().map(|(n, _)| n.clone());
+    let opts = LoadOptions {
+        adapters,
+        merge_lora: args.merge_lora,
+    };
+    let model = Llama::load(gpu, &args.model, &opts)
+        .with_context(|| format!("loading {}", args.model.display()))?;
+    let tok = model
+        .tokenizer
+        .as_ref()
+        .context("the model has no tokenizer (an HF folder needs tokenizer.json)")?;
+    let text = if args.chat {
+        tok.chat_prompt(&[("user", &args.prompt)])
+    } else {
+        args.prompt.clone()
+    };
+    let ids = tok.encode(&text)?;
+    let gen_opts = GenerateOptions {
+        max_tokens: args.max_tokens,
+        sampling: Sampling {
+            temperature: args.temperature,
+            top_k: args.top_k,
+            top_p: args.top_p,
+            seed: args.seed,
+        },
+        stop: Vec::new(),
+        adapter: if args.merge_lora {
+            None
+        } else {
+            args.use_lora.clone().or(first)
+        },
+    };
+    let out = model.generate(&ids, &gen_opts)?;
+    println!("{}", tok.decode(&out.tokens)?);
+    eprintln!(
+        "prefill {} tokens at {:.1} tokens/s, decode {} tokens at {:.1} tokens/s",
+        out.prompt_tokens,
+        out.prompt_tokens as f64 / out.prefill_secs.max(1e-9),
+        out.decode_steps,
+        out.decode_steps as f64 / out.decode_secs.max(1e-9)
+    );
+    Ok(())
+}
