@@ -1,7 +1,8 @@
 //! The BertModel forward pass on the device: embeddings -> LayerNorm -> N post-norm layers ->
 //! token features, then masked mean pooling and L2 normalisation (sentence-transformers).
-//! A batch of sequences of different lengths is padded to the longest and recorded as one
-//! command buffer; padding keys are masked in attention and padding rows in pooling.
+//! A batch of sequences of different lengths is recorded as one command buffer: products run
+//! on the real tokens only (packed rows), attention and pooling on the grid padded to the
+//! longest sequence, where padding keys and padding rows are masked.
 use std::sync::Arc;
 
 use super::weights::{BertLayerWeights, BertWeights, Linear, Norm};
@@ -76,17 +77,15 @@ impl BertModel {
         if ids.is_empty() {
             return Ok(out);
         }
-        let batch = ids.len();
-        let len = ids.iter().map(Vec::len).max().unwrap_or(0);
+        let rows = Rows::new(ids);
+        let (batch, len) = (rows.batch, rows.len);
         let lens: Vec<usize> = ids.iter().map(Vec::len).collect();
-        // Padding takes id 0 ([PAD] in BERT vocabularies; any in-range id would do, it is masked).
-        let mut flat_ids = vec![0u32; batch * len];
-        let mut mask = vec![0u32; batch * len];
-        for (b, seq) in ids.iter().enumerate() {
-            flat_ids[b * len..b * len + seq.len()].copy_from_slice(seq);
-            mask[b * len..b * len + seq.len()].fill(1);
-        }
-        let positions: Vec<u32> = (0..batch).flat_map(|_| 0..len as u32).collect();
+        let flat_ids: Vec<u32> = ids.iter().flatten().copied().collect();
+        let positions: Vec<u32> = ids.iter().flat_map(|s| 0..s.len() as u32).collect();
+        let mask: Vec<u32> = ids
+            .iter()
+            .flat_map(|s| (0..len).map(|p| (p < s.len()) as u32))
+            .collect();
         let gpu = &*self.gpu;
         let mask_t = Tensor::from_u32(gpu, &[batch, len], &mask)?;
         let seq_t = seq_info(gpu, &lens, &vec![0; batch])?;
@@ -94,24 +93,27 @@ impl BertModel {
         let (features, embeddings) = gpu.record(|rec| {
             let mut x = self.embed(rec, &flat_ids, &positions)?;
             for layer in &self.weights.layers {
-                x = self.layer(rec, &x, layer, batch, len, &seq_t)?;
+                x = self.layer(rec, &x, layer, &rows, &seq_t)?;
             }
-            let features = x.reshape(&[batch, len, h])?;
-            let pooled = mean_pool(rec, &features, Some(&mask_t))?;
+            let grid = rows.pad(rec, &x)?.reshape(&[batch, len, h])?;
+            let pooled = mean_pool(rec, &grid, Some(&mask_t))?;
             // x / sqrt(Σx² + h·eps) with eps tiny: F.normalize's x / max(||x||, 1e-12) for
             // every non-zero pooled vector.
             let embeddings = rms_norm(rec, &pooled, &self.l2_weight, 1e-24 / h as f32)?;
-            Ok((features, embeddings))
+            Ok((x, embeddings))
         })?;
 
         let emb = embeddings.read_f32(gpu)?;
         out.embeddings = emb.chunks_exact(h).map(<[f32]>::to_vec).collect();
         if with_tokens {
             let all = features.read_f32(gpu)?;
+            let mut start = 0;
             out.token_features = lens
                 .iter()
-                .enumerate()
-                .map(|(b, &n)| all[b * len * h..(b * len + n) * h].to_vec())
+                .map(|&n| {
+                    start += n;
+                    all[(start - n) * h..start * h].to_vec()
+                })
                 .collect();
         } else {
             out.token_features = vec![Vec::new(); batch];
@@ -119,7 +121,7 @@ impl BertModel {
         Ok(out)
     }
 
-    /// word + (position + token type 0) embeddings, LayerNorm: [batch·len, hidden].
+    /// word + (position + token type 0) embeddings, LayerNorm: [tokens, hidden], packed.
     fn embed(&self, rec: &mut Recorder, ids: &[u32], positions: &[u32]) -> GpuResult<Tensor> {
         let w = &self.weights;
         let words = embedding(rec, &w.word_embeddings, ids)?;
@@ -133,20 +135,23 @@ impl BertModel {
         rec: &mut Recorder,
         x: &Tensor,
         w: &BertLayerWeights,
-        batch: usize,
-        len: usize,
+        rows: &Rows,
         seq: &Tensor,
     ) -> GpuResult<Tensor> {
         let heads = self.config.num_attention_heads;
         let hd = self.config.head_dim();
         let h = self.config.hidden_size;
-        let split = |t: Tensor| t.reshape(&[batch, len, heads, hd]);
-        let q = split(linear(rec, x, &w.query, Activation::None)?)?;
-        let k = split(linear(rec, x, &w.key, Activation::None)?)?;
-        let v = split(linear(rec, x, &w.value, Activation::None)?)?;
+        let grid = |rec: &mut Recorder, l: &Linear| -> GpuResult<Tensor> {
+            let packed = linear(rec, x, l, Activation::None)?;
+            rows.pad(rec, &packed)?
+                .reshape(&[rows.batch, rows.len, heads, hd])
+        };
+        let q = grid(rec, &w.query)?;
+        let k = grid(rec, &w.key)?;
+        let v = grid(rec, &w.value)?;
         // Non-causal; keys past each sequence's length (padding) are masked by `seq`.
         let ctx = attention(rec, &q, &k, &v, Some(seq), AttentionOptions::default())?;
-        let ctx = ctx.reshape(&[batch * len, h])?;
+        let ctx = rows.unpad(rec, &ctx.reshape(&[rows.batch * rows.len, h])?)?;
         let a = linear(rec, &ctx, &w.attention_output, Activation::None)?;
         let res = add(rec, &a, x)?;
         let x = self.norm(rec, &res, &w.attention_norm)?;
@@ -164,6 +169,59 @@ impl BertModel {
             &n.bias,
             self.config.layer_norm_eps as f32,
         )
+    }
+}
+
+/// Where each token's row lives. Products, norms and adds run on packed rows (the real
+/// tokens, sequence after sequence, so padding costs no FLOPs); attention and pooling need
+/// the padded [batch, len] grid. Moving between the two is a row gather.
+struct Rows {
+    batch: usize,
+    len: usize,
+    /// Grid row -> packed row; padding rows point at row 0 (they are masked).
+    grid_from_packed: Vec<u32>,
+    /// Packed row -> grid row.
+    packed_from_grid: Vec<u32>,
+}
+
+impl Rows {
+    fn new(ids: &[Vec<u32>]) -> Rows {
+        let len = ids.iter().map(Vec::len).max().unwrap_or(0);
+        let mut grid_from_packed = vec![0u32; ids.len() * len];
+        let mut packed_from_grid = Vec::new();
+        for (b, seq) in ids.iter().enumerate() {
+            for p in 0..seq.len() {
+                grid_from_packed[b * len + p] = packed_from_grid.len() as u32;
+                packed_from_grid.push((b * len + p) as u32);
+            }
+        }
+        Rows {
+            batch: ids.len(),
+            len,
+            grid_from_packed,
+            packed_from_grid,
+        }
+    }
+
+    /// Every sequence has the longest length: packed and grid rows coincide.
+    fn same_lengths(&self) -> bool {
+        self.packed_from_grid.len() == self.batch * self.len
+    }
+
+    /// [tokens, d] -> [batch·len, d].
+    fn pad(&self, rec: &mut Recorder, x: &Tensor) -> GpuResult<Tensor> {
+        if self.same_lengths() {
+            return Ok(x.clone());
+        }
+        embedding(rec, x, &self.grid_from_packed)
+    }
+
+    /// [batch·len, d] -> [tokens, d].
+    fn unpad(&self, rec: &mut Recorder, x: &Tensor) -> GpuResult<Tensor> {
+        if self.same_lengths() {
+            return Ok(x.clone());
+        }
+        embedding(rec, x, &self.packed_from_grid)
     }
 }
 
