@@ -4,6 +4,7 @@
 //! [`model`] (loaders and networks built from the kernels), [`nav`] (graph, environment,
 //! metrics, topology map, agent trait, scheduler; no GPU code). Arrows only point down;
 //! [`rng`] is a leaf every layer may use.
+pub mod agent;
 pub mod bench;
 pub mod gpu;
 pub mod model;

@@ -9,8 +9,10 @@ use navagent_gpu::nav::{
 
 use super::eval::load_dataset;
 
-#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, clap::ValueEnum, PartialEq, Eq)]
 pub enum AgentKind {
+    /// The NavAgent pipeline: LLM decisions (+ topology map with --map-weights).
+    Navagent,
     /// The gold-action teacher (follows the dataset route).
     Gold,
     /// Uniform random actions from a seed.
@@ -29,14 +31,16 @@ pub struct RunArgs {
     pub scenario: Scenario,
     #[arg(long, default_value = "dev")]
     pub split: String,
-    #[arg(long, value_enum, default_value = "gold")]
+    #[arg(long, value_enum, default_value = "navagent")]
     pub agent: AgentKind,
+    #[command(flatten)]
+    pub navagent: super::navagent::NavAgentArgs,
     /// Seed of the random agent.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Episodes live at once (the agent's batch).
-    #[arg(long, default_value_t = 64)]
-    pub batch_size: usize,
+    /// Episodes live at once (the agent's batch); default 8 for navagent, 64 otherwise.
+    #[arg(long, alias = "batch")]
+    pub batch_size: Option<usize>,
     /// Run only the first N instances.
     #[arg(long)]
     pub limit: Option<usize>,
@@ -68,12 +72,25 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     if let Some(n) = args.limit {
         dataset.truncate(n);
     }
-    let mut agent: Box<dyn Agent> = match args.agent {
+    let batch_size = args
+        .batch_size
+        .unwrap_or(if args.agent == AgentKind::Navagent {
+            8
+        } else {
+            64
+        })
+        .max(1);
+    let models;
+    let mut agent: Box<dyn Agent + '_> = match args.agent {
         AgentKind::Gold => Box::new(GoldAgent),
         AgentKind::Random => Box::new(RandomAgent::new(args.seed)),
+        AgentKind::Navagent => {
+            models = super::navagent::Models::load(&args.navagent)?;
+            Box::new(models.agent(&args.navagent, batch_size)?)
+        }
     };
     let config = SchedulerConfig {
-        batch_size: args.batch_size,
+        batch_size,
         progress: !args.quiet,
     };
     let summary = run_episodes(&dataset, agent.as_mut(), &config)?;
@@ -88,6 +105,9 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         summary.batches
     );
     println!("{}", summary.aggregate.table());
+    if let Some(report) = agent.report() {
+        println!("{report}");
+    }
     let capped: Vec<&str> = summary
         .results
         .iter()

@@ -69,6 +69,10 @@ pub trait Agent {
     fn act(&mut self, batch: &[StepRequest<'_>], actions: &mut Vec<Action>) -> NavResult<()>;
     /// Called when an episode has finished (to free per-episode state such as a KV cache).
     fn end_episode(&mut self, _episode: usize) {}
+    /// A few lines for the end of a run (time per stage, memory), if the agent keeps any.
+    fn report(&self) -> Option<String> {
+        None
+    }
 }
 
 /// Follows the gold route ([`gold_action`]).

@@ -1,0 +1,411 @@
+//! NavAgent: the paper's agent on the engine. It sits above `nav` (which it serves through the
+//! [`nav::Agent`] trait) and `model` (the LLM, the topology-map encoder and, through
+//! [`Observer`], the visual recognizer), so neither lower layer knows about the other.
+//!
+//! Per step, for every live episode at once: observations (intersection from the graph;
+//! landmarks from the recognizer when panoramas are given) → the topology map through its
+//! encoder into prefix embeddings (when map weights are given) → the new prompt text appended
+//! to the episode's KV cache → one batched LLM forward → the action word chosen among the
+//! candidates (see [`choice`]).
+pub mod choice;
+pub mod prompt;
+
+use std::collections::HashMap;
+use std::time::{Duration, Instant};
+
+use crate::gpu::Recorder;
+use crate::model::error::{ModelError, ModelResult};
+use crate::model::llama::{Llama, LlamaCache, LogitRows, Prefix, SeqInput};
+use crate::model::topo_encoder::{MapInput, TopoEncoder};
+use crate::nav::topology_map::Adjacency;
+use crate::nav::{Action, Agent, Instance, NavError, NavResult, StepRequest};
+use choice::{ActionChoices, Progress};
+
+/// What a vision module reports for one episode's current state.
+#[derive(Clone, Debug, Default)]
+pub struct Observation {
+    /// Verbalized landmark detections, e.g. "There is a bus on your left."
+    pub lines: Vec<String>,
+    /// Image region features of the front view, [regions, image_dim], for the map encoder.
+    pub regions: Option<Vec<f32>>,
+}
+
+/// The recognizer's seat: panoramas in, verbalized landmarks out (one per request, in order).
+pub trait Observer {
+    fn observe(
+        &mut self,
+        batch: &[StepRequest<'_>],
+        landmarks: &[&[String]],
+    ) -> ModelResult<Vec<Observation>>;
+}
+
+#[derive(Clone, Debug)]
+pub struct NavAgentConfig {
+    /// Episodes live at once; must be at least the scheduler's batch size.
+    pub batch_capacity: usize,
+    /// KV-cache rows per episode. An episode whose prompt would pass it stops there.
+    pub max_context: usize,
+    /// LoRA adapter (by name) for the decisions; None = the base model.
+    pub adapter: Option<String>,
+}
+
+impl Default for NavAgentConfig {
+    fn default() -> Self {
+        Self {
+            batch_capacity: 8,
+            max_context: 1024,
+            adapter: None,
+        }
+    }
+}
+
+/// Wall time per stage, summed over the run.
+#[derive(Clone, Debug, Default)]
+pub struct StageTimes {
+    pub observe: Duration,
+    pub map_encoder: Duration,
+    pub llm: Duration,
+    pub llm_forwards: usize,
+    pub decisions: usize,
+    /// Episodes stopped because their prompt reached `max_context`.
+    pub context_stops: usize,
+}
+
+struct Slot {
+    index: usize,
+    /// Tokens of the last chosen action not fed to the cache yet.
+    owed: Vec<u32>,
+}
+
+pub struct NavAgent<'m> {
+    llm: &'m Llama,
+    cache: LlamaCache,
+    config: NavAgentConfig,
+    choices: ActionChoices,
+    map: Option<&'m TopoEncoder>,
+    observer: Option<Box<dyn Observer + 'm>>,
+    /// Landmark phrases per instance id (VELMA's landmark file or the extractor).
+    landmarks: HashMap<String, Vec<String>>,
+    slots: HashMap<usize, Slot>,
+    free: Vec<usize>,
+    placeholder: u32,
+    pub times: StageTimes,
+}
+
+fn agent_err(e: ModelError) -> NavError {
+    NavError::Agent(Box::new(e))
+}
+
+impl<'m> NavAgent<'m> {
+    pub fn new(llm: &'m Llama, config: NavAgentConfig) -> ModelResult<Self> {
+        let tok = llm
+            .tokenizer
+            .as_ref()
+            .ok_or_else(|| ModelError::Invalid("NavAgent needs a model with a tokenizer".into()))?;
+        let piece = |text: &str| -> ModelResult<Vec<u32>> {
+            Ok(tok
+                .inner
+                .encode(text, false)
+                .map_err(|e| ModelError::Tokenizer(e.to_string()))?
+                .get_ids()
+                .to_vec())
+        };
+        let candidates = Action::ALL
+            .iter()
+            .map(|&a| Ok((a, piece(&format!(" {}", a.as_str()))?)))
+            .collect::<ModelResult<Vec<_>>>()?;
+        let choices = ActionChoices::new(candidates).map_err(ModelError::Invalid)?;
+        let placeholder = piece(" ")?.first().copied().unwrap_or(0);
+        let cache = llm.new_cache(config.batch_capacity, config.max_context)?;
+        Ok(Self {
+            llm,
+            cache,
+            free: (0..config.batch_capacity).rev().collect(),
+            config,
+            choices,
+            map: None,
+            observer: None,
+            landmarks: HashMap::new(),
+            slots: HashMap::new(),
+            placeholder,
+            times: StageTimes::default(),
+        })
+    }
+
+    /// Feed the topology map through `encoder` into prefix embeddings each step.
+    pub fn with_map(mut self, encoder: &'m TopoEncoder) -> ModelResult<Self> {
+        if encoder.config.llm_hidden != self.llm.config.hidden {
+            return Err(ModelError::Invalid(format!(
+                "map encoder projects to {} but the LLM's hidden size is {}",
+                encoder.config.llm_hidden, self.llm.config.hidden
+            )));
+        }
+        self.map = Some(encoder);
+        Ok(self)
+    }
+
+    pub fn with_observer(mut self, observer: Box<dyn Observer + 'm>) -> Self {
+        self.observer = Some(observer);
+        self
+    }
+
+    pub fn with_landmarks(mut self, landmarks: HashMap<String, Vec<String>>) -> Self {
+        self.landmarks = landmarks;
+        self
+    }
+
+    /// Device bytes of one live episode's KV cache.
+    pub fn kv_bytes_per_episode(&self) -> u64 {
+        let c = &self.llm.config;
+        2 * (c.n_layers * self.config.max_context * c.n_kv_heads * c.head_dim * 4) as u64
+    }
+
+    fn encode(&self, text: &str) -> ModelResult<Vec<u32>> {
+        let tok = self.llm.tokenizer.as_ref().expect("checked in new");
+        Ok(tok
+            .inner
+            .encode(text, false)
+            .map_err(|e| ModelError::Tokenizer(e.to_string()))?
+            .get_ids()
+            .to_vec())
+    }
+
+    /// Prefix embeddings for every request, [k * hidden] each (None without a map encoder).
+    fn map_embeddings(
+        &mut self,
+        batch: &[StepRequest<'_>],
+        obs: &[Observation],
+    ) -> ModelResult<Option<Vec<Vec<f32>>>> {
+        let Some(enc) = self.map else { return Ok(None) };
+        let t0 = Instant::now();
+        let mut owned = Vec::with_capacity(batch.len());
+        for r in batch {
+            let map = r
+                .topology
+                .ok_or_else(|| ModelError::Invalid("the scheduler sent no topology map".into()))?;
+            let csr = map.adjacency_csr(Adjacency::Built);
+            owned.push((map.features(r.graph()), csr));
+        }
+        let inputs: Vec<MapInput> = owned
+            .iter()
+            .zip(obs)
+            .map(|((features, csr), o)| MapInput {
+                features,
+                row_ptr: &csr.row_ptr,
+                col: &csr.col,
+                regions: o.regions.as_deref(),
+            })
+            .collect();
+        let gpu = &*self.llm.gpu;
+        let mut rec = Recorder::new(gpu);
+        let out = enc.forward(&mut rec, &inputs)?;
+        rec.submit();
+        let values = out.read_f32(gpu)?;
+        let per = enc.config.prefix_tokens * enc.config.llm_hidden;
+        self.times.map_encoder += t0.elapsed();
+        Ok(Some(values.chunks(per).map(|c| c.to_vec()).collect()))
+    }
+
+    fn decide(&mut self, batch: &[StepRequest<'_>]) -> ModelResult<Vec<Action>> {
+        let t0 = Instant::now();
+        let marks: Vec<&[String]> = batch
+            .iter()
+            .map(|r| {
+                self.landmarks
+                    .get(&r.instance.id)
+                    .map_or(&[][..], |v| v.as_slice())
+            })
+            .collect();
+        let obs = match self.observer.as_mut() {
+            Some(o) => o.observe(batch, &marks)?,
+            None => vec![Observation::default(); batch.len()],
+        };
+        self.times.observe += t0.elapsed();
+        let map = self.map_embeddings(batch, &obs)?;
+
+        let t1 = Instant::now();
+        let n_slots = self.config.batch_capacity;
+        // Per request: tokens to feed now, where the map placeholders sit, and the decision path.
+        let mut feed: Vec<Vec<u32>> = vec![Vec::new(); n_slots];
+        let mut prefix_at: Vec<Option<usize>> = vec![None; n_slots];
+        let mut chosen: Vec<Vec<u32>> = vec![Vec::new(); batch.len()];
+        let mut result: Vec<Option<Action>> = vec![None; batch.len()];
+        let k = self.map.map_or(0, |m| m.config.prefix_tokens);
+        for (i, r) in batch.iter().enumerate() {
+            let slot = &self.slots[&r.episode];
+            let mut tokens = Vec::new();
+            if r.step == 0 {
+                let header = prompt::episode_header(r.instruction(), r.dataset);
+                let tok = self.llm.tokenizer.as_ref().expect("checked in new");
+                tokens.extend(tok.encode(&header)?);
+            } else {
+                tokens.extend_from_slice(&slot.owed);
+                tokens.extend(self.encode("\n")?);
+            }
+            let mut lines: Vec<String> = prompt::intersection_line(r).into_iter().collect();
+            lines.extend(obs[i].lines.iter().cloned());
+            let (before, after) = prompt::step_text(
+                prompt::step_number(r.step, r.dataset),
+                &lines,
+                map.is_some(),
+            );
+            tokens.extend(self.encode(&before)?);
+            let map_at = map.is_some().then_some(tokens.len());
+            if map_at.is_some() {
+                tokens.extend(std::iter::repeat_n(self.placeholder, k));
+            }
+            tokens.extend(self.encode(&after)?);
+            let used = self.cache.lens()[slot.index];
+            if used + tokens.len() + self.choices.longest() + 1 > self.config.max_context {
+                // Out of context: stop here rather than silently truncate the history.
+                self.times.context_stops += 1;
+                result[i] = Some(Action::Stop);
+                continue;
+            }
+            prefix_at[slot.index] = map_at;
+            feed[slot.index] = tokens;
+        }
+        // Decide, feeding shared candidate prefixes; usually one forward.
+        loop {
+            let mut pending = false;
+            let mut options: Vec<Option<Vec<u32>>> = vec![None; batch.len()];
+            for (i, r) in batch.iter().enumerate() {
+                if result[i].is_some() {
+                    continue;
+                }
+                let s = self.slots[&r.episode].index;
+                match self.choices.progress(&chosen[i]) {
+                    Progress::Decided { action, rest } => {
+                        result[i] = Some(action);
+                        self.slots.get_mut(&r.episode).unwrap().owed = rest;
+                    }
+                    Progress::Branch {
+                        feed: shared,
+                        options: opts,
+                    } => {
+                        feed[s].extend_from_slice(&shared);
+                        chosen[i].extend_from_slice(&shared);
+                        options[i] = Some(opts);
+                        pending = true;
+                    }
+                }
+            }
+            if !pending {
+                break;
+            }
+            let inputs: Vec<SeqInput> = (0..n_slots)
+                .map(|s| {
+                    let prefix = prefix_at[s].zip(map.as_ref()).map(|(at, m)| {
+                        let i = batch
+                            .iter()
+                            .position(|r| self.slots[&r.episode].index == s)
+                            .unwrap();
+                        Prefix {
+                            at,
+                            embeddings: m[i].as_slice(),
+                        }
+                    });
+                    SeqInput {
+                        tokens: &feed[s],
+                        prefix,
+                    }
+                })
+                .collect();
+            let logits = self.llm.forward(
+                &mut self.cache,
+                &inputs,
+                LogitRows::Last,
+                self.config.adapter.as_deref(),
+            )?;
+            self.times.llm_forwards += 1;
+            for f in feed.iter_mut() {
+                f.clear();
+            }
+            prefix_at.iter_mut().for_each(|p| *p = None);
+            for (i, r) in batch.iter().enumerate() {
+                if let Some(opts) = &options[i] {
+                    let s = self.slots[&r.episode].index;
+                    let pick = ActionChoices::pick(opts, &logits[s]);
+                    chosen[i].push(pick);
+                    // The picked token is fed with the next forward (or owed to the next step).
+                    feed[s].push(pick);
+                }
+            }
+            // Tokens picked but not yet fed move into the owed tail once decided.
+            for (i, r) in batch.iter().enumerate() {
+                if result[i].is_none() {
+                    if let Progress::Decided { action, rest } = self.choices.progress(&chosen[i]) {
+                        let s = self.slots[&r.episode].index;
+                        let mut owed = std::mem::take(&mut feed[s]);
+                        owed.extend(rest);
+                        result[i] = Some(action);
+                        self.slots.get_mut(&r.episode).unwrap().owed = owed;
+                    }
+                }
+            }
+        }
+        self.times.llm += t1.elapsed();
+        self.times.decisions += batch.len();
+        Ok(result
+            .into_iter()
+            .map(|a| a.expect("every request decided"))
+            .collect())
+    }
+}
+
+impl Agent for NavAgent<'_> {
+    fn name(&self) -> &str {
+        "navagent"
+    }
+
+    fn wants_topology_map(&self) -> bool {
+        self.map.is_some()
+    }
+
+    fn begin_episode(&mut self, episode: usize, _instance: &Instance) -> NavResult<()> {
+        let index = self.free.pop().ok_or_else(|| {
+            agent_err(ModelError::Invalid(format!(
+                "more live episodes than the agent's batch capacity {}",
+                self.config.batch_capacity
+            )))
+        })?;
+        self.cache.reset(index);
+        self.slots.insert(
+            episode,
+            Slot {
+                index,
+                owed: Vec::new(),
+            },
+        );
+        Ok(())
+    }
+
+    fn act(&mut self, batch: &[StepRequest<'_>], actions: &mut Vec<Action>) -> NavResult<()> {
+        let chosen = self.decide(batch).map_err(agent_err)?;
+        actions.extend(chosen);
+        Ok(())
+    }
+
+    fn end_episode(&mut self, episode: usize) {
+        if let Some(slot) = self.slots.remove(&episode) {
+            self.free.push(slot.index);
+        }
+    }
+
+    fn report(&self) -> Option<String> {
+        let t = &self.times;
+        let per = |d: Duration| d.as_secs_f64() * 1e3 / t.decisions.max(1) as f64;
+        Some(format!(
+            "time per decision: recognizer {:.2} ms, map encoder {:.2} ms, LLM {:.2} ms ({} forwards for {} decisions)\n\
+             device memory per live episode: KV cache {:.1} MiB ({} rows); episodes stopped at the context limit: {}",
+            per(t.observe),
+            per(t.map_encoder),
+            per(t.llm),
+            t.llm_forwards,
+            t.decisions,
+            self.kv_bytes_per_episode() as f64 / (1 << 20) as f64,
+            self.config.max_context,
+            t.context_stops
+        ))
+    }
+}
