@@ -428,3 +428,46 @@ fn bad_configs_are_refused() {
     let err = BertConfig::from_json("{\"hidden_size\": 8}", Path::new("config.json")).unwrap_err();
     assert!(err.to_string().contains("vocab_size"), "{err}");
 }
+
+#[test]
+fn long_input_lists_split_into_several_forwards_with_the_same_result() {
+    let tensors = random_tensors(31);
+    let dir = scratch("chunks");
+    let file = dir.join("model.safetensors");
+    std::fs::write(&file, safetensors_bytes(&tensors, "")).unwrap();
+    let mut model = load(Variant::Register, &file).unwrap();
+    let mut rng = navagent_gpu::rng::SplitMix64::new(5);
+    let ids: Vec<Vec<u32>> = (0..9)
+        .map(|i| {
+            (0..1 + (i * 5) % MAX_POS)
+                .map(|_| rng.below(VOCAB) as u32)
+                .collect()
+        })
+        .collect();
+    let whole = model.forward(&ids, true).unwrap();
+    model.max_grid_rows = 20; // some batches of 1 (len 16), some of several
+    let split = model.forward(&ids, true).unwrap();
+    assert_eq!(split.token_ids, ids);
+    for b in 0..ids.len() {
+        assert_close(
+            &format!("seq {b} features"),
+            &split.token_features[b],
+            &to_f64(&whole.token_features[b]),
+            1e-6,
+        );
+        assert_close(
+            &format!("seq {b} embedding"),
+            &split.embeddings[b],
+            &to_f64(&whole.embeddings[b]),
+            1e-6,
+        );
+    }
+    let mut bad = ids.clone();
+    bad[7] = vec![1; MAX_POS + 1];
+    let err = model.forward(&bad, false).unwrap_err();
+    assert!(
+        matches!(err, BertError::SequenceTooLong { index: 7, .. }),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -33,6 +33,9 @@ pub struct BertModel {
     pub gpu: Arc<Gpu>,
     pub config: BertConfig,
     pub weights: BertWeights,
+    /// Largest padded grid (sequences × longest length) one forward records; longer input
+    /// lists run as several forwards so intermediates stay far below binding limits.
+    pub max_grid_rows: usize,
     activation: Activation,
     /// [hidden] filled with 1/sqrt(hidden): RMSNorm with this weight is x / ||x||₂.
     l2_weight: Tensor,
@@ -47,15 +50,16 @@ impl BertModel {
             gpu,
             config,
             weights,
+            max_grid_rows: DEFAULT_MAX_GRID_ROWS,
             activation,
             l2_weight,
         })
     }
 
-    /// Run token id sequences (each with its [CLS] ... [SEP]) through the encoder in one
-    /// batch; `with_tokens` also reads back the token features.
+    /// Run token id sequences (each with its [CLS] ... [SEP]) through the encoder, batched
+    /// (one forward per `max_grid_rows` of padded grid); `with_tokens` also reads back the
+    /// token features.
     pub fn forward(&self, ids: &[Vec<u32>], with_tokens: bool) -> Result<BertOutput, BertError> {
-        let h = self.config.hidden_size;
         let max = self.config.max_position_embeddings;
         for (index, seq) in ids.iter().enumerate() {
             if seq.is_empty() {
@@ -69,6 +73,33 @@ impl BertModel {
                 });
             }
         }
+        let mut out = BertOutput {
+            hidden_size: self.config.hidden_size,
+            ..Default::default()
+        };
+        let mut start = 0;
+        while start < ids.len() {
+            // Greedy: extend the batch while its padded grid fits (one sequence always does).
+            let mut end = start + 1;
+            let mut longest = ids[start].len();
+            while end < ids.len()
+                && (end + 1 - start) * longest.max(ids[end].len()) <= self.max_grid_rows
+            {
+                longest = longest.max(ids[end].len());
+                end += 1;
+            }
+            let part = self.forward_batch(&ids[start..end], with_tokens)?;
+            out.token_ids.extend(part.token_ids);
+            out.token_features.extend(part.token_features);
+            out.embeddings.extend(part.embeddings);
+            start = end;
+        }
+        Ok(out)
+    }
+
+    /// One recorded forward of a batch of checked, non-empty sequences.
+    fn forward_batch(&self, ids: &[Vec<u32>], with_tokens: bool) -> Result<BertOutput, BertError> {
+        let h = self.config.hidden_size;
         let mut out = BertOutput {
             hidden_size: h,
             token_ids: ids.to_vec(),
@@ -224,6 +255,9 @@ impl Rows {
         embedding(rec, x, &self.packed_from_grid)
     }
 }
+
+/// 4096 grid rows: MiniLM's largest intermediate is then 4096 × 1536 f32 = 25 MB.
+const DEFAULT_MAX_GRID_ROWS: usize = 4096;
 
 /// Rows from which a product reads the [in, out] weight when there is one. Measured on
 /// lavapipe (benches/text_encoder.rs): 7 rows take 2.6x longer through the texture path than
