@@ -68,12 +68,12 @@ fn checkpoint_reader_applies_strides() {
     let stem = ckpt.get("_conv_stem.weight").unwrap();
     assert_eq!(stem.shape, [32, 3, 3, 3]);
     let at = |o: usize, i: usize, y: usize, x: usize| stem.data[((o * 3 + i) * 3 + y) * 3 + x];
-    assert_eq!(at(0, 0, 0, 1), -1.3087704181671143);
-    assert_eq!(at(5, 1, 2, 0), 0.06300771236419678);
+    assert_eq!(at(0, 0, 0, 1) as f64, -1.3087704181671143);
+    assert_eq!(at(5, 1, 2, 0) as f64, 0.06300771236419678);
     let fc = ckpt.get("_fc.weight").unwrap(); // strides (1, 1000): stored transposed
     assert_eq!(fc.shape, [1000, 1280]);
-    assert_eq!(fc.data[3 * 1280 + 7], -0.047977715730667114);
-    assert_eq!(fc.data[999 * 1280 + 1279], 0.04085797071456909);
+    assert_eq!(fc.data[3 * 1280 + 7] as f64, -0.047977715730667114);
+    assert_eq!(fc.data[999 * 1280 + 1279] as f64, 0.04085797071456909);
     assert_eq!(
         ckpt.get("_bn0.num_batches_tracked").unwrap().shape,
         Vec::<usize>::new()

@@ -33,7 +33,7 @@ fn conv_ref(
         if !same {
             return ((input - k) / stride + 1, 0);
         }
-        let out = (input + stride - 1) / stride;
+        let out = input.div_ceil(stride);
         let need = (out - 1) * stride + k;
         let total = need.saturating_sub(input);
         (out, total - total.div_ceil(2)) // the larger half goes after

@@ -127,7 +127,7 @@ pub fn conv2d(
     )?;
     let cout = weight.dim(3);
     check_bias(bias, cout)?;
-    let vec4 = cout % 4 == 0;
+    let vec4 = cout.is_multiple_of(4);
     let entry = if vec4 { "conv2d_vec4" } else { "conv2d" };
     record(
         rec,
@@ -138,7 +138,6 @@ pub fn conv2d(
         [weight.dim(0), weight.dim(1)],
         cout,
         entry,
-        vec4,
     )
 }
 
@@ -160,8 +159,14 @@ pub fn depthwise_conv2d(
         || format!("depthwise weight must be f32 [kh, kw, {c}] for x {x:?}, got {weight:?}"),
     )?;
     check_bias(bias, c)?;
-    let vec4 = c % 4 == 0;
-    let entry = if vec4 { "depthwise_vec4" } else { "depthwise" };
+    // Four channels of four adjacent output pixels per invocation when the channels allow:
+    // each input load serves up to four outputs. On lavapipe this took the depthwise convs of
+    // one Lite0 forward from 175 to 120 ms (2 cores, per-op timing).
+    let entry = if c.is_multiple_of(4) && weight.dim(0) == weight.dim(1) {
+        "depthwise_tile4"
+    } else {
+        "depthwise"
+    };
     record(
         rec,
         x,
@@ -171,7 +176,6 @@ pub fn depthwise_conv2d(
         [weight.dim(0), weight.dim(1)],
         c,
         entry,
-        vec4,
     )
 }
 
@@ -185,7 +189,6 @@ fn record(
     [kh, kw]: [usize; 2],
     cout: usize,
     entry: &'static str,
-    vec4: bool,
 ) -> GpuResult<Tensor> {
     let (n, h, w, cin) = (x.dim(0), x.dim(1), x.dim(2), x.dim(3));
     guard(
@@ -215,7 +218,14 @@ fn record(
         act: opts.activation.code(),
         _pad: [0; 2],
     };
-    let defines = [("ACTIVATIONS", ACTIVATIONS_WGSL.to_string())];
+    let tile4 = entry == "depthwise_tile4";
+    // K and STRIDE specialise depthwise_tile4 only; the other entries share one pipeline.
+    let (k_def, s_def) = if tile4 { (kh, opts.stride) } else { (1, 1) };
+    let defines = [
+        ("ACTIVATIONS", ACTIVATIONS_WGSL.to_string()),
+        ("K", k_def.to_string()),
+        ("STRIDE", s_def.to_string()),
+    ];
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
@@ -225,8 +235,12 @@ fn record(
     };
     // Without a bias, the weight stands in for the unused binding (both are read-only).
     let bias = bias.unwrap_or(weight);
-    let per_invocation = if vec4 { 4 } else { 1 };
-    let groups = grid_1d(gpu, (out.numel() / per_invocation).div_ceil(64) as u32);
+    let invocations = match entry {
+        "depthwise_tile4" => n * oh * ow.div_ceil(4) * (cout / 4),
+        "conv2d_vec4" => out.numel() / 4,
+        _ => out.numel(),
+    };
+    let groups = grid_1d(gpu, invocations.div_ceil(64) as u32);
     rec.dispatch(&spec, &params, &[x, weight, bias, &out], groups)?;
     Ok(out)
 }

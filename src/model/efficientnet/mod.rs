@@ -15,11 +15,13 @@
 //! `_IMAGENET_CATEGORIES` list of torchvision 0.29.2's `torchvision/models/_meta.py` (PyPI
 //! wheel, BSD-3-Clause), one per line in class-index order.
 mod preprocess;
+mod weights;
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 pub use preprocess::{load_image, preprocess, INPUT_SIZE};
+pub use weights::{FoldedWeights, HostBlock, HostConv};
 
 use crate::gpu::kernels::conv::{
     conv2d, depthwise_conv2d, global_avg_pool, pointwise_conv2d, ConvOptions, Padding,
@@ -42,75 +44,6 @@ pub const HEAD_CHANNELS: usize = 1280;
 pub fn class_names() -> Vec<&'static str> {
     include_str!("../imagenet_classes.txt").lines().collect()
 }
-
-/// One stage of MBConv blocks: EfficientNet-B0's table, which Lite0 shares.
-struct Stage {
-    expand: usize,
-    kernel: usize,
-    stride: usize,
-    cin: usize,
-    cout: usize,
-    repeats: usize,
-}
-
-const STAGES: [Stage; 7] = [
-    Stage {
-        expand: 1,
-        kernel: 3,
-        stride: 1,
-        cin: 32,
-        cout: 16,
-        repeats: 1,
-    },
-    Stage {
-        expand: 6,
-        kernel: 3,
-        stride: 2,
-        cin: 16,
-        cout: 24,
-        repeats: 2,
-    },
-    Stage {
-        expand: 6,
-        kernel: 5,
-        stride: 2,
-        cin: 24,
-        cout: 40,
-        repeats: 2,
-    },
-    Stage {
-        expand: 6,
-        kernel: 3,
-        stride: 2,
-        cin: 40,
-        cout: 80,
-        repeats: 3,
-    },
-    Stage {
-        expand: 6,
-        kernel: 5,
-        stride: 1,
-        cin: 80,
-        cout: 112,
-        repeats: 3,
-    },
-    Stage {
-        expand: 6,
-        kernel: 5,
-        stride: 2,
-        cin: 112,
-        cout: 192,
-        repeats: 4,
-    },
-    Stage {
-        expand: 6,
-        kernel: 3,
-        stride: 1,
-        cin: 192,
-        cout: 320,
-        repeats: 1,
-    },
-];
 
 /// A conv with its batch norm folded in: weight in the kernel's layout, bias [cout].
 struct FoldedConv {
@@ -152,96 +85,6 @@ pub struct EfficientNetLite0 {
     fc: FoldedConv,
 }
 
-/// Which layout the folded weight takes on the device.
-#[derive(Clone, Copy)]
-enum Layout {
-    /// OIHW -> HWIO [kh, kw, cin, cout] for conv2d.
-    Hwio,
-    /// [c, 1, kh, kw] -> [kh, kw, c] for depthwise_conv2d.
-    Depthwise,
-    /// [cout, cin, 1, 1] -> [cin, cout] for the pointwise matmul.
-    Pointwise,
-}
-
-struct Loader<'a> {
-    gpu: &'a Gpu,
-    ckpt: &'a TorchCheckpoint,
-}
-
-impl Loader<'_> {
-    /// Conv weight `conv` (PyTorch OIHW, shape checked) with batch norm `bn` folded in.
-    fn conv_bn(
-        &self,
-        conv: &str,
-        bn: &str,
-        oihw: [usize; 4],
-        layout: Layout,
-    ) -> ModelResult<FoldedConv> {
-        let [o, i, kh, kw] = oihw;
-        let w = self.ckpt.get_shaped(&format!("{conv}.weight"), &oihw)?;
-        let vec = |name: &str| -> ModelResult<Vec<f64>> {
-            let t = self.ckpt.get_shaped(&format!("{bn}.{name}"), &[o])?;
-            Ok(t.data.iter().map(|&v| v as f64).collect())
-        };
-        let (gamma, beta, mean, var) = (
-            vec("weight")?,
-            vec("bias")?,
-            vec("running_mean")?,
-            vec("running_var")?,
-        );
-        let scale: Vec<f64> = gamma
-            .iter()
-            .zip(&var)
-            .map(|(g, v)| g / (v + BN_EPS).sqrt())
-            .collect();
-        let bias: Vec<f32> = (0..o)
-            .map(|c| (beta[c] - mean[c] * scale[c]) as f32)
-            .collect();
-        let at = |co: usize, ci: usize, y: usize, x: usize| {
-            w.data[((co * i + ci) * kh + y) * kw + x] as f64 * scale[co]
-        };
-        let (data, shape): (Vec<f32>, Vec<usize>) = match layout {
-            Layout::Hwio => {
-                let mut d = vec![0.0; o * i * kh * kw];
-                for y in 0..kh {
-                    for x in 0..kw {
-                        for ci in 0..i {
-                            for co in 0..o {
-                                d[((y * kw + x) * i + ci) * o + co] = at(co, ci, y, x) as f32;
-                            }
-                        }
-                    }
-                }
-                (d, vec![kh, kw, i, o])
-            }
-            Layout::Depthwise => {
-                let mut d = vec![0.0; o * kh * kw];
-                for y in 0..kh {
-                    for x in 0..kw {
-                        for c in 0..o {
-                            d[(y * kw + x) * o + c] = at(c, 0, y, x) as f32;
-                        }
-                    }
-                }
-                (d, vec![kh, kw, o])
-            }
-            Layout::Pointwise => {
-                let mut d = vec![0.0; o * i];
-                for ci in 0..i {
-                    for co in 0..o {
-                        d[ci * o + co] = at(co, ci, 0, 0) as f32;
-                    }
-                }
-                (d, vec![i, o])
-            }
-        };
-        Ok(FoldedConv {
-            weight: Tensor::from_f32(self.gpu, &shape, &data)?,
-            bias: Tensor::from_f32(self.gpu, &[o], &bias)?,
-        })
-    }
-}
-
 impl EfficientNetLite0 {
     /// Load the checkpoint at `path` (see the module docs for where it comes from).
     pub fn load(gpu: &Arc<Gpu>, path: &Path) -> ModelResult<Self> {
@@ -250,75 +93,39 @@ impl EfficientNetLite0 {
 
     /// Build from a parsed state dict; every tensor is checked for presence and shape.
     pub fn from_checkpoint(gpu: &Arc<Gpu>, ckpt: &TorchCheckpoint) -> ModelResult<Self> {
-        let l = Loader { gpu, ckpt };
-        let stem = l.conv_bn("_conv_stem", "_bn0", [STEM_CHANNELS, 3, 3, 3], Layout::Hwio)?;
-        let mut blocks = Vec::new();
-        for st in &STAGES {
-            for r in 0..st.repeats {
-                let p = format!("_blocks.{}", blocks.len());
-                let (cin, stride) = if r == 0 {
-                    (st.cin, st.stride)
-                } else {
-                    (st.cout, 1)
-                };
-                let mid = cin * st.expand;
-                let expand = if st.expand == 1 {
-                    None
-                } else {
-                    let conv = format!("{p}._expand_conv");
-                    Some(l.conv_bn(
-                        &conv,
-                        &format!("{p}._bn0"),
-                        [mid, cin, 1, 1],
-                        Layout::Pointwise,
-                    )?)
-                };
-                let dw = format!("{p}._depthwise_conv");
-                let k = st.kernel;
-                let depthwise =
-                    l.conv_bn(&dw, &format!("{p}._bn1"), [mid, 1, k, k], Layout::Depthwise)?;
-                let pj = format!("{p}._project_conv");
-                let project = l.conv_bn(
-                    &pj,
-                    &format!("{p}._bn2"),
-                    [st.cout, mid, 1, 1],
-                    Layout::Pointwise,
-                )?;
-                blocks.push(MbConv {
-                    expand,
-                    depthwise,
-                    stride,
-                    project,
-                    residual: stride == 1 && cin == st.cout,
-                });
-            }
-        }
-        let last = STAGES[STAGES.len() - 1].cout;
-        let head = l.conv_bn(
-            "_conv_head",
-            "_bn1",
-            [HEAD_CHANNELS, last, 1, 1],
-            Layout::Pointwise,
-        )?;
-        let fc_w = ckpt.get_shaped("_fc.weight", &[NUM_CLASSES, HEAD_CHANNELS])?;
-        let fc_b = ckpt.get_shaped("_fc.bias", &[NUM_CLASSES])?;
-        // [1000, 1280] -> [1280, 1000]: the [k, n] layout the texture matmul path reads.
-        let mut fc_t = vec![0.0f32; NUM_CLASSES * HEAD_CHANNELS];
-        for o in 0..NUM_CLASSES {
-            for i in 0..HEAD_CHANNELS {
-                fc_t[i * NUM_CLASSES + o] = fc_w.data[o * HEAD_CHANNELS + i];
-            }
-        }
-        let fc = FoldedConv {
-            weight: Tensor::from_f32(gpu, &[HEAD_CHANNELS, NUM_CLASSES], &fc_t)?,
-            bias: Tensor::from_f32(gpu, &[NUM_CLASSES], &fc_b.data)?,
+        Ok(Self::from_folded(
+            gpu,
+            &FoldedWeights::from_checkpoint(ckpt)?,
+        )?)
+    }
+
+    /// Upload host-side folded weights.
+    pub fn from_folded(gpu: &Arc<Gpu>, w: &FoldedWeights) -> Result<Self, GpuError> {
+        let up = |c: &HostConv| -> Result<FoldedConv, GpuError> {
+            Ok(FoldedConv {
+                weight: Tensor::from_f32(gpu, &c.shape, &c.weight)?,
+                bias: Tensor::from_f32(gpu, &[c.bias.len()], &c.bias)?,
+            })
         };
+        let blocks = w
+            .blocks
+            .iter()
+            .map(|b| {
+                Ok(MbConv {
+                    expand: b.expand.as_ref().map(up).transpose()?,
+                    depthwise: up(&b.depthwise)?,
+                    stride: b.stride,
+                    project: up(&b.project)?,
+                    residual: b.residual,
+                })
+            })
+            .collect::<Result<Vec<_>, GpuError>>()?;
         Ok(Self {
             gpu: gpu.clone(),
-            stem,
+            stem: up(&w.stem)?,
             blocks,
-            head,
-            fc,
+            head: up(&w.head)?,
+            fc: up(&w.fc)?,
         })
     }
 
