@@ -1,0 +1,34 @@
+//! `cargo bench --bench navagent`: steps/s of the full agent (SmolLM2-135M Q4_1 decisions) on
+//! the embedded Map2seq sample at batch 1 and batch 8, in one process on one adapter, with the
+//! time per stage and device memory per live episode.
+use std::time::Instant;
+
+use navagent_gpu::agent::{NavAgent, NavAgentConfig};
+use navagent_gpu::gpu::{AdapterChoice, Gpu};
+use navagent_gpu::model::llama::{Llama, LoadOptions};
+use navagent_gpu::nav::sample::map2seq_sample;
+use navagent_gpu::nav::{run_episodes, Agent, SchedulerConfig};
+
+fn main() {
+    let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/cache/SmolLM2-135M-Instruct-Q4_1.gguf");
+    assert!(model.exists(), "{} is missing: run `bash weights/fetch_smollm2.sh`", model.display());
+    let gpu = Gpu::new(&AdapterChoice::from_env()).unwrap_or_else(|e| panic!("{e}"));
+    let llm = Llama::load(gpu.clone(), &model, &LoadOptions::default()).unwrap();
+    let episodes: usize = std::env::var("NAVAGENT_BENCH_EPISODES").ok().and_then(|s| s.parse().ok()).unwrap_or(8);
+    println!("adapter: {} ({:?}); {episodes} Map2seq sample episodes", gpu.info.name, gpu.info.backend);
+    let mut rates = Vec::new();
+    for batch in [1usize, 8] {
+        let mut data = map2seq_sample();
+        data.truncate(episodes);
+        let config = NavAgentConfig { batch_capacity: batch, max_context: 1024, adapter: None };
+        let mut agent = NavAgent::new(&llm, config).unwrap();
+        let t0 = Instant::now();
+        let summary = run_episodes(&data, &mut agent, &SchedulerConfig { batch_size: batch, progress: false }).unwrap();
+        let secs = t0.elapsed().as_secs_f64();
+        let rate = summary.steps as f64 / secs;
+        println!("batch {batch}: {} steps in {secs:.1} s = {rate:.2} steps/s; TC {:.1}", summary.steps, summary.aggregate.tc);
+        println!("{}", agent.report().unwrap_or_default());
+        rates.push(rate);
+    }
+    println!("batch 8 / batch 1 = {:.2}x", rates[1] / rates[0]);
+}
