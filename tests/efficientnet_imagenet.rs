@@ -130,10 +130,11 @@ fn logits_and_region_features_match_the_reference() {
     let (case, img) = &photos[0];
     assert_eq!(case["name"], "astronaut.png");
     let x = m.upload(std::slice::from_ref(img)).unwrap();
-    let (regions, pooled, logits) = gpu
+    let (regions, region_logits, pooled, logits) = gpu
         .record(|rec| {
             let out = m.forward(rec, &x)?;
-            Ok((out.regions()?, out.pooled, out.logits))
+            let region_logits = m.region_logits(rec, &out)?;
+            Ok((out.regions()?, region_logits, out.pooled, out.logits))
         })
         .unwrap();
     assert_eq!(
@@ -153,6 +154,20 @@ fn logits_and_region_features_match_the_reference() {
         &format!("{name} region 48"),
         &r[48 * 1280..48 * 1280 + 8],
         &json_f64(case, "region_48_first8"),
+        FEATURE_TOL,
+    );
+    assert_eq!(region_logits.shape(), &[1, 49, 1000]);
+    let rl = region_logits.read_f32(&gpu).unwrap();
+    let want_top = json_usize(case, "region_logits_0_top5");
+    assert_eq!(
+        top_k(&rl[..1000], 1)[0].0,
+        want_top[0],
+        "{name}: region 0's top class"
+    );
+    assert_close(
+        &format!("{name} region 48 logits"),
+        &rl[48 * 1000..48 * 1000 + 8],
+        &json_f64(case, "region_logits_48_first8"),
         FEATURE_TOL,
     );
     let p = pooled.read_f32(&gpu).unwrap();

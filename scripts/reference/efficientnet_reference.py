@@ -7,6 +7,8 @@ writes tests/fixtures/efficientnet_reference.json with top-5 indices and probabi
 first logits and the pooled-feature checksum per photo.
 
     weights/fetch_efficientnet.sh
+    python3 scripts/reference/efficientnet_reference.py --tiny-pth \
+        > tests/fixtures/efficientnet_pth_tiny.json   # small checkpoints for the reader tests
     python3 scripts/reference/efficientnet_reference.py \
         weights/cache/efficientnet/efficientnet-lite0-57934424.pth \
         weights/cache/efficientnet/images > tests/fixtures/efficientnet_reference.json
@@ -238,7 +240,126 @@ def forward(sd, x):
     return fmap, pooled, logits
 
 
+# ---------------------------------------------------------------- tiny checkpoints
+def tiny_checkpoints():
+    """Two small checkpoints in the layouts torch.save writes, made with Python's own pickle
+    (stand-in torch modules so GLOBAL references resolve): the legacy stream format and the
+    zip format. Tensors cover channels-last and transposed strides, a storage offset into a
+    shared storage, f16, and an int64 scalar. Returns the fixture document."""
+    import collections
+    import io
+    import types
+    import zipfile
+
+    torch = types.ModuleType("torch")
+    utils = types.ModuleType("torch._utils")
+
+    def _rebuild_tensor_v2(*args):
+        raise AssertionError("never called when writing")
+
+    _rebuild_tensor_v2.__module__ = "torch._utils"
+    _rebuild_tensor_v2.__qualname__ = "_rebuild_tensor_v2"
+    utils._rebuild_tensor_v2 = _rebuild_tensor_v2
+    storage_types = {}
+    for name in ("FloatStorage", "HalfStorage", "LongStorage"):
+        cls = type(name, (), {})
+        cls.__module__ = "torch"
+        setattr(torch, name, cls)
+        storage_types[name] = cls
+    torch._utils = utils
+    sys.modules["torch"], sys.modules["torch._utils"] = torch, utils
+
+    class Storage:
+        def __init__(self, key, kind, values):
+            self.key, self.kind, self.values = key, kind, values
+
+    class Tensor:
+        def __init__(self, storage, offset, size, stride):
+            self.storage, self.offset, self.size, self.stride = storage, offset, size, stride
+
+        def __reduce__(self):
+            return (_rebuild_tensor_v2,
+                    (self.storage, self.offset, self.size, self.stride, False, collections.OrderedDict()))
+
+    np_dtype = {"FloatStorage": "<f4", "HalfStorage": "<f2", "LongStorage": "<i8"}
+    rng = np.random.default_rng(5)
+    storages = {
+        "11": Storage("11", "FloatStorage", rng.uniform(-1, 1, 24).astype("<f4")),
+        "7": Storage("7", "FloatStorage", rng.uniform(-1, 1, 10).astype("<f4")),
+        "3": Storage("3", "HalfStorage", rng.uniform(-1, 1, 4).astype("<f2")),
+        "5": Storage("5", "LongStorage", np.array([1234567], dtype="<i8")),
+        "9": Storage("9", "FloatStorage", rng.uniform(-1, 1, 12).astype("<f4")),
+    }
+    tensors = collections.OrderedDict([
+        ("conv.weight", Tensor(storages["11"], 0, (2, 3, 2, 2), (1, 2, 12, 6))),  # channels-last
+        ("conv.bias", Tensor(storages["7"], 3, (5,), (1,))),                      # offset 3
+        ("conv.bias_head", Tensor(storages["7"], 0, (2,), (1,))),                 # same storage
+        ("half.weight", Tensor(storages["3"], 0, (2, 2), (2, 1))),
+        ("bn.num_batches_tracked", Tensor(storages["5"], 0, (), ())),
+        ("fc.weight", Tensor(storages["9"], 0, (3, 4), (1, 3))),                  # transposed
+    ])
+    tensors._metadata = {"": {"version": 1}}  # torch sets this; pickled through BUILD
+
+    def pickle_state(legacy):
+        class P(pickle.Pickler):
+            def persistent_id(self, obj):
+                if isinstance(obj, Storage):
+                    pid = ("storage", storage_types[obj.kind], obj.key, "cpu", len(obj.values))
+                    return pid + (None,) if legacy else pid
+                return None
+        buf = io.BytesIO()
+        P(buf, protocol=2).dump(tensors)
+        return buf.getvalue()
+
+    legacy = io.BytesIO()
+    for header in (0x1950A86A20F9469CFC6C, 1001,
+                   {"protocol_version": 1001, "little_endian": True,
+                    "type_sizes": {"short": 2, "int": 4, "long": 4}}):
+        pickle.dump(header, legacy, protocol=2)
+    legacy.write(pickle_state(True))
+    keys = sorted(storages)
+    pickle.dump(keys, legacy, protocol=2)
+    for k in keys:
+        legacy.write(struct.pack("<q", len(storages[k].values)))
+        legacy.write(storages[k].values.tobytes())
+
+    archive = io.BytesIO()
+    with zipfile.ZipFile(archive, "w", zipfile.ZIP_STORED) as z:
+        z.writestr("tiny/data.pkl", pickle_state(False))
+        for k in keys:
+            z.writestr(f"tiny/data/{k}", storages[k].values.tobytes())
+        z.writestr("tiny/version", "3\n")
+    del sys.modules["torch"], sys.modules["torch._utils"]
+
+    expected = []
+    for name, t in tensors.items():
+        flat = np.asarray(t.storage.values, dtype=np_dtype[t.storage.kind])
+        item = flat.dtype.itemsize
+        arr = np.lib.stride_tricks.as_strided(flat[t.offset:], shape=t.size,
+                                              strides=[st * item for st in t.stride])
+        expected.append({"kind": "tensor", "name": name, "shape": list(t.size),
+                         "values": [float(v) for v in np.asarray(arr, dtype=np.float64).ravel()]})
+    return {
+        "made_by": {
+            "script": "scripts/reference/efficientnet_reference.py --tiny-pth",
+            "command": "python3 scripts/reference/efficientnet_reference.py --tiny-pth "
+                       "> tests/fixtures/efficientnet_pth_tiny.json",
+            "python": sys.version.split()[0],
+            "numpy": np.__version__,
+            "how": "Python's pickle (protocol 2) and zipfile writing torch.save's legacy and "
+                   "zip layouts; expected values via numpy as_strided",
+        },
+        "legacy_hex": legacy.getvalue().hex(),
+        "zip_hex": archive.getvalue().hex(),
+        "cases": expected,
+    }
+
+
 def main():
+    if sys.argv[1:] == ["--tiny-pth"]:
+        json.dump(tiny_checkpoints(), sys.stdout, indent=1)
+        print()
+        return
     pth, image_dir = sys.argv[1], sys.argv[2]
     sd = load_pth(pth)
     classes = open(os.path.join(os.path.dirname(__file__), "../../src/model/imagenet_classes.txt")).read().splitlines()
@@ -261,6 +382,9 @@ def main():
             "region_0_first8": [float(v) for v in fmap[0, 0, :8]],
             "region_48_first8": [float(v) for v in fmap[6, 6, :8]],
             "pooled_first8": [float(v) for v in pooled[:8]],
+            # The classifier on single cells (zero-shot region scoring): cells 0 and 48.
+            "region_logits_0_top5": [int(i) for i in np.argsort(-(sd["_fc.weight"] @ fmap[0, 0] + sd["_fc.bias"]))[:5]],
+            "region_logits_48_first8": [float(v) for v in (sd["_fc.weight"] @ fmap[6, 6] + sd["_fc.bias"])[:8]],
         })
         print(f"{name}: " + ", ".join(f"{classes[i]} {probs[i]:.4f}" for i in top), file=sys.stderr)
     doc = {

@@ -175,6 +175,18 @@ impl EfficientNetLite0 {
         })
     }
 
+    /// The ImageNet classifier applied to every region (cell) of the feature map instead of
+    /// their average: logits [n, cells, 1000], for zero-shot region scoring.
+    pub fn region_logits(
+        &self,
+        rec: &mut Recorder,
+        out: &EfficientNetOutput,
+    ) -> Result<Tensor, GpuError> {
+        let regions = out.regions()?;
+        let fc = (&self.fc.weight, Some(&self.fc.bias));
+        matmul(rec, &regions, fc.0, fc.1, MatmulOptions::default())
+    }
+
     /// Upload preprocessed images ([224, 224, 3] each, from [`preprocess`]) as one batch.
     pub fn upload(&self, images: &[Vec<f32>]) -> Result<Tensor, GpuError> {
         let s = INPUT_SIZE;
