@@ -114,6 +114,21 @@ fn token_ids_equal_the_reference_wordpiece() {
             c.text
         );
     }
+    // Numbers, symbols, accents, CJK and control characters (tokenizer-only fixture cases).
+    let path =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/minilm_reference.json");
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let extra = doc["tokenizer_cases"].as_array().expect("tokenizer_cases");
+    assert!(extra.len() >= 5);
+    for c in extra {
+        let text = c["text"].as_str().unwrap();
+        let want: Vec<u32> = json_usize(c, "token_ids")
+            .into_iter()
+            .map(|v| v as u32)
+            .collect();
+        assert_eq!(tok.encode(text).unwrap(), want, "token ids of {text:?}");
+    }
 }
 
 #[test]

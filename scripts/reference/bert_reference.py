@@ -40,6 +40,15 @@ SENTENCES = [
     "before the green awning of the deli on the corner.",
 ]
 
+# Tokenizer-only cases: numbers, symbols, accents in other scripts, CJK, control characters.
+TOKENIZER_ONLY = [
+    "Head to 5th Ave. & W 42nd St., then go 200m north.",
+    "Unter den Linden: naïve façade, Ångström Straße",
+    "中央公园 north gate",
+    "tab\tand\nnewline\u200bzero-width",
+    "don't stop... ok?! $5 #1 @corner ~maybe",
+]
+
 
 # ---------------------------------------------------------------- tokenizer (BERT uncased)
 def is_whitespace(ch):
@@ -49,7 +58,7 @@ def is_whitespace(ch):
 def is_control(ch):
     if ch in "\t\n\r":
         return False
-    return unicodedata.category(ch) in ("Cc", "Cf")
+    return unicodedata.category(ch).startswith("C")
 
 
 def is_punctuation(ch):
@@ -249,6 +258,7 @@ def main():
         },
         "hidden_size": cfg["hidden_size"],
         "cases": cases,
+        "tokenizer_cases": [{"text": t, "token_ids": tokenize(t, vocab)} for t in TOKENIZER_ONLY],
     }
     OUT.write_text(json.dumps(doc, indent=1) + "\n")
     print(f"wrote {OUT}")
