@@ -47,6 +47,7 @@ fn model() -> &'static EfficientNetLite0 {
 }
 
 fn photos() -> Vec<(serde_json::Value, Vec<f32>)> {
+    weights_path(); // fails with the fetch instruction when the cache is empty
     fixture_cases("efficientnet_reference.json", "photo")
         .into_iter()
         .map(|case| {
