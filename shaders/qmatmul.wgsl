@@ -1,32 +1,39 @@
 // y = x · Wᵀ (+ residual) with W [n, k] stored in 32-element blocks along k and dequantized
 // inside the kernel: Q8_0, Q4_0, Q4_1 (the device layout of gpu::DType: a quant plane of
 // QV vec4<u32> per block, then one scale word per block), or plain f32 / f16 rows read the
-// same way. Strict f32: weights are expanded to f32 and every product and sum is f32; the
-// activations x are never quantized (llama.cpp's 8-bit activations move logits by 0.2-0.5).
+// same way (QV = 8 / 4). Strict f32: weights are expanded to f32 and every product and sum is
+// f32; the activations x are never quantized (llama.cpp's 8-bit activations move logits by
+// 0.2-0.5).
 //
 // One invocation owns COLS = 4 consecutive rows of W (output columns) and ROWS rows of x. Per
-// block it issues COLS·(QV + 1) weight loads and ROWS·8 vec4 loads of x, all 16-byte wide:
-// on lavapipe the cost follows load instructions, so a block is read once per invocation and
-// reused for all ROWS rows of x (a batch of 8 decode rows costs little more than one).
-//   qmatmul       – out[r, c] = Σ_k x[r, k] W[c, k] (+ residual[r, c])
-//   with swiglu   – W's rows are interleaved (gate_i, up_i) = (2i, 2i+1) and
-//                   out[r, i] = silu(gate) · up: the MLP's gate, up and SwiGLU in one dispatch.
-// has_residual: 0 none; 1 residual [m, out] added to the output; 2 (swiglu only) addend
-// [m, n] added to gate and up before the SwiGLU (an unmerged LoRA update of gate/up).
+// block it issues 4·(QV + 1) weight loads and ROWS·8 vec4 loads of x, all 16 bytes wide; on
+// lavapipe the cost follows load instructions, so a block is read once per invocation and
+// reused for all ROWS rows of x (a batch of 8 decode rows costs little more than one). The
+// launcher unrolls the block loop body (BLOCK_BODY: no private arrays, which lavapipe
+// would keep in memory).
+//
+// Options folded in to save dispatches:
+//   fuse_norm   – x is RMS-normalised on the fly: y = rsqrt(mean(x²) + eps) · (x ⊙ g) · Wᵀ,
+//                 Σx² is gathered from the same loads (every invocation reads whole rows);
+//   swiglu      – W's rows are interleaved (gate_i, up_i) = (2i, 2i+1) and
+//                 out[r, i] = silu(gate) · up (the MLP's gate, up and SwiGLU in one dispatch);
+//   has_residual: 0 none; 1 residual [m, out] added to the output; 2 (swiglu only) addend
+//                 [m, n] added to gate and up before the SwiGLU (an unmerged LoRA update).
 struct Params {
     m: u32, n: u32, k: u32, nb: u32,
-    scale_base: u32, has_residual: u32, swiglu: u32, _pad: u32,
+    scale_base: u32, has_residual: u32, swiglu: u32, fuse_norm: u32,
+    eps: f32, _pad0: u32, _pad1: u32, _pad2: u32,
 }
 
 const COLS: u32 = 4u;
 const ROWS: u32 = {{ROWS}}u;
-const QV: u32 = {{QV}}u;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> w: array<vec4<u32>>;
 @group(0) @binding(3) var<storage, read> residual: array<f32>;
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;
+@group(0) @binding(5) var<storage, read> norm_w: array<vec4<f32>>;
 
 fn scale_word(b: u32) -> u32 {
     let i = p.scale_base + b;
@@ -44,11 +51,52 @@ fn i8x4(q: u32) -> vec4<f32> {
     return vec4<f32>(bitcast<vec4<i32>>(vec4<u32>(q) << vec4<u32>(24u, 16u, 8u, 0u)) >> vec4<u32>(24u));
 }
 
-// Dot of one weight block (quants q, scale word s) with 32 values of x (xs, their sum xsum).
-fn block_dot(q: array<vec4<u32>, QV>, s: u32, xs: array<vec4<f32>, 8>, xsum: f32) -> f32 {
-    var qq = q;
-    var xv = xs;
+// Dot of one weight block (quant words q*, scale word s) with 32 values of x (x0..x7, their
+// sum xsum, which Q4_0/Q4_1 need for the offset term).
+fn block_dot({{BLOCK_DOT_PARAMS}}, s: u32, x0: vec4<f32>, x1: vec4<f32>, x2: vec4<f32>, x3: vec4<f32>,
+             x4: vec4<f32>, x5: vec4<f32>, x6: vec4<f32>, x7: vec4<f32>, xsum: f32) -> f32 {
     {{BLOCK_DOT}}
+}
+
+// Write the 4 outputs of row `row` (nothing past m or n), applying norm scale and epilogue.
+fn finish(row: u32, c0: u32, acc_in: vec4<f32>, ss: f32) {
+    if (row >= p.m) {
+        return;
+    }
+    var acc = acc_in;
+    if (p.fuse_norm != 0u) {
+        acc = acc * inverseSqrt(ss / f32(p.k) + p.eps);
+    }
+    if (p.swiglu == 0u) {
+        for (var c = 0u; c < COLS; c = c + 1u) {
+            let col = c0 + c;
+            if (col < p.n) {
+                var v = acc[c];
+                if (p.has_residual == 1u) {
+                    v = v + residual[row * p.n + col];
+                }
+                y[row * p.n + col] = v;
+            }
+        }
+    } else {
+        let half_n = p.n / 2u;
+        for (var c = 0u; c < COLS; c = c + 2u) {
+            let col = c0 + c;
+            if (col + 1u < p.n) {
+                var g = acc[c];
+                var u = acc[c + 1u];
+                if (p.has_residual == 2u) {
+                    g = g + residual[row * p.n + col];
+                    u = u + residual[row * p.n + col + 1u];
+                }
+                var v = g / (1.0 + exp(-g)) * u;
+                if (p.has_residual == 1u) {
+                    v = v + residual[row * half_n + col / 2u];
+                }
+                y[row * half_n + col / 2u] = v;
+            }
+        }
+    }
 }
 
 @compute @workgroup_size(64, 1, 1)
@@ -59,74 +107,87 @@ fn qmatmul(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) 
         return;
     }
     let k4 = p.k / 4u;
-    var wrow: array<u32, COLS>;
-    for (var c = 0u; c < COLS; c = c + 1u) {
-        wrow[c] = min(c0 + c, p.n - 1u) * p.nb;
-    }
-    var xrow: array<u32, ROWS>;
-    for (var r = 0u; r < ROWS; r = r + 1u) {
-        xrow[r] = min(r0 + r, p.m - 1u) * k4;
-    }
-    var acc: array<vec4<f32>, ROWS>;
+    {{SETUP}}
     for (var j = 0u; j < p.nb; j = j + 1u) {
-        var q: array<array<vec4<u32>, QV>, COLS>;
-        var s: array<u32, COLS>;
-        for (var c = 0u; c < COLS; c = c + 1u) {
-            let b = wrow[c] + j;
-            for (var t = 0u; t < QV; t = t + 1u) {
-                q[c][t] = w[b * QV + t];
-            }
-            s[c] = {{SCALE_LOAD}};
-        }
-        for (var r = 0u; r < ROWS; r = r + 1u) {
-            var xs: array<vec4<f32>, 8>;
-            var xsum4 = vec4<f32>(0.0);
-            for (var t = 0u; t < 8u; t = t + 1u) {
-                xs[t] = x[xrow[r] + j * 8u + t];
-                xsum4 = xsum4 + xs[t];
-            }
-            let xsum = dot(xsum4, vec4<f32>(1.0));
-            var part = vec4<f32>(0.0);
-            for (var c = 0u; c < COLS; c = c + 1u) {
-                part[c] = block_dot(q[c], s[c], xs, xsum);
-            }
-            acc[r] = acc[r] + part;
-        }
+        {{BLOCK_BODY}}
     }
-    for (var r = 0u; r < ROWS; r = r + 1u) {
-        let row = r0 + r;
-        if (row >= p.m) {
-            break;
-        }
-        if (p.swiglu == 0u) {
-            for (var c = 0u; c < COLS; c = c + 1u) {
-                let col = c0 + c;
-                if (col < p.n) {
-                    var v = acc[r][c];
-                    if (p.has_residual != 0u) {
-                        v = v + residual[row * p.n + col];
-                    }
-                    y[row * p.n + col] = v;
-                }
-            }
-        } else {
-            let half_n = p.n / 2u;
-            for (var c = 0u; c < COLS; c = c + 2u) {
-                let col = c0 + c;
-                if (col + 1u < p.n) {
-                    var g = acc[r][c];
-                    var u = acc[r][c + 1u];
-                    if (p.has_residual == 2u) {
-                        g = g + residual[row * p.n + col];
-                        u = u + residual[row * p.n + col + 1u];
-                    }
-                    var v = g / (1.0 + exp(-g)) * u;
-                    if (p.has_residual == 1u) {
-                        v = v + residual[row * half_n + col / 2u];
-                    }
-                    y[row * half_n + col / 2u] = v;
-                }
-            }
-        }
+    {{FINISH}}
+}
+
+// ---------------------------------------------------------------------------------------
+// qkv_rope_scatter: the LLaMA attention glue after one fused QKV projection. qkv is
+// [batch * t, (H + 2 KV) · D] (q heads, then k heads, then v heads per row). Writes q with RoPE
+// to q_out [batch * t, H, D], and for the first n_rows of each sequence k with RoPE and v into
+// the KV cache [batch, max_len, KV, D] at rows old_len.. (seq_rows[b] = (old_len, n_rows)).
+// Angles as shaders/rope.wgsl: pos · theta^(-2i / D), range-reduced before sin/cos.
+// One invocation per (row, head, pair).
+struct RopeParams {
+    total: u32, t: u32, n_heads: u32, n_kv: u32,
+    head_dim: u32, max_len: u32, half_split: u32, log2_theta: f32,
+}
+
+@group(0) @binding(0) var<uniform> rp: RopeParams;
+@group(0) @binding(1) var<storage, read> qkv: array<f32>;
+@group(0) @binding(2) var<storage, read> seq_rows: array<u32>;
+@group(0) @binding(3) var<storage, read_write> q_out: array<f32>;
+@group(0) @binding(4) var<storage, read_write> k_cache: array<f32>;
+@group(0) @binding(5) var<storage, read_write> v_cache: array<f32>;
+
+const INV_TWO_PI: f32 = 0.15915494309189535;
+const TWO_PI_HI: f32 = 6.28125;
+const TWO_PI_LO: f32 = 0.0019353071795864769;
+
+fn reduce_angle(a: f32) -> f32 {
+    let kk = round(a * INV_TWO_PI);
+    return (a - kk * TWO_PI_HI) - kk * TWO_PI_LO;
+}
+
+@compute @workgroup_size(64, 1, 1)
+fn qkv_rope_scatter(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                    @builtin(local_invocation_id) lid: vec3<u32>) {
+    let id = (wid.x + wid.y * nwg.x) * 64u + lid.x;
+    if (id >= rp.total) {
+        return;
+    }
+    let d = rp.head_dim;
+    let pairs = d / 2u;
+    let heads = rp.n_heads + 2u * rp.n_kv;
+    let i = id % pairs;
+    let head = (id / pairs) % heads;
+    let row = id / (pairs * heads);
+    let b = row / rp.t;
+    let ti = row % rp.t;
+    let old_len = seq_rows[2u * b];
+    var ia = 2u * i;
+    var ib = ia + 1u;
+    if (rp.half_split != 0u) {
+        ia = i;
+        ib = i + pairs;
+    }
+    let src = row * heads * d + head * d;
+    let xa = qkv[src + ia];
+    let xb = qkv[src + ib];
+    let inv_freq = exp2(-f32(2u * i) / f32(d) * rp.log2_theta);
+    let angle = reduce_angle(f32(old_len + ti) * inv_freq);
+    let c = cos(angle);
+    let s = sin(angle);
+    if (head < rp.n_heads) {
+        let dst = (row * rp.n_heads + head) * d;
+        q_out[dst + ia] = xa * c - xb * s;
+        q_out[dst + ib] = xb * c + xa * s;
+        return;
+    }
+    if (ti >= seq_rows[2u * b + 1u]) {
+        return;
+    }
+    let cache_row = b * rp.max_len + old_len + ti;
+    if (head < rp.n_heads + rp.n_kv) {
+        let dst = (cache_row * rp.n_kv + head - rp.n_heads) * d;
+        k_cache[dst + ia] = xa * c - xb * s;
+        k_cache[dst + ib] = xb * c + xa * s;
+    } else {
+        let dst = (cache_row * rp.n_kv + head - rp.n_heads - rp.n_kv) * d;
+        v_cache[dst + ia] = xa;
+        v_cache[dst + ib] = xb;
     }
 }

@@ -3,15 +3,19 @@
 //! the kernel. Arithmetic is strict f32 (weights expanded to f32, f32 accumulation); the
 //! activations are not quantized, unlike llama.cpp's 8-bit activation path.
 //!
-//! The `swiglu` option reads W as interleaved gate/up rows (`2i` = gate_i, `2i + 1` = up_i,
-//! see [`interleave_rows`]) and returns silu(gate) · up, `[.., n / 2]`.
+//! Options that save dispatches: an RMSNorm of x fused in front ([`QMatmulOptions::norm`]), a
+//! residual added behind, and `swiglu`, which reads W as interleaved gate/up rows (`2i` =
+//! gate_i, `2i + 1` = up_i, see [`interleave_rows`]) and returns silu(gate) · up, `[.., n / 2]`.
+//! [`qkv_rope_scatter`] is the attention glue after a fused QKV projection.
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
 use crate::gpu::tensor::QUANT_BLOCK;
-use crate::gpu::{Access, DType, KernelSpec, Recorder, Tensor};
+use crate::gpu::{grid_1d, Access, DType, KernelSpec, Recorder, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/qmatmul.wgsl");
 const KERNEL: &str = "qmatmul";
+/// Output columns (rows of W) per invocation; the shader's COLS.
+const COLS: usize = 4;
 
 #[derive(Clone, Copy, Debug, Default)]
 pub struct QMatmulOptions<'a> {
@@ -22,6 +26,8 @@ pub struct QMatmulOptions<'a> {
     /// With `swiglu`: f32 `[.., n]` (interleaved like W's rows) added to gate and up before
     /// the SwiGLU, e.g. an unmerged LoRA update. Excludes `residual`.
     pub pre_swiglu: Option<&'a Tensor>,
+    /// RMS-normalise x first with this f32 `[k]` weight and epsilon (LLaMA's RMSNorm).
+    pub norm: Option<(&'a Tensor, f32)>,
 }
 
 #[repr(C)]
@@ -34,36 +40,127 @@ struct QMatmulParams {
     scale_base: u32,
     has_residual: u32,
     swiglu: u32,
-    _pad: u32,
+    fuse_norm: u32,
+    eps: f32,
+    _pad: [u32; 3],
 }
 
-/// (vec4 words per block, WGSL that loads the scale, WGSL body of block_dot).
-fn dtype_code(dtype: DType) -> (u32, &'static str, &'static str) {
+/// vec4<u32> words of one 32-element block of W.
+fn block_vec4s(dtype: DType) -> usize {
     match dtype {
-        DType::Q4_1 => (1, "scale_word(b)", concat!(
-            "var a = 0.0;\n    for (var t = 0u; t < 4u; t = t + 1u) {\n        a = a + dot(nib_lo(qq[0][t]), xv[t]) + dot(nib_hi(qq[0][t]), xv[t + 4u]);\n    }\n",
-            "    let dm = unpack2x16float(s);\n    return dm.x * a + dm.y * xsum;")),
-        DType::Q4_0 => (1, "scale_word(b)", concat!(
-            "var a = 0.0;\n    for (var t = 0u; t < 4u; t = t + 1u) {\n        a = a + dot(nib_lo(qq[0][t]), xv[t]) + dot(nib_hi(qq[0][t]), xv[t + 4u]);\n    }\n",
-            "    return bitcast<f32>(s) * (a - 8.0 * xsum);")),
-        DType::Q8_0 => (2, "scale_word(b)", "var a = 0.0;
-    for (var t = 0u; t < 4u; t = t + 1u) {
-        a = a + dot(i8x4(qq[0][t]), xv[t]) + dot(i8x4(qq[1][t]), xv[t + 4u]);
+        DType::Q8_0 => 2,
+        DType::Q4_0 | DType::Q4_1 => 1,
+        DType::F16 => 4,
+        _ => 8,
     }
-    return bitcast<f32>(s) * a;"),
-        DType::F16 => (4, "0u", "var a = 0.0;
-    for (var t = 0u; t < 8u; t = t + 1u) {
-        let v = qq[t >> 1u];
-        let i = (t & 1u) * 2u;
-        a = a + dot(vec4<f32>(unpack2x16float(v[i]), unpack2x16float(v[i + 1u])), xv[t]);
+}
+
+/// The body of `block_dot` for W's dtype (parameters q0.., s, x0..x7, xsum).
+fn block_dot(dtype: DType) -> String {
+    const C: [&str; 4] = ["x", "y", "z", "w"];
+    let terms: Vec<String> = match dtype {
+        DType::Q4_0 | DType::Q4_1 => (0..8)
+            .map(|t| {
+                format!(
+                    "dot(nib_{}(q0.{}), x{t})",
+                    if t < 4 { "lo" } else { "hi" },
+                    C[t % 4]
+                )
+            })
+            .collect(),
+        DType::Q8_0 => (0..8)
+            .map(|t| format!("dot(i8x4(q{}.{}), x{t})", t / 4, C[t % 4]))
+            .collect(),
+        DType::F16 => (0..8)
+            .map(|t| {
+                let (v, c) = (t / 2, (t % 2) * 2);
+                format!(
+                    "dot(vec4<f32>(unpack2x16float(q{v}.{}), unpack2x16float(q{v}.{})), x{t})",
+                    C[c],
+                    C[c + 1]
+                )
+            })
+            .collect(),
+        _ => (0..8)
+            .map(|t| format!("dot(bitcast<vec4<f32>>(q{t}), x{t})"))
+            .collect(),
+    };
+    let ret = match dtype {
+        DType::Q4_1 => "let dm = unpack2x16float(s);\n    return dm.x * a + dm.y * xsum;",
+        DType::Q4_0 => "return bitcast<f32>(s) * (a - 8.0 * xsum);",
+        DType::Q8_0 => "return bitcast<f32>(s) * a;",
+        _ => "return a;",
+    };
+    format!("let a = {};\n    {ret}", terms.join("\n        + "))
+}
+
+/// The unrolled per-block code and its setup/finish for `rows` rows of x.
+fn unrolled(dtype: DType, rows: usize, fuse_norm: bool) -> [(&'static str, String); 5] {
+    let qv = block_vec4s(dtype);
+    let mut setup = String::new();
+    let mut body = String::new();
+    let mut finish = String::new();
+    for c in 0..COLS {
+        setup += &format!("let wrow{c} = min(c0 + {c}u, p.n - 1u) * p.nb;\n    ");
+        body += &format!("let b{c} = wrow{c} + j;\n        ");
+        for t in 0..qv {
+            body += &format!("let q{c}_{t} = w[b{c} * {qv}u + {t}u];\n        ");
+        }
+        let s = if dtype.is_quantized() {
+            format!("scale_word(b{c})")
+        } else {
+            "0u".into()
+        };
+        body += &format!("let s{c} = {s};\n        ");
     }
-    return a;"),
-        _ => (8, "0u", "var a = 0.0;
-    for (var t = 0u; t < 8u; t = t + 1u) {
-        a = a + dot(bitcast<vec4<f32>>(qq[t]), xv[t]);
+    if fuse_norm {
+        for t in 0..8 {
+            body += &format!("let g{t} = norm_w[j * 8u + {t}u];\n        ");
+        }
     }
-    return a;"),
+    for r in 0..rows {
+        setup += &format!(
+            "let xrow{r} = min(r0 + {r}u, p.m - 1u) * k4;\n    var acc{r} = vec4<f32>(0.0);\n    var ss{r} = 0.0;\n    "
+        );
+        body += &format!("let xb{r} = xrow{r} + j * 8u;\n        ");
+        for t in 0..8 {
+            if fuse_norm {
+                body += &format!(
+                    "let xr{r}_{t} = x[xb{r} + {t}u];\n        ss{r} = ss{r} + dot(xr{r}_{t}, xr{r}_{t});\n        let x{r}_{t} = xr{r}_{t} * g{t};\n        "
+                );
+            } else {
+                body += &format!("let x{r}_{t} = x[xb{r} + {t}u];\n        ");
+            }
+        }
+        let xs: Vec<String> = (0..8).map(|t| format!("x{r}_{t}")).collect();
+        body += &format!(
+            "let xs{r} = dot({}, vec4<f32>(1.0));\n        ",
+            xs.join(" + ")
+        );
+        let dots: Vec<String> = (0..COLS)
+            .map(|c| {
+                let qs: Vec<String> = (0..qv).map(|t| format!("q{c}_{t}")).collect();
+                format!(
+                    "block_dot({}, s{c}, {}, xs{r})",
+                    qs.join(", "),
+                    xs.join(", ")
+                )
+            })
+            .collect();
+        body += &format!(
+            "acc{r} = acc{r} + vec4<f32>({});\n        ",
+            dots.join(",\n            ")
+        );
+        finish += &format!("finish(r0 + {r}u, c0, acc{r}, ss{r});\n    ");
     }
+    let params: Vec<String> = (0..qv).map(|t| format!("q{t}: vec4<u32>")).collect();
+    [
+        ("SETUP", setup),
+        ("BLOCK_BODY", body),
+        ("FINISH", finish),
+        ("BLOCK_DOT_PARAMS", params.join(", ")),
+        ("BLOCK_DOT", block_dot(dtype)),
+    ]
 }
 
 /// x f32 `[.., k]`; W `[n, k]` in Q8_0/Q4_0/Q4_1/F32/F16 with k a multiple of 32. Returns
@@ -112,53 +209,161 @@ pub fn qmatmul(
             || format!("pre_swiglu needs swiglu, no residual and f32 [{m}, {n}], got {a:?}"),
         )?;
     }
+    if let Some((g, _)) = opts.norm {
+        guard(g.dtype() == DType::F32 && g.numel() == k, KERNEL, || {
+            format!("norm weight must be f32 [{k}], got {g:?}")
+        })?;
+    }
     let nb = k / QUANT_BLOCK;
     u32_of(n * k, KERNEL, "n*k")?;
     u32_of(m * k.max(n), KERNEL, "m*k")?;
-    let (qv, scale_load, block_dot) = dtype_code(w.dtype());
-    let rows = if m == 1 {
-        1
-    } else if m <= 4 {
-        4
-    } else {
-        8
+    let qv = block_vec4s(w.dtype());
+    let rows = match m {
+        1 => 1,
+        2..=4 => 4,
+        _ => 8,
     };
     let params = QMatmulParams {
         m: m as u32,
         n: n as u32,
         k: k as u32,
         nb: nb as u32,
-        scale_base: (n * nb) as u32 * qv * 4,
+        scale_base: (n * nb * qv * 4) as u32,
         has_residual: if opts.pre_swiglu.is_some() {
             2
         } else {
             opts.residual.is_some() as u32
         },
         swiglu: opts.swiglu as u32,
-        _pad: 0,
+        fuse_norm: opts.norm.is_some() as u32,
+        eps: opts.norm.map_or(0.0, |(_, e)| e),
+        _pad: [0; 3],
     };
-    let defines = [
-        ("ROWS", rows.to_string()),
-        ("QV", qv.to_string()),
-        ("SCALE_LOAD", scale_load.to_string()),
-        ("BLOCK_DOT", block_dot.to_string()),
-    ];
+    let mut defines = vec![("ROWS", rows.to_string())];
+    defines.extend(unrolled(w.dtype(), rows, opts.norm.is_some()));
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
         entry: "qmatmul",
         defines: &defines,
-        bindings: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+        bindings: &[
+            Access::Read,
+            Access::Read,
+            Access::Read,
+            Access::ReadWrite,
+            Access::Read,
+        ],
     };
     let out = Tensor::empty(rec.gpu(), &out_shape, DType::F32)?;
     let residual = opts.residual.or(opts.pre_swiglu).unwrap_or(x);
+    let norm_w = opts.norm.map_or(x, |(g, _)| g);
     let groups = [
-        u32_of(n.div_ceil(64 * 4), KERNEL, "column groups")?,
+        u32_of(n.div_ceil(64 * COLS), KERNEL, "column groups")?,
         u32_of(m.div_ceil(rows), KERNEL, "row groups")?,
         1,
     ];
-    rec.dispatch(&spec, &params, &[x, w, residual, &out], groups)?;
+    rec.dispatch(&spec, &params, &[x, w, residual, &out, norm_w], groups)?;
     Ok(out)
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct RopeScatterParams {
+    total: u32,
+    t: u32,
+    n_heads: u32,
+    n_kv: u32,
+    head_dim: u32,
+    max_len: u32,
+    half_split: u32,
+    log2_theta: f32,
+}
+
+/// After a fused QKV projection `qkv` f32 `[batch * t, (H + 2 KV) · D]`: returns q with RoPE
+/// `[batch, t, H, D]` and writes k (with RoPE) and v of the first `seq_rows[b].1` rows of each
+/// sequence into `k_cache`/`v_cache` `[batch, max_len, KV, D]` at rows `seq_rows[b].0..`.
+/// `seq_rows` is u32 `[batch, 2]` = (cached length before this step, new rows). Positions are
+/// cached length + row, frequencies theta^(-2i / D) over the whole head.
+#[track_caller]
+#[allow(clippy::too_many_arguments)]
+pub fn qkv_rope_scatter(
+    rec: &mut Recorder,
+    qkv: &Tensor,
+    seq_rows: &Tensor,
+    k_cache: &Tensor,
+    v_cache: &Tensor,
+    n_heads: usize,
+    theta: f32,
+    half_split: bool,
+) -> GpuResult<Tensor> {
+    const K: &str = "qkv_rope_scatter";
+    guard(
+        k_cache.rank() == 4 && k_cache.shape() == v_cache.shape() && k_cache.dtype() == DType::F32,
+        K,
+        || {
+            format!("caches must be f32 [batch, max_len, kv, d] of one shape, got {k_cache:?}, {v_cache:?}")
+        },
+    )?;
+    let (batch, max_len, n_kv, d) = (
+        k_cache.dim(0),
+        k_cache.dim(1),
+        k_cache.dim(2),
+        k_cache.dim(3),
+    );
+    let width = (n_heads + 2 * n_kv) * d;
+    guard(
+        qkv.dtype() == DType::F32
+            && qkv.rank() == 2
+            && qkv.dim(1) == width
+            && qkv.dim(0) % batch == 0
+            && d % 2 == 0,
+        K,
+        || {
+            format!("qkv must be f32 [batch * t, (H + 2 KV) · D = {width}] for batch {batch}, got {qkv:?}")
+        },
+    )?;
+    guard(
+        seq_rows.dtype() == DType::U32 && seq_rows.shape() == [batch, 2],
+        K,
+        || format!("seq_rows must be u32 [{batch}, 2], got {seq_rows:?}"),
+    )?;
+    let t = qkv.dim(0) / batch;
+    let total = u32_of(qkv.dim(0) * (n_heads + 2 * n_kv) * d / 2, K, "pairs")?;
+    let params = RopeScatterParams {
+        total,
+        t: t as u32,
+        n_heads: n_heads as u32,
+        n_kv: n_kv as u32,
+        head_dim: d as u32,
+        max_len: max_len as u32,
+        half_split: half_split as u32,
+        log2_theta: (theta as f64).log2() as f32,
+    };
+    // The qmatmul placeholders are never used by this entry point; any text compiles.
+    let mut defines = vec![("ROWS", "1".to_string())];
+    defines.extend(unrolled(DType::Q4_1, 1, false));
+    let spec = KernelSpec {
+        family: KERNEL,
+        source: SOURCE,
+        entry: "qkv_rope_scatter",
+        defines: &defines,
+        bindings: &[
+            Access::Read,
+            Access::Read,
+            Access::ReadWrite,
+            Access::ReadWrite,
+            Access::ReadWrite,
+        ],
+    };
+    let q = Tensor::empty(rec.gpu(), &[batch, t, n_heads, d], DType::F32)?;
+    let groups = grid_1d(rec.gpu(), total.div_ceil(64));
+    rec.dispatch(
+        &spec,
+        &params,
+        &[qkv, seq_rows, &q, k_cache, v_cache],
+        groups,
+    )?;
+    Ok(q)
 }
 
 /// Rows of `gate` and `up` (`[n, row_bytes]` each, row-major, any element or block format)

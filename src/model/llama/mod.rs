@@ -19,14 +19,17 @@ use std::time::Instant;
 
 pub use config::LlamaConfig;
 pub use sampling::{log_softmax, Sampler, Sampling};
-use weights::{interleave, merge_into, module_shape, DeviceLora, LoraAdapterFile, Raw, Source};
+use weights::{
+    concat_rows, interleave, merge_into, module_shape, same_format, DeviceLora, LoraAdapterFile,
+    Raw, Source,
+};
 
 use crate::gpu::kernels::attention::{attention, seq_info, AttentionOptions};
 use crate::gpu::kernels::elementwise::add;
 use crate::gpu::kernels::matmul::{matmul, MatmulOptions};
 use crate::gpu::kernels::norm::rms_norm;
-use crate::gpu::kernels::qmatmul::{qmatmul, QMatmulOptions};
-use crate::gpu::kernels::rope::{rope, RopeOptions};
+use crate::gpu::kernels::qmatmul::{qkv_rope_scatter, qmatmul, QMatmulOptions};
+use crate::gpu::kernels::rope::RopeLayout;
 use crate::gpu::{DType, Gpu, Recorder, Tensor};
 use crate::model::error::{ModelError, ModelResult};
 use crate::model::loaders::gguf::{dequantize_ggml, GgmlType, GgufFile};
@@ -44,9 +47,8 @@ pub struct LoadOptions {
 
 struct Layer {
     attn_norm: Tensor,
-    wq: Tensor,
-    wk: Tensor,
-    wv: Tensor,
+    /// q, k and v rows stacked: one projection, then qkv_rope_scatter.
+    w_qkv: Tensor,
     wo: Tensor,
     ffn_norm: Tensor,
     /// gate and up rows interleaved, for qmatmul's fused SwiGLU.
@@ -56,9 +58,7 @@ struct Layer {
 
 #[derive(Default)]
 struct LayerLora {
-    q: Option<DeviceLora>,
-    k: Option<DeviceLora>,
-    v: Option<DeviceLora>,
+    qkv: Option<DeviceLora>,
     o: Option<DeviceLora>,
     gate_up: Option<DeviceLora>,
     down: Option<DeviceLora>,
@@ -275,40 +275,14 @@ impl Llama {
                     None => Ok(raw),
                 }
             };
-            let gate = proj("gate_proj")?;
-            let up = proj("up_proj")?;
-            let (gate, up) = match (&gate, &up) {
-                // Mixed formats (one merged to f32): interleave both as f32.
-                (Raw::F32 { .. }, Raw::Ggml { .. }) | (Raw::Ggml { .. }, Raw::F32 { .. }) => (
-                    Raw::F32 {
-                        shape: gate.shape().to_vec(),
-                        data: gate.to_f32(),
-                    },
-                    Raw::F32 {
-                        shape: up.shape().to_vec(),
-                        data: up.to_f32(),
-                    },
-                ),
-                (Raw::Ggml { ty: a, .. }, Raw::Ggml { ty: b, .. }) if a != b => (
-                    Raw::F32 {
-                        shape: gate.shape().to_vec(),
-                        data: gate.to_f32(),
-                    },
-                    Raw::F32 {
-                        shape: up.shape().to_vec(),
-                        data: up.to_f32(),
-                    },
-                ),
-                _ => (gate, up),
-            };
+            let gu = same_format(vec![proj("gate_proj")?, proj("up_proj")?]);
+            let qkv = same_format(vec![proj("q_proj")?, proj("k_proj")?, proj("v_proj")?]);
             layers.push(Layer {
                 attn_norm: norm(Some(l), "input_layernorm")?,
-                wq: proj("q_proj")?.upload(&gpu)?,
-                wk: proj("k_proj")?.upload(&gpu)?,
-                wv: proj("v_proj")?.upload(&gpu)?,
+                w_qkv: concat_rows(&[&qkv[0], &qkv[1], &qkv[2]]).upload(&gpu)?,
                 wo: proj("o_proj")?.upload(&gpu)?,
                 ffn_norm: norm(Some(l), "post_attention_layernorm")?,
-                w_gate_up: interleave(&gate, &up).upload(&gpu)?,
+                w_gate_up: interleave(&gu[0], &gu[1]).upload(&gpu)?,
                 w_down: proj("down_proj")?.upload(&gpu)?,
             });
         }
@@ -362,9 +336,7 @@ impl Llama {
         for l in &self.layers {
             for t in [
                 &l.attn_norm,
-                &l.wq,
-                &l.wk,
-                &l.wv,
+                &l.w_qkv,
                 &l.wo,
                 &l.ffn_norm,
                 &l.w_gate_up,
@@ -468,61 +440,38 @@ impl Llama {
         let old_lens = cache.lens.clone();
         let new_lens: Vec<usize> = old_lens.iter().zip(&n_rows).map(|(a, b)| a + b).collect();
         let seq = seq_info(gpu, &new_lens, &old_lens)?;
-        let pos = Tensor::from_u32(gpu, &[batch * t], &pos)?;
+        let seq_rows: Vec<u32> = old_lens
+            .iter()
+            .zip(&n_rows)
+            .flat_map(|(&o, &n)| [o as u32, n as u32])
+            .collect();
+        let seq_rows = Tensor::from_u32(gpu, &[batch, 2], &seq_rows)?;
         let mut x = Tensor::from_f32(gpu, &[batch * t, h], &x_host)?;
-        let rope_opts = RopeOptions {
-            layout: c.rope_layout,
-            theta: c.rope_theta,
-            rotary_dim: None,
-        };
-        let row_bytes = cache.row_bytes();
+        let half_split = c.rope_layout == RopeLayout::HalfSplit;
         let mut rec = Recorder::new(gpu);
+        // Per layer: QKV (RMSNorm fused) → RoPE + KV-cache scatter → attention → O + residual →
+        // gate/up/SwiGLU (RMSNorm fused) → down + residual: six dispatches without LoRA.
         for (l, layer) in self.layers.iter().enumerate() {
             let ll = lora.map(|v| &v[l]);
-            let hn = rms_norm(&mut rec, &x, &layer.attn_norm, c.rms_eps)?;
-            let q = linear(
+            let qkv = normed_linear(
                 &mut rec,
-                &hn,
-                &layer.wq,
-                ll.and_then(|a| a.q.as_ref()),
-                None,
+                &x,
+                &layer.attn_norm,
+                c.rms_eps,
+                &layer.w_qkv,
+                ll.and_then(|a| a.qkv.as_ref()),
+                false,
             )?;
-            let k = linear(
+            let q = qkv_rope_scatter(
                 &mut rec,
-                &hn,
-                &layer.wk,
-                ll.and_then(|a| a.k.as_ref()),
-                None,
+                &qkv,
+                &seq_rows,
+                &cache.k[l],
+                &cache.v[l],
+                c.n_heads,
+                c.rope_theta,
+                half_split,
             )?;
-            let v = linear(
-                &mut rec,
-                &hn,
-                &layer.wv,
-                ll.and_then(|a| a.v.as_ref()),
-                None,
-            )?;
-            let q = rope(
-                &mut rec,
-                &q.reshape(&[batch * t, c.n_heads, c.head_dim])?,
-                &pos,
-                rope_opts,
-            )?;
-            let k = rope(
-                &mut rec,
-                &k.reshape(&[batch * t, c.n_kv_heads, c.head_dim])?,
-                &pos,
-                rope_opts,
-            )?;
-            for b in 0..batch {
-                if n_rows[b] == 0 {
-                    continue;
-                }
-                let src = (b * t) as u64 * row_bytes;
-                let dst = (b * cache.max_len + old_lens[b]) as u64 * row_bytes;
-                let bytes = n_rows[b] as u64 * row_bytes;
-                rec.copy(&k, src, &cache.k[l], dst, bytes);
-                rec.copy(&v, src, &cache.v[l], dst, bytes);
-            }
             let att = attention(
                 &mut rec,
                 &q.reshape(&[batch, t, c.n_heads, c.head_dim])?,
@@ -542,12 +491,14 @@ impl Llama {
                 ll.and_then(|a| a.o.as_ref()),
                 Some(&x),
             )?;
-            let hn = rms_norm(&mut rec, &x, &layer.ffn_norm, c.rms_eps)?;
-            let g = swiglu_linear(
+            let g = normed_linear(
                 &mut rec,
-                &hn,
+                &x,
+                &layer.ffn_norm,
+                c.rms_eps,
                 &layer.w_gate_up,
                 ll.and_then(|a| a.gate_up.as_ref()),
+                true,
             )?;
             x = linear(
                 &mut rec,
@@ -582,8 +533,15 @@ impl Llama {
                 xl
             }
         };
-        let xn = rms_norm(&mut rec, &xl, &self.final_norm, c.rms_eps)?;
-        let logits = qmatmul(&mut rec, &xn, &self.lm_head, QMatmulOptions::default())?;
+        let logits = qmatmul(
+            &mut rec,
+            &xl,
+            &self.lm_head,
+            QMatmulOptions {
+                norm: Some((&self.final_norm, c.rms_eps)),
+                ..Default::default()
+            },
+        )?;
         rec.submit();
         let all = logits.read_f32(gpu)?;
         let v = c.vocab;
@@ -756,6 +714,39 @@ fn linear(
     )?)
 }
 
+/// RMSNorm(x)·Wᵀ (SwiGLU'd when `swiglu`): the norm fused into the matmul, unless an unmerged
+/// LoRA update needs the normalised x, which then gets its own dispatch.
+fn normed_linear(
+    rec: &mut Recorder,
+    x: &Tensor,
+    norm: &Tensor,
+    eps: f32,
+    w: &Tensor,
+    lora: Option<&DeviceLora>,
+    swiglu: bool,
+) -> ModelResult<Tensor> {
+    match lora {
+        None => Ok(qmatmul(
+            rec,
+            x,
+            w,
+            QMatmulOptions {
+                norm: Some((norm, eps)),
+                swiglu,
+                ..Default::default()
+            },
+        )?),
+        Some(_) => {
+            let hn = rms_norm(rec, x, norm, eps)?;
+            if swiglu {
+                swiglu_linear(rec, &hn, w, lora)
+            } else {
+                linear(rec, &hn, w, lora, None)
+            }
+        }
+    }
+}
+
 fn swiglu_linear(
     rec: &mut Recorder,
     x: &Tensor,
@@ -774,6 +765,7 @@ fn swiglu_linear(
             swiglu: true,
             pre_swiglu: pre.as_ref(),
             residual: None,
+            norm: None,
         },
     )?)
 }
@@ -801,24 +793,29 @@ fn upload_adapter(gpu: &Gpu, c: &LlamaConfig, ad: &LoraAdapterFile) -> ModelResu
                 }
             }
         };
-        let (g, u) = (get("gate_proj"), get("up_proj"));
-        let gate_up = if g.is_some() || u.is_some() {
-            Some(DeviceLora::upload_gate_up(
-                gpu,
-                g.map(|(a, b)| (a.as_slice(), b.as_slice())),
-                u.map(|(a, b)| (a.as_slice(), b.as_slice())),
-                ad.r,
-                c.hidden,
-                c.intermediate,
-                s,
-            )?)
-        } else {
-            None
+        let part = |m: &str| {
+            (
+                get(m).map(|(a, b)| (a.as_slice(), b.as_slice())),
+                module_shape(c, m)[0],
+            )
         };
+        let stacked =
+            |ms: &[&str], row: &dyn Fn(usize, usize) -> usize| -> ModelResult<Option<DeviceLora>> {
+                if ms.iter().all(|m| get(m).is_none()) {
+                    return Ok(None);
+                }
+                let parts: Vec<_> = ms.iter().map(|m| part(m)).collect();
+                Ok(Some(DeviceLora::upload_stacked(
+                    gpu, &parts, ad.r, c.hidden, row, s,
+                )?))
+            };
+        let (qd, kvd) = (c.q_dim(), c.kv_dim());
+        let qkv = stacked(&["q_proj", "k_proj", "v_proj"], &|p, i| {
+            [0, qd, qd + kvd][p] + i
+        })?;
+        let gate_up = stacked(&["gate_proj", "up_proj"], &|p, i| 2 * i + p)?;
         out.push(LayerLora {
-            q: one("q_proj")?,
-            k: one("k_proj")?,
-            v: one("v_proj")?,
+            qkv,
             o: one("o_proj")?,
             gate_up,
             down: one("down_proj")?,

@@ -102,6 +102,32 @@ pub(crate) fn interleave(gate: &Raw, up: &Raw) -> Raw<'static> {
     gate.with_bytes(shape, &bytes)
 }
 
+/// Rows of several weights of one format stacked (q, k, v into one QKV weight).
+pub(crate) fn concat_rows(parts: &[&Raw]) -> Raw<'static> {
+    let mut shape = parts[0].shape().to_vec();
+    shape[0] = parts.iter().map(|p| p.shape()[0]).sum();
+    let bytes: Vec<u8> = parts.iter().flat_map(|p| p.bytes()).collect();
+    parts[0].with_bytes(shape, &bytes)
+}
+
+/// The parts as they are when they share a format, else all as f32.
+pub(crate) fn same_format<'a>(parts: Vec<Raw<'a>>) -> Vec<Raw<'a>> {
+    let key = |r: &Raw| match r {
+        Raw::F32 { .. } => None,
+        Raw::Ggml { ty, .. } => Some(*ty),
+    };
+    if parts.iter().all(|p| key(p) == key(&parts[0])) {
+        return parts;
+    }
+    parts
+        .into_iter()
+        .map(|p| Raw::F32 {
+            shape: p.shape().to_vec(),
+            data: p.to_f32(),
+        })
+        .collect()
+}
+
 /// Where the weights come from.
 pub(crate) enum Source {
     Gguf(GgufFile),
@@ -290,33 +316,35 @@ impl DeviceLora {
         })
     }
 
-    /// gate (`ga [r, in]`, `gb [I, r]`) and up adapters as one for the interleaved weight.
-    #[allow(clippy::too_many_arguments)]
-    pub fn upload_gate_up(
+    /// Several adapters of projections that share one fused weight, as one: A stacks the
+    /// parts' A (zeros for a part without adapter) and B is block-diagonal, part `p`'s output
+    /// `i` landing on the fused row `row(p, i)` (concatenated for QKV, interleaved for gate/up).
+    pub fn upload_stacked(
         gpu: &Gpu,
-        gate: Option<(&[f32], &[f32])>,
-        up: Option<(&[f32], &[f32])>,
+        parts: &[(Option<(&[f32], &[f32])>, usize)],
         r: usize,
         n_in: usize,
-        inter: usize,
+        row: impl Fn(usize, usize) -> usize,
         scale: f32,
     ) -> ModelResult<DeviceLora> {
-        let mut a = vec![0.0f32; 2 * r * n_in];
-        let mut b = vec![0.0f32; 2 * inter * 2 * r];
-        for (which, ad) in [gate, up].into_iter().enumerate() {
-            if let Some((ga, gb)) = ad {
-                a[which * r * n_in..(which + 1) * r * n_in].copy_from_slice(ga);
-                for i in 0..inter {
-                    let row = 2 * i + which;
+        let np = parts.len();
+        let n_out: usize = parts.iter().map(|(_, o)| o).sum();
+        let mut a = vec![0.0f32; np * r * n_in];
+        let mut b = vec![0.0f32; n_out * np * r];
+        for (p, (ad, out)) in parts.iter().enumerate() {
+            if let Some((pa, pb)) = ad {
+                a[p * r * n_in..(p + 1) * r * n_in].copy_from_slice(pa);
+                for i in 0..*out {
+                    let fr = row(p, i);
                     for t in 0..r {
-                        b[row * 2 * r + which * r + t] = gb[i * r + t] * scale;
+                        b[fr * np * r + p * r + t] = pb[i * r + t] * scale;
                     }
                 }
             }
         }
         Ok(DeviceLora {
-            a: Tensor::from_f32(gpu, &[2 * r, n_in], &a)?,
-            b: Tensor::from_f32(gpu, &[2 * inter, 2 * r], &b)?,
+            a: Tensor::from_f32(gpu, &[np * r, n_in], &a)?,
+            b: Tensor::from_f32(gpu, &[n_out, np * r], &b)?,
         })
     }
 }
