@@ -5,7 +5,8 @@
 //! The two never overlap (the device is idle while the CPU runs). Both embed the same
 //! tokenized phrases; their embeddings are compared before anything is timed.
 //!
-//! Weights: weights/fetch_minilm.sh (or NAVAGENT_MINILM_DIR=DIR).
+//! Weights: weights/fetch_minilm.sh (or NAVAGENT_MINILM_DIR=DIR). Batch sizes: 1, 8, 64, or
+//! a comma list in TEXT_ENCODER_BATCHES.
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -103,7 +104,19 @@ fn main() {
         texts.len()
     );
     println!("adapter: {adapter}; max |device - cpu| over embeddings {worst:.1e}");
-    for batch in [1usize, 8, 64] {
+    let batches: Vec<usize> = std::env::var("TEXT_ENCODER_BATCHES")
+        .ok()
+        .map(|v| {
+            v.split(',')
+                .map(|b| {
+                    b.trim()
+                        .parse()
+                        .expect("TEXT_ENCODER_BATCHES: a comma list of sizes")
+                })
+                .collect()
+        })
+        .unwrap_or_else(|| vec![1, 8, 64]);
+    for batch in batches {
         let device_s = time_it(|| {
             for chunk in texts.chunks(batch) {
                 std::hint::black_box(encoder.embed(chunk).unwrap());

@@ -172,16 +172,17 @@ impl BertModel {
         let heads = self.config.num_attention_heads;
         let hd = self.config.head_dim();
         let h = self.config.hidden_size;
-        let grid = |rec: &mut Recorder, l: &Linear| -> GpuResult<Tensor> {
-            let packed = linear(rec, x, l, Activation::None)?;
-            rows.pad(rec, &packed)?
-                .reshape(&[rows.batch, rows.len, heads, hd])
-        };
-        let q = grid(rec, &w.query)?;
-        let k = grid(rec, &w.key)?;
-        let v = grid(rec, &w.value)?;
+        // [tokens, 3h] viewed as [3·tokens, h]: row 3r + j is part j of token r.
+        let qkv = linear(rec, x, &w.qkv, Activation::None)?;
+        let qkv = qkv.reshape(&[3 * qkv.dim(0), h])?;
+        let mut parts = Vec::with_capacity(3);
+        for ids in &rows.grid_from_qkv {
+            let part = embedding(rec, &qkv, ids)?;
+            parts.push(part.reshape(&[rows.batch, rows.len, heads, hd])?);
+        }
+        let (q, k, v) = (&parts[0], &parts[1], &parts[2]);
         // Non-causal; keys past each sequence's length (padding) are masked by `seq`.
-        let ctx = attention(rec, &q, &k, &v, Some(seq), AttentionOptions::default())?;
+        let ctx = attention(rec, q, k, v, Some(seq), AttentionOptions::default())?;
         let ctx = rows.unpad(rec, &ctx.reshape(&[rows.batch * rows.len, h])?)?;
         let a = linear(rec, &ctx, &w.attention_output, Activation::None)?;
         let res = add(rec, &a, x)?;
@@ -213,6 +214,8 @@ struct Rows {
     grid_from_packed: Vec<u32>,
     /// Packed row -> grid row.
     packed_from_grid: Vec<u32>,
+    /// Grid row -> row of the stacked [3·tokens, h] query/key/value product, per part.
+    grid_from_qkv: [Vec<u32>; 3],
 }
 
 impl Rows {
@@ -226,11 +229,14 @@ impl Rows {
                 packed_from_grid.push((b * len + p) as u32);
             }
         }
+        let grid_from_qkv =
+            [0, 1, 2].map(|j| grid_from_packed.iter().map(|&r| 3 * r + j).collect());
         Rows {
             batch: ids.len(),
             len,
             grid_from_packed,
             packed_from_grid,
+            grid_from_qkv,
         }
     }
 

@@ -5,6 +5,13 @@
 //! a `bert.` prefix) and `tokenizer.json`. [`BertEncoder::load`] checks every tensor against
 //! the config; [`BertEncoder::encode`] runs a batch of texts of different lengths in one
 //! forward and returns token features and L2-normalised mean-pooled sentence embeddings.
+//!
+//! ```text
+//! let encoder = BertEncoder::load(gpu, Path::new("weights/cache/minilm"))?;
+//! let out = encoder.encode(&["a green mailbox", "the traffic light"])?;  // BertOutput
+//! let emb = encoder.embed(&["a yellow taxi"])?;  // Vec<Vec<f32>>, unit length, 384-d
+//! ```
+//! Below the tokenizer, [`BertModel::forward`] takes token id sequences directly.
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 

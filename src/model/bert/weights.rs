@@ -23,9 +23,9 @@ pub struct Norm {
 }
 
 pub struct BertLayerWeights {
-    pub query: Linear,
-    pub key: Linear,
-    pub value: Linear,
+    /// query, key and value stacked: weight [3·hidden, hidden] (query rows first), so one
+    /// product computes all three; the row gather that pads them for attention splits them.
+    pub qkv: Linear,
     pub attention_output: Linear,
     pub attention_norm: Norm,
     pub intermediate: Linear,
@@ -160,8 +160,7 @@ impl BertWeights {
             Ok(Tensor::from_f32(gpu, shape, &data)?)
         };
         let keep_in_out = gpu.registry.variant("matmul") == Variant::Register;
-        let linear = |name: &str, out: usize, inp: usize| -> Result<Linear, BertError> {
-            let w = file.f32_tensor(&format!("{name}.weight"), &[out, inp])?;
+        let to_device = |w: Vec<f32>, b: Vec<f32>, out: usize, inp: usize| {
             let weight_in_out = if keep_in_out {
                 let mut t = vec![0.0f32; w.len()];
                 for (o, row) in w.chunks_exact(inp).enumerate() {
@@ -173,11 +172,29 @@ impl BertWeights {
             } else {
                 None
             };
-            Ok(Linear {
+            Ok::<_, BertError>(Linear {
                 weight: Tensor::from_f32(gpu, &[out, inp], &w)?,
-                bias: upload(&format!("{name}.bias"), &[out])?,
+                bias: Tensor::from_f32(gpu, &[out], &b)?,
                 weight_in_out,
             })
+        };
+        let read_linear = |name: &str, out: usize, inp: usize| {
+            let w = file.f32_tensor(&format!("{name}.weight"), &[out, inp])?;
+            let b = file.f32_tensor(&format!("{name}.bias"), &[out])?;
+            Ok::<_, BertError>((w, b))
+        };
+        let linear = |name: &str, out: usize, inp: usize| -> Result<Linear, BertError> {
+            let (w, b) = read_linear(name, out, inp)?;
+            to_device(w, b, out, inp)
+        };
+        let qkv = |prefix: &str| -> Result<Linear, BertError> {
+            let (mut w, mut b) = (Vec::new(), Vec::new());
+            for part in ["query", "key", "value"] {
+                let (pw, pb) = read_linear(&format!("{prefix}.{part}"), h, h)?;
+                w.extend(pw);
+                b.extend(pb);
+            }
+            to_device(w, b, 3 * h, h)
         };
         let norm = |name: &str| -> Result<Norm, BertError> {
             Ok(Norm {
@@ -207,9 +224,7 @@ impl BertWeights {
             .map(|l| {
                 let p = format!("encoder.layer.{l}");
                 Ok(BertLayerWeights {
-                    query: linear(&format!("{p}.attention.self.query"), h, h)?,
-                    key: linear(&format!("{p}.attention.self.key"), h, h)?,
-                    value: linear(&format!("{p}.attention.self.value"), h, h)?,
+                    qkv: qkv(&format!("{p}.attention.self"))?,
                     attention_output: linear(&format!("{p}.attention.output.dense"), h, h)?,
                     attention_norm: norm(&format!("{p}.attention.output.LayerNorm"))?,
                     intermediate: linear(&format!("{p}.intermediate.dense"), i, h)?,
