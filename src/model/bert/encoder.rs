@@ -265,9 +265,10 @@ impl Rows {
 /// 4096 grid rows: MiniLM's largest intermediate is then 4096 × 1536 f32 = 25 MB.
 const DEFAULT_MAX_GRID_ROWS: usize = 4096;
 
-/// Rows from which a product reads the [in, out] weight when there is one. Measured on
-/// lavapipe (benches/text_encoder.rs): 7 rows take 2.6x longer through the texture path than
-/// with the [out, in] weight (packing the weight dominates), 900 rows 1.4x shorter.
+/// Rows from which a product reads the [in, out] weight when there is one. Measured with
+/// benches/text_encoder.rs on lavapipe (2 busy cores, 2026-12-12): a 7-token forward took
+/// 2.6x longer through the texture path than with the [out, in] weight (packing the weight
+/// dominates), a 64-phrase (896-row) forward 1.4x less.
 const IN_OUT_MIN_ROWS: usize = 32;
 
 /// act(x · Wᵀ + b).
