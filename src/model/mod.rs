@@ -5,5 +5,6 @@ pub mod error;
 pub mod llama;
 pub mod loaders;
 pub mod panorama;
+pub mod recognizer;
 pub mod tokenizer;
 pub mod topo_encoder;

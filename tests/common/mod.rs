@@ -156,3 +156,15 @@ pub fn json_usize(case: &serde_json::Value, key: &str) -> Vec<usize> {
         .map(|v| v as usize)
         .collect()
 }
+
+/// A real-weights file or folder at a fetch script's output (relative to the crate root);
+/// fails (never skips) with the script to run when it is absent.
+pub fn fetched(relative: &str, script: &str) -> std::path::PathBuf {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(relative);
+    assert!(
+        path.exists(),
+        "{} is missing: run weights/{script} (it fetches the real weights and test images)",
+        path.display()
+    );
+    path
+}
