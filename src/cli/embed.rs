@@ -15,7 +15,7 @@ pub struct EmbedArgs {
     /// all-MiniLM-L6-v2, the directory weights/fetch_minilm.sh prints).
     #[arg(long)]
     pub model: PathBuf,
-    /// Texts to embed, all in one batch.
+    /// Texts to embed (batched together; output lines follow their order).
     #[arg(required = true)]
     pub texts: Vec<String>,
     #[command(flatten)]
