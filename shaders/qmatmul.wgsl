@@ -5,8 +5,9 @@
 // f32; the activations x are never quantized (llama.cpp's 8-bit activations move logits by
 // 0.2-0.5).
 //
-// One invocation owns COLS = 4 consecutive rows of W (output columns) and ROWS rows of x. Per
-// block it issues 4·(QV + 1) weight loads and ROWS·8 vec4 loads of x, all 16 bytes wide; on
+// One invocation owns COLS (8 for one row of x, else 4) consecutive rows of W (output columns)
+// and ROWS rows of x. Per block it issues COLS·(QV + 1) weight loads and ROWS·8 vec4 loads of
+// x, all 16 bytes wide; on
 // lavapipe the cost follows load instructions, so a block is read once per invocation and
 // reused for all ROWS rows of x (a batch of 8 decode rows costs little more than one). The
 // launcher unrolls the block loop body (BLOCK_BODY: no private arrays, which lavapipe
@@ -25,8 +26,9 @@ struct Params {
     eps: f32, _pad0: u32, _pad1: u32, _pad2: u32,
 }
 
-const COLS: u32 = 4u;
+const COLS: u32 = {{COLS}}u;
 const ROWS: u32 = {{ROWS}}u;
+const WG: u32 = 16u;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;
@@ -58,7 +60,7 @@ fn block_dot({{BLOCK_DOT_PARAMS}}, s: u32, x0: vec4<f32>, x1: vec4<f32>, x2: vec
     {{BLOCK_DOT}}
 }
 
-// Write the 4 outputs of row `row` (nothing past m or n), applying norm scale and epilogue.
+// Write 4 outputs (columns c0..c0+3) of row `row` (nothing past m or n), applying norm scale and epilogue.
 fn finish(row: u32, c0: u32, acc_in: vec4<f32>, ss: f32) {
     if (row >= p.m) {
         return;
@@ -68,7 +70,7 @@ fn finish(row: u32, c0: u32, acc_in: vec4<f32>, ss: f32) {
         acc = acc * inverseSqrt(ss / f32(p.k) + p.eps);
     }
     if (p.swiglu == 0u) {
-        for (var c = 0u; c < COLS; c = c + 1u) {
+        for (var c = 0u; c < 4u; c = c + 1u) {
             let col = c0 + c;
             if (col < p.n) {
                 var v = acc[c];
@@ -80,7 +82,7 @@ fn finish(row: u32, c0: u32, acc_in: vec4<f32>, ss: f32) {
         }
     } else {
         let half_n = p.n / 2u;
-        for (var c = 0u; c < COLS; c = c + 2u) {
+        for (var c = 0u; c < 4u; c = c + 2u) {
             let col = c0 + c;
             if (col + 1u < p.n) {
                 var g = acc[c];
@@ -99,9 +101,9 @@ fn finish(row: u32, c0: u32, acc_in: vec4<f32>, ss: f32) {
     }
 }
 
-@compute @workgroup_size(64, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn qmatmul(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
-    let c0 = (wid.x * 64u + lid.x) * COLS;
+    let c0 = (wid.x * WG + lid.x) * COLS;
     let r0 = wid.y * ROWS;
     if (c0 >= p.n) {
         return;

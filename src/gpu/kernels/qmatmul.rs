@@ -14,8 +14,13 @@ use crate::gpu::{grid_1d, Access, DType, KernelSpec, Recorder, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/qmatmul.wgsl");
 const KERNEL: &str = "qmatmul";
-/// Output columns (rows of W) per invocation; the shader's COLS.
-const COLS: usize = 4;
+/// Output columns (rows of W) per invocation for one row of x (decode: x loads shared by more
+/// weight rows) and for several (register pressure: ROWS · COLS accumulators).
+const COLS_SINGLE_ROW: usize = 8;
+const COLS_MANY_ROWS: usize = 4;
+/// Invocations per workgroup (the shader's WG): small, so even a 576-wide decode GEMV spreads
+/// over several workgroups and both cores of a small CPU adapter.
+const WG: usize = 16;
 
 #[derive(Clone, Copy, Debug, Default)]
 pub struct QMatmulOptions<'a> {
@@ -95,12 +100,17 @@ fn block_dot(dtype: DType) -> String {
 }
 
 /// The unrolled per-block code and its setup/finish for `rows` rows of x.
-fn unrolled(dtype: DType, rows: usize, fuse_norm: bool) -> [(&'static str, String); 5] {
+fn unrolled(
+    dtype: DType,
+    rows: usize,
+    cols: usize,
+    fuse_norm: bool,
+) -> [(&'static str, String); 5] {
     let qv = block_vec4s(dtype);
     let mut setup = String::new();
     let mut body = String::new();
     let mut finish = String::new();
-    for c in 0..COLS {
+    for c in 0..cols {
         setup += &format!("let wrow{c} = min(c0 + {c}u, p.n - 1u) * p.nb;\n    ");
         body += &format!("let b{c} = wrow{c} + j;\n        ");
         for t in 0..qv {
@@ -119,9 +129,11 @@ fn unrolled(dtype: DType, rows: usize, fuse_norm: bool) -> [(&'static str, Strin
         }
     }
     for r in 0..rows {
-        setup += &format!(
-            "let xrow{r} = min(r0 + {r}u, p.m - 1u) * k4;\n    var acc{r} = vec4<f32>(0.0);\n    var ss{r} = 0.0;\n    "
-        );
+        setup +=
+            &format!("let xrow{r} = min(r0 + {r}u, p.m - 1u) * k4;\n    var ss{r} = 0.0;\n    ");
+        for h in 0..cols / 4 {
+            setup += &format!("var acc{r}_{h} = vec4<f32>(0.0);\n    ");
+        }
         body += &format!("let xb{r} = xrow{r} + j * 8u;\n        ");
         for t in 0..8 {
             if fuse_norm {
@@ -137,21 +149,26 @@ fn unrolled(dtype: DType, rows: usize, fuse_norm: bool) -> [(&'static str, Strin
             "let xs{r} = dot({}, vec4<f32>(1.0));\n        ",
             xs.join(" + ")
         );
-        let dots: Vec<String> = (0..COLS)
-            .map(|c| {
-                let qs: Vec<String> = (0..qv).map(|t| format!("q{c}_{t}")).collect();
-                format!(
-                    "block_dot({}, s{c}, {}, xs{r})",
-                    qs.join(", "),
-                    xs.join(", ")
-                )
-            })
-            .collect();
-        body += &format!(
-            "acc{r} = acc{r} + vec4<f32>({});\n        ",
-            dots.join(",\n            ")
-        );
-        finish += &format!("finish(r0 + {r}u, c0, acc{r}, ss{r});\n    ");
+        for h in 0..cols / 4 {
+            let dots: Vec<String> = (4 * h..4 * h + 4)
+                .map(|c| {
+                    let qs: Vec<String> = (0..qv).map(|t| format!("q{c}_{t}")).collect();
+                    format!(
+                        "block_dot({}, s{c}, {}, xs{r})",
+                        qs.join(", "),
+                        xs.join(", ")
+                    )
+                })
+                .collect();
+            body += &format!(
+                "acc{r}_{h} = acc{r}_{h} + vec4<f32>({});\n        ",
+                dots.join(",\n            ")
+            );
+            finish += &format!(
+                "finish(r0 + {r}u, c0 + {}u, acc{r}_{h}, ss{r});\n    ",
+                4 * h
+            );
+        }
     }
     let params: Vec<String> = (0..qv).map(|t| format!("q{t}: vec4<u32>")).collect();
     [
@@ -239,8 +256,13 @@ pub fn qmatmul(
         eps: opts.norm.map_or(0.0, |(_, e)| e),
         _pad: [0; 3],
     };
-    let mut defines = vec![("ROWS", rows.to_string())];
-    defines.extend(unrolled(w.dtype(), rows, opts.norm.is_some()));
+    let cols = if m == 1 {
+        COLS_SINGLE_ROW
+    } else {
+        COLS_MANY_ROWS
+    };
+    let mut defines = vec![("ROWS", rows.to_string()), ("COLS", cols.to_string())];
+    defines.extend(unrolled(w.dtype(), rows, cols, opts.norm.is_some()));
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
@@ -258,7 +280,7 @@ pub fn qmatmul(
     let residual = opts.residual.or(opts.pre_swiglu).unwrap_or(x);
     let norm_w = opts.norm.map_or(x, |(g, _)| g);
     let groups = [
-        u32_of(n.div_ceil(64 * COLS), KERNEL, "column groups")?,
+        u32_of(n.div_ceil(WG * cols), KERNEL, "column groups")?,
         u32_of(m.div_ceil(rows), KERNEL, "row groups")?,
         1,
     ];
@@ -340,8 +362,8 @@ pub fn qkv_rope_scatter(
         log2_theta: (theta as f64).log2() as f32,
     };
     // The qmatmul placeholders are never used by this entry point; any text compiles.
-    let mut defines = vec![("ROWS", "1".to_string())];
-    defines.extend(unrolled(DType::Q4_1, 1, false));
+    let mut defines = vec![("ROWS", "1".to_string()), ("COLS", "4".to_string())];
+    defines.extend(unrolled(DType::Q4_1, 1, 4, false));
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
