@@ -27,6 +27,8 @@ enum Command {
     Embed(cli::embed::EmbedArgs),
     /// Print the top-5 ImageNet classes of each image (EfficientNet-Lite0).
     Classify(cli::classify::ClassifyArgs),
+    /// Score landmark phrases in a photo or panorama views (zero-shot recognizer) and verbalize.
+    Recognize(cli::recognize::RecognizeArgs),
     /// Continue a prompt with a LLaMA-family model (GGUF or Hugging Face folder).
     Generate(cli::generate::GenerateArgs),
 }
@@ -42,6 +44,7 @@ fn main() {
         Command::Run(args) => cli::run::run(&args),
         Command::Embed(args) => cli::embed::embed(&args),
         Command::Classify(args) => cli::classify::classify(&args),
+        Command::Recognize(args) => cli::recognize::recognize(&args),
         Command::Generate(args) => cli::generate::generate(&args),
     };
     if let Err(err) = result {

@@ -6,4 +6,5 @@ pub mod eval;
 pub mod generate;
 pub mod info;
 pub mod navagent;
+pub mod recognize;
 pub mod run;
