@@ -3,8 +3,8 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use navagent_gpu::nav::{
-    output, plot, run_episodes, Agent, DatasetName, GoldAgent, RandomAgent, Scenario,
-    SchedulerConfig,
+    output, plot, predictions, run_episodes, Agent, AggregateMetrics, DatasetName, GoldAgent,
+    RandomAgent, Scenario, SchedulerConfig,
 };
 
 use super::eval::load_dataset;
@@ -60,7 +60,14 @@ pub struct RunArgs {
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
+    /// Keep the episodes already in the --out trajectories file and run only the others
+    /// (an interrupted run picks up where it stopped).
+    #[arg(long)]
+    pub resume: bool,
 }
+
+/// Where the embedded default writes when no --out/--plot is given.
+const DEFAULT_OUT_DIR: &str = "navagent-run";
 
 pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     let mut dataset = load_dataset(
@@ -71,6 +78,51 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     )?;
     if let Some(n) = args.limit {
         dataset.truncate(n);
+    }
+    let embedded_default = args.data_dir.is_none() && args.agent == AgentKind::Navagent;
+    let (out_path, plot_path) = if embedded_default {
+        std::fs::create_dir_all(DEFAULT_OUT_DIR)?;
+        (
+            args.out
+                .clone()
+                .or_else(|| Some(PathBuf::from(DEFAULT_OUT_DIR).join("trajectories.jsonl"))),
+            args.plot
+                .clone()
+                .or_else(|| Some(PathBuf::from(DEFAULT_OUT_DIR).join("episode.png"))),
+        )
+    } else {
+        (args.out.clone(), args.plot.clone())
+    };
+    // Resuming: score what the file holds, run the rest.
+    let mut kept_lines: Vec<String> = Vec::new();
+    let mut kept_metrics = Vec::new();
+    if args.resume {
+        let out = out_path
+            .as_ref()
+            .context("--resume needs --out FILE (the trajectories to resume)")?;
+        if out.exists() {
+            let preds = predictions::read_predictions(&dataset, out)
+                .with_context(|| format!("reading {} to resume", out.display()))?;
+            let scored = predictions::evaluate_predictions(&dataset, &preds)?;
+            let done: std::collections::HashSet<String> = preds
+                .iter()
+                .map(|p| dataset.instances[p.episode].id.clone())
+                .collect();
+            kept_metrics = scored.into_iter().map(|s| s.2).collect();
+            kept_lines = std::fs::read_to_string(out)?
+                .lines()
+                .filter(|l| !l.trim().is_empty())
+                .map(str::to_string)
+                .collect();
+            let before = dataset.instances.len();
+            dataset.instances.retain(|i| !done.contains(&i.id));
+            println!(
+                "resuming {}: {} episodes done, {} to run",
+                out.display(),
+                before - dataset.instances.len(),
+                dataset.instances.len()
+            );
+        }
     }
     let batch_size = args
         .batch_size
@@ -104,7 +156,20 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         summary.steps_per_second(),
         summary.batches
     );
-    println!("{}", summary.aggregate.table());
+    if kept_metrics.is_empty() {
+        println!("{}", summary.aggregate.table());
+    } else {
+        let all = AggregateMetrics::from_instances(
+            kept_metrics
+                .iter()
+                .chain(summary.results.iter().map(|r| &r.metrics)),
+        );
+        println!(
+            "all {} episodes (resumed and new):\n{}",
+            all.episodes,
+            all.table()
+        );
+    }
     if let Some(report) = agent.report() {
         println!("{report}");
     }
@@ -121,14 +186,20 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             capped.join(", ")
         );
     }
-    if let Some(out) = &args.out {
+    if let Some(out) = &out_path {
+        let kept = kept_lines
+            .iter()
+            .filter_map(|l| serde_json::from_str(l).ok());
         output::write_json_lines(
             out,
-            summary
-                .results
-                .iter()
-                .map(|r| output::trajectory_line(&dataset, r)),
+            kept.chain(
+                summary
+                    .results
+                    .iter()
+                    .map(|r| output::trajectory_line(&dataset, r)),
+            ),
         )?;
+        println!("trajectories: {}", out.display());
     }
     if let Some(out) = &args.metrics_out {
         output::write_json(
@@ -136,7 +207,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             &output::aggregate_json(&dataset, agent.name(), &summary.aggregate),
         )?;
     }
-    if let Some(png) = &args.plot {
+    if let Some(png) = &plot_path {
         let r = match &args.plot_id {
             Some(id) => summary
                 .results
@@ -145,7 +216,10 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
                 .with_context(|| {
                     format!("--plot-id {id} is not an instance of {}", dataset.label())
                 })?,
-            None => summary.results.first().context("no episodes to plot")?,
+            None => match summary.results.first() {
+                Some(r) => r,
+                None => return Ok(()),
+            },
         };
         let gold = &dataset.instances[r.episode].route;
         plot::plot_episode(&dataset.graph, gold, &r.path, png)?;
