@@ -10,6 +10,7 @@
 pub mod choice;
 pub mod prompt;
 pub mod vision;
+pub mod vision;
 
 use std::collections::HashMap;
 use std::time::{Duration, Instant};
