@@ -8,8 +8,8 @@
 //! to the episode's KV cache → one batched LLM forward → the action word chosen among the
 //! candidates (see [`choice`]).
 pub mod choice;
+pub mod landmarks;
 pub mod prompt;
-pub mod vision;
 pub mod vision;
 
 use std::collections::HashMap;
