@@ -31,6 +31,8 @@ enum Command {
     Recognize(cli::recognize::RecognizeArgs),
     /// Continue a prompt with a LLaMA-family model (GGUF or Hugging Face folder).
     Generate(cli::generate::GenerateArgs),
+    /// Extract the landmark phrases of a split's instructions with the LLM (VELMA format).
+    Landmarks(cli::landmarks::LandmarksArgs),
 }
 
 fn main() {
@@ -46,6 +48,7 @@ fn main() {
         Command::Classify(args) => cli::classify::classify(&args),
         Command::Recognize(args) => cli::recognize::recognize(&args),
         Command::Generate(args) => cli::generate::generate(&args),
+        Command::Landmarks(args) => cli::landmarks::landmarks(&args),
     };
     if let Err(err) = result {
         eprintln!("error: {err:#}");

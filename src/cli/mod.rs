@@ -5,6 +5,7 @@ pub mod embed;
 pub mod eval;
 pub mod generate;
 pub mod info;
+pub mod landmarks;
 pub mod navagent;
 pub mod recognize;
 pub mod run;

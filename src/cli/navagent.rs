@@ -30,6 +30,10 @@ pub struct NavAgentArgs {
     /// KV-cache rows per episode; an episode whose prompt outgrows it stops there.
     #[arg(long, default_value_t = 1024)]
     pub max_context: usize,
+    /// Landmark phrases per instance from a VELMA-format file (`navagent-gpu landmarks`
+    /// writes one; ../shared/data/landmarks/map2seq/5shot_unfiltered.json is GPT-3's).
+    #[arg(long)]
+    pub landmarks: Option<PathBuf>,
     #[command(flatten)]
     pub adapter: super::info::AdapterArgs,
 }
@@ -40,7 +44,7 @@ pub struct Models {
 }
 
 /// The default model, fetched with the repository's script when it is missing.
-fn default_model() -> anyhow::Result<PathBuf> {
+pub(crate) fn default_model() -> anyhow::Result<PathBuf> {
     let roots = [
         PathBuf::from("."),
         PathBuf::from(env!("CARGO_MANIFEST_DIR")),
@@ -104,6 +108,9 @@ impl Models {
         let mut agent = NavAgent::new(&self.llm, config)?;
         if let Some(map) = &self.map {
             agent = agent.with_map(map)?;
+        }
+        if let Some(path) = &args.landmarks {
+            agent = agent.with_landmarks(navagent_gpu::agent::landmarks::read_landmarks(path)?);
         }
         Ok(agent)
     }

@@ -1,0 +1,173 @@
+//! `navagent-gpu landmarks`: extract the landmark phrases of every instruction of a split with
+//! the LLM and write them as a VELMA landmark file (what `run --landmarks FILE` reads).
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use navagent_gpu::agent::landmarks::{
+    prompt_template, ExtractorConfig, LandmarkExtractor, LandmarkFile, LandmarkRecord,
+    PromptChoice, DEFAULT_MAX_TOKENS,
+};
+use navagent_gpu::gpu::Gpu;
+use navagent_gpu::model::llama::{Llama, LoadOptions};
+use navagent_gpu::nav::dataset::{dataset_dir, json_id};
+use navagent_gpu::nav::{DatasetName, Scenario};
+
+use super::eval::load_dataset;
+
+#[derive(clap::Args)]
+pub struct LandmarksArgs {
+    /// VELMA-layout datasets folder; the embedded sample when left out.
+    #[arg(long, env = "NAVAGENT_DATA_DIR")]
+    pub data_dir: Option<PathBuf>,
+    #[arg(long, default_value = "map2seq")]
+    pub dataset: DatasetName,
+    #[arg(long, default_value = "unseen")]
+    pub scenario: Scenario,
+    #[arg(long, default_value = "dev")]
+    pub split: String,
+    /// Only the first N instances.
+    #[arg(long)]
+    pub limit: Option<usize>,
+    /// The extractor LLM (.gguf or Hugging Face folder); default: the same as `run`.
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// The VELMA-format landmark file to write.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Generation budget per instruction.
+    #[arg(long, default_value_t = DEFAULT_MAX_TOKENS)]
+    pub max_tokens: usize,
+    /// Instructions generated together.
+    #[arg(long, default_value_t = 8)]
+    pub batch: usize,
+    /// Use only this prompt set (0-9); default: one per instruction, chosen by its hash.
+    #[arg(long)]
+    pub prompt_set: Option<usize>,
+    /// Keep phrases whose words are not in the instruction (the filter is on by default).
+    #[arg(long)]
+    pub no_filter: bool,
+    /// Folder of the extraction cache (reruns cost nothing).
+    #[arg(long, default_value = "target/landmark-cache")]
+    pub cache_dir: PathBuf,
+    #[arg(long)]
+    pub no_cache: bool,
+    #[arg(long)]
+    pub quiet: bool,
+    #[command(flatten)]
+    pub adapter: super::info::AdapterArgs,
+}
+
+/// Map2seq `instructions_id` per `id`, from the split file when it can be read (the embedded
+/// sample's copy in the repository otherwise); empty for Touchdown.
+fn instructions_ids(split_file: &Path) -> HashMap<String, serde_json::Value> {
+    let Ok(text) = std::fs::read_to_string(split_file) else {
+        return HashMap::new();
+    };
+    text.lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter_map(|v| Some((json_id(v.get("id")?)?, v.get("instructions_id")?.clone())))
+        .collect()
+}
+
+pub fn landmarks(args: &LandmarksArgs) -> anyhow::Result<()> {
+    if args.prompt_set.is_some_and(|k| k >= 10) {
+        anyhow::bail!("--prompt-set is 0 to 9");
+    }
+    let mut dataset = load_dataset(
+        args.data_dir.as_deref(),
+        args.dataset,
+        args.scenario,
+        &args.split,
+    )?;
+    if let Some(n) = args.limit {
+        dataset.truncate(n);
+    }
+    let split_file = match &args.data_dir {
+        Some(d) => dataset_dir(d, args.dataset, args.scenario)
+            .join("data")
+            .join(format!("{}.json", args.split)),
+        None => Path::new(env!("CARGO_MANIFEST_DIR")).join(&dataset.data_file),
+    };
+    let ids = instructions_ids(&split_file);
+
+    let model = match &args.model {
+        Some(p) => p.clone(),
+        None => super::navagent::default_model()?,
+    };
+    let gpu = Gpu::new(&args.adapter.choice())?;
+    let llm = Llama::load(gpu, &model, &LoadOptions::default())
+        .with_context(|| format!("loading {}", model.display()))?;
+    let config = ExtractorConfig {
+        max_tokens: args.max_tokens,
+        batch: args.batch.max(1),
+        prompt: args
+            .prompt_set
+            .map_or(PromptChoice::ByInstruction, PromptChoice::Fixed),
+        cache_dir: (!args.no_cache).then(|| args.cache_dir.clone()),
+        filter: !args.no_filter,
+    };
+    let extractor = LandmarkExtractor::new(&llm, &model, config)?;
+    let items: Vec<(String, String)> = dataset
+        .instances
+        .iter()
+        .map(|i| (i.id.clone(), i.navigation_text.clone()))
+        .collect();
+    let bar = (!args.quiet).then(|| {
+        let b = indicatif::ProgressBar::new(items.len() as u64);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "landmarks {bar:30} {pos}/{len} [{elapsed_precise} < {eta_precise}]",
+            )
+            .expect("template"),
+        );
+        b
+    });
+    let (out, stats) = extractor.extract(&items, |done, _| {
+        if let Some(b) = &bar {
+            b.set_position(done as u64);
+        }
+    })?;
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+
+    let model_name = model.file_name().map_or_else(
+        || model.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    );
+    let mut instances = BTreeMap::new();
+    for e in &out {
+        instances.insert(
+            e.id.clone(),
+            LandmarkRecord {
+                id: e.id.clone(),
+                instructions_id: ids.get(&e.id).cloned(),
+                instructions: e.instruction.clone(),
+                unfiltered: e.landmarks.clone(),
+            },
+        );
+    }
+    let file = LandmarkFile {
+        model: serde_json::json!(["navagent-gpu", model_name]),
+        prompt_template: prompt_template(args.prompt_set.unwrap_or(0)),
+        max_tokens: args.max_tokens,
+        instances,
+    };
+    file.write(&args.out)?;
+    let phrases: usize = out.iter().map(|e| e.landmarks.len()).sum();
+    let dropped: usize = out.iter().map(|e| e.dropped.len()).sum();
+    println!(
+        "{}: {} instructions ({} from the cache), {} landmarks ({:.2} each; {} dropped by the \
+         grounding filter) in {:.1} s; wrote {}",
+        dataset.label(),
+        out.len(),
+        stats.cached,
+        phrases,
+        phrases as f64 / out.len().max(1) as f64,
+        dropped,
+        stats.secs,
+        args.out.display()
+    );
+    Ok(())
+}
