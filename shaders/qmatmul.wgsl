@@ -5,7 +5,7 @@
 // f32; the activations x are never quantized (llama.cpp's 8-bit activations move logits by
 // 0.2-0.5).
 //
-// One invocation owns COLS (8 for one row of x, else 4) consecutive rows of W (output columns)
+// One invocation owns COLS (8) consecutive rows of W (output columns)
 // and ROWS rows of x. Per block it issues COLS·(QV + 1) weight loads and ROWS·8 vec4 loads of
 // x, all 16 bytes wide; on
 // lavapipe the cost follows load instructions, so a block is read once per invocation and

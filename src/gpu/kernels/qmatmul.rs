@@ -14,10 +14,10 @@ use crate::gpu::{grid_1d, Access, DType, KernelSpec, Recorder, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/qmatmul.wgsl");
 const KERNEL: &str = "qmatmul";
-/// Output columns (rows of W) per invocation for one row of x (decode: x loads shared by more
-/// weight rows) and for several (register pressure: ROWS · COLS accumulators).
-const COLS_SINGLE_ROW: usize = 8;
-const COLS_MANY_ROWS: usize = 4;
+/// Output columns (rows of W) per invocation: 8 shares each x load among 8 weight rows. On
+/// lavapipe 8 beat 4 for one row (decode) and for 8 rows by 25-40% of CPU time, despite the
+/// register spills of 8 · ROWS accumulators (measured with 8 rows of x in the batch-8 step).
+const COLS: usize = 8;
 /// Invocations per workgroup (the shader's WG): small, so even a 576-wide decode GEMV spreads
 /// over several workgroups and both cores of a small CPU adapter.
 const WG: usize = 16;
@@ -256,11 +256,7 @@ pub fn qmatmul(
         eps: opts.norm.map_or(0.0, |(_, e)| e),
         _pad: [0; 3],
     };
-    let cols = if m == 1 {
-        COLS_SINGLE_ROW
-    } else {
-        COLS_MANY_ROWS
-    };
+    let cols = COLS;
     let mut defines = vec![("ROWS", rows.to_string()), ("COLS", cols.to_string())];
     defines.extend(unrolled(w.dtype(), rows, cols, opts.norm.is_some()));
     let spec = KernelSpec {

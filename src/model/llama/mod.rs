@@ -1,9 +1,14 @@
 //! A LLaMA-family decoder on the engine's kernels: token embedding (gathered on the host, so
 //! prefix embeddings simply replace rows), RMSNorm, RoPE, grouped-query attention over a KV
-//! cache, SwiGLU MLP (gate, up and SiLU·mul in one quantized matmul), final norm, (tied) LM
-//! head. One [`Llama::forward`] records every dispatch of a step into one Recorder, runs a
-//! batch of independent sequences of different lengths (prefill and decode alike), and reads
-//! back only the logits asked for.
+//! cache, SwiGLU MLP, final norm, (tied) LM head. One [`Llama::forward`] records every dispatch
+//! of a step into one Recorder, runs a batch of independent sequences of different lengths
+//! (prefill and decode alike), and reads back only the logits asked for.
+//!
+//! A layer is six dispatches (without LoRA): the fused QKV projection with its RMSNorm folded
+//! in, `qkv_rope_scatter` (RoPE on q and k, k and v written into the cache), attention, the
+//! output projection plus residual, gate/up/SwiGLU with RMSNorm folded in, and the down
+//! projection plus residual. The final norm is folded into the LM head, which only sees the
+//! rows whose logits are read back.
 //!
 //! Numerics: weights stay in their file format on the device (GGUF Q8_0/Q4_0/Q4_1 blocks,
 //! f16, f32) and are expanded to f32 inside `qmatmul`; all arithmetic is f32. Activations are
@@ -405,7 +410,6 @@ impl Llama {
         }
         let h = c.hidden;
         let mut x_host = vec![0.0f32; batch * t * h];
-        let mut pos = vec![0u32; batch * t];
         for (b, s) in inputs.iter().enumerate() {
             let old = cache.lens[b];
             if old + s.tokens.len() > cache.max_len {
@@ -418,9 +422,6 @@ impl Llama {
             for (i, &id) in s.tokens.iter().enumerate() {
                 let r = b * t + i;
                 self.embed_row(id, &mut x_host[r * h..(r + 1) * h])?;
-            }
-            for i in 0..t {
-                pos[b * t + i] = (old + i) as u32;
             }
             if let Some(p) = s.prefix {
                 let n = p.embeddings.len() / h;
