@@ -333,7 +333,7 @@ pub fn qkv_rope_scatter(
         qkv.dtype() == DType::F32
             && qkv.rank() == 2
             && qkv.dim(1) == width
-            && qkv.dim(0) % batch == 0
+            && qkv.dim(0).is_multiple_of(batch)
             && d % 2 == 0,
         K,
         || {

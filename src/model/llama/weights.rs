@@ -291,6 +291,10 @@ impl LoraAdapterFile {
     }
 }
 
+/// One projection of a fused weight: its adapter `(A [r, in], B [out, r])` if it has one, and
+/// its output size.
+pub type StackedPart<'a> = (Option<(&'a [f32], &'a [f32])>, usize);
+
 /// An unmerged adapter of one projection on the device: delta = (x·Aᵀ)·Bᵀ with the scale
 /// alpha/r folded into B. For the fused gate/up weight, A stacks both adapters' A and B is
 /// block-diagonal with rows interleaved like the weight's.
@@ -321,7 +325,7 @@ impl DeviceLora {
     /// `i` landing on the fused row `row(p, i)` (concatenated for QKV, interleaved for gate/up).
     pub fn upload_stacked(
         gpu: &Gpu,
-        parts: &[(Option<(&[f32], &[f32])>, usize)],
+        parts: &[StackedPart],
         r: usize,
         n_in: usize,
         row: impl Fn(usize, usize) -> usize,

@@ -328,7 +328,7 @@ impl GgufFile {
                 offset,
             };
             let (be, _) = ggml_type.block();
-            if info.numel() % be != 0 || (be > 1 && info.dims[0] % be != 0) {
+            if !info.numel().is_multiple_of(be) || (be > 1 && !info.dims[0].is_multiple_of(be)) {
                 return Err(ModelError::Format {
                     path: path.to_path_buf(),
                     format: "GGUF",
