@@ -39,6 +39,10 @@ pub trait Observer {
         batch: &[StepRequest<'_>],
         landmarks: &[&[String]],
     ) -> ModelResult<Vec<Observation>>;
+    /// A line for the end of a run (e.g. steps observed without vision).
+    fn report(&self) -> Option<String> {
+        None
+    }
 }
 
 #[derive(Clone, Debug)]
@@ -408,6 +412,6 @@ impl Agent for NavAgent<'_> {
             self.kv_bytes_per_episode() as f64 / (1 << 20) as f64,
             self.config.max_context,
             t.context_stops
-        ))
+        ) + &self.observer.as_ref().and_then(|o| o.report()).map(|r| format!("\n{r}")).unwrap_or_default())
     }
 }

@@ -30,7 +30,21 @@ pub struct ViewsOutput {
     pub front_regions: Vec<f32>,
 }
 
+/// What a panorama that cannot be loaded does to the run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum MissingPanorama {
+    /// Stop with an error naming the panorama and the file.
+    #[default]
+    Fail,
+    /// Observe nothing at that step (counted in `blind_steps` and reported once per panorama).
+    Blind,
+}
+
 pub struct VisionObserver<'m> {
+    pub missing: MissingPanorama,
+    /// Steps observed without vision because their panorama could not be loaded.
+    pub blind_steps: usize,
+    warned: std::collections::HashSet<String>,
     pub image: &'m EfficientNetLite0,
     pub text: &'m BertEncoder,
     pub scorer: &'m ZeroShotScorer,
@@ -52,6 +66,9 @@ impl<'m> VisionObserver<'m> {
             text,
             scorer,
             panorama_dir,
+            missing: MissingPanorama::Fail,
+            blind_steps: 0,
+            warned: Default::default(),
             tau: TAU_DEFAULT,
             weights: HashMap::new(),
         }
@@ -132,12 +149,24 @@ impl Observer for VisionObserver<'_> {
             let state = r.state();
             let panoid = r.panoid();
             let yaw = r.graph().panorama(state.pano).pano_yaw_deg;
-            let pano = Panorama::load(&self.panorama_dir, panoid).map_err(|e| {
-                ModelError::Invalid(format!(
-                    "panorama {panoid} ({}): {e}",
-                    self.panorama_dir.join(format!("{panoid}.jpg")).display()
-                ))
-            })?;
+            let pano = match Panorama::load(&self.panorama_dir, panoid) {
+                Ok(p) => p,
+                Err(e) => {
+                    let file = self.panorama_dir.join(format!("{panoid}.jpg"));
+                    if self.missing == MissingPanorama::Fail {
+                        return Err(ModelError::Invalid(format!(
+                            "panorama {panoid} ({}): {e}; pass --missing-panorama blind to run such steps without vision",
+                            file.display()
+                        )));
+                    }
+                    if self.warned.insert(panoid.to_string()) {
+                        eprintln!("warning: panorama {panoid} ({}) unusable, observing without vision: {e}", file.display());
+                    }
+                    self.blind_steps += 1;
+                    out.push(Observation::default());
+                    continue;
+                }
+            };
             let views = self.views(&pano, state.heading_deg, yaw)?;
             let scores = self.score(marks, &views.probs)?;
             let refs: Vec<&str> = marks.iter().map(|s| s.as_str()).collect();
@@ -147,5 +176,12 @@ impl Observer for VisionObserver<'_> {
             });
         }
         Ok(out)
+    }
+
+    fn report(&self) -> Option<String> {
+        Some(format!(
+            "steps observed without vision (unusable panoramas): {}",
+            self.blind_steps
+        ))
     }
 }

@@ -2,9 +2,13 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+use navagent_gpu::agent::vision::{MissingPanorama, VisionObserver};
 use navagent_gpu::agent::{NavAgent, NavAgentConfig};
 use navagent_gpu::gpu::Gpu;
+use navagent_gpu::model::bert::BertEncoder;
+use navagent_gpu::model::efficientnet::EfficientNetLite0;
 use navagent_gpu::model::llama::{Llama, LoadOptions};
+use navagent_gpu::model::recognizer::{Calibration, ZeroShotScorer};
 use navagent_gpu::model::topo_encoder::{TopoEncoder, TopoEncoderConfig};
 
 /// Where weights/fetch_smollm2.sh puts the default model.
@@ -34,13 +38,74 @@ pub struct NavAgentArgs {
     /// writes one; ../shared/data/landmarks/map2seq/5shot_unfiltered.json is GPT-3's).
     #[arg(long)]
     pub landmarks: Option<PathBuf>,
+    /// Folder of equirectangular panoramas (`<panoid>.jpg`): turns on the landmark recognizer.
+    /// Without it the agent runs on map and text alone.
+    #[arg(long)]
+    pub panoramas: Option<PathBuf>,
+    /// Keep panoramas off even when --panoramas is given (the paper's "w/o GLIP").
+    #[arg(long)]
+    pub no_recognizer: bool,
+    /// Recognizer score above which a landmark is verbalized (paper: 0.8).
+    #[arg(long, default_value_t = navagent_gpu::model::recognizer::TAU_DEFAULT)]
+    pub tau: f32,
+    /// What a missing or unreadable panorama does: `fail` stops the run naming the file;
+    /// `blind` runs that step without vision and counts it in the report.
+    #[arg(long, value_enum, default_value = "fail")]
+    pub missing_panorama: MissingPanoramaArg,
+    /// EfficientNet-Lite0 weights for the recognizer (default: weights/fetch_efficientnet.sh's).
+    #[arg(long)]
+    pub efficientnet: Option<PathBuf>,
+    /// MiniLM folder for the recognizer (default: weights/fetch_minilm.sh's).
+    #[arg(long)]
+    pub minilm: Option<PathBuf>,
     #[command(flatten)]
     pub adapter: super::info::AdapterArgs,
 }
 
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum MissingPanoramaArg {
+    Fail,
+    Blind,
+}
+
+impl From<MissingPanoramaArg> for MissingPanorama {
+    fn from(a: MissingPanoramaArg) -> Self {
+        match a {
+            MissingPanoramaArg::Fail => MissingPanorama::Fail,
+            MissingPanoramaArg::Blind => MissingPanorama::Blind,
+        }
+    }
+}
+
+/// The recognizer's models, loaded only when panoramas are given.
+pub struct VisionModels {
+    pub image: EfficientNetLite0,
+    pub text: BertEncoder,
+    pub scorer: ZeroShotScorer,
+    pub dir: PathBuf,
+}
+
 pub struct Models {
     pub llm: Llama,
+    pub model_path: PathBuf,
     pub map: Option<TopoEncoder>,
+    pub vision: Option<VisionModels>,
+}
+
+/// A fetched weight file: the flag's value, else the fetch script's output path.
+fn fetched(flag: &Option<PathBuf>, default: &str, script: &str) -> anyhow::Result<PathBuf> {
+    if let Some(p) = flag {
+        return Ok(p.clone());
+    }
+    for root in [
+        PathBuf::from("."),
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")),
+    ] {
+        if root.join(default).exists() {
+            return Ok(root.join(default));
+        }
+    }
+    anyhow::bail!("{default} is missing: run `bash {script}` in the repository, or pass its flag")
 }
 
 /// The default model, fetched with the repository's script when it is missing.
@@ -96,7 +161,36 @@ impl Models {
             (Some(path), false) => Some(load_map(&gpu, &llm, path)?),
             _ => None,
         };
-        Ok(Models { llm, map })
+        let vision = match (&args.panoramas, args.no_recognizer) {
+            (Some(dir), false) => {
+                let image_path = fetched(
+                    &args.efficientnet,
+                    "weights/cache/efficientnet/efficientnet-lite0-57934424.pth",
+                    "weights/fetch_efficientnet.sh",
+                )?;
+                let text_dir = fetched(
+                    &args.minilm,
+                    "weights/cache/minilm",
+                    "weights/fetch_minilm.sh",
+                )?;
+                let image = EfficientNetLite0::load(&gpu, &image_path)?;
+                let text = BertEncoder::load(gpu.clone(), &text_dir)?;
+                let scorer = ZeroShotScorer::new(&text, Calibration::DEFAULT)?;
+                Some(VisionModels {
+                    image,
+                    text,
+                    scorer,
+                    dir: dir.clone(),
+                })
+            }
+            _ => None,
+        };
+        Ok(Models {
+            llm,
+            model_path: model,
+            map,
+            vision,
+        })
     }
 
     pub fn agent(&self, args: &NavAgentArgs, batch: usize) -> anyhow::Result<NavAgent<'_>> {
@@ -112,7 +206,38 @@ impl Models {
         if let Some(path) = &args.landmarks {
             agent = agent.with_landmarks(navagent_gpu::agent::landmarks::read_landmarks(path)?);
         }
+        if let Some(v) = &self.vision {
+            let mut observer = VisionObserver::new(&v.image, &v.text, &v.scorer, v.dir.clone());
+            observer.tau = args.tau;
+            observer.missing = args.missing_panorama.into();
+            agent = agent.with_observer(Box::new(observer));
+        }
         Ok(agent)
+    }
+
+    /// Landmark phrases for `dataset`'s instructions with the LLM extractor (cached on disk),
+    /// for a run with panoramas but no --landmarks file.
+    pub fn extract_landmarks(
+        &self,
+        dataset: &navagent_gpu::nav::Dataset,
+    ) -> anyhow::Result<std::collections::HashMap<String, Vec<String>>> {
+        use navagent_gpu::agent::landmarks::{ExtractorConfig, LandmarkExtractor};
+        let config = ExtractorConfig {
+            cache_dir: Some(PathBuf::from("weights/cache/landmarks")),
+            ..Default::default()
+        };
+        let extractor = LandmarkExtractor::new(&self.llm, &self.model_path, config)?;
+        let items: Vec<(String, String)> = dataset
+            .instances
+            .iter()
+            .map(|i| (i.id.clone(), i.navigation_text.clone()))
+            .collect();
+        let (out, stats) = extractor.extract(&items, |_, _| {})?;
+        eprintln!(
+            "landmarks: {} instructions ({} cached) in {:.1} s",
+            stats.instructions, stats.cached, stats.secs
+        );
+        Ok(out.into_iter().map(|e| (e.id, e.landmarks)).collect())
     }
 }
 

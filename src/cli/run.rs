@@ -138,7 +138,11 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         AgentKind::Random => Box::new(RandomAgent::new(args.seed)),
         AgentKind::Navagent => {
             models = super::navagent::Models::load(&args.navagent)?;
-            Box::new(models.agent(&args.navagent, batch_size)?)
+            let mut agent = models.agent(&args.navagent, batch_size)?;
+            if models.vision.is_some() && args.navagent.landmarks.is_none() {
+                agent = agent.with_landmarks(models.extract_landmarks(&dataset)?);
+            }
+            Box::new(agent)
         }
     };
     let config = SchedulerConfig {
