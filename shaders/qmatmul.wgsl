@@ -1,6 +1,7 @@
 // y = x · Wᵀ (+ residual) with W [n, k] stored in 32-element blocks along k and dequantized
 // inside the kernel: Q8_0, Q4_0, Q4_1 (the device layout of gpu::DType: a quant plane of
-// QV vec4<u32> per block, then one scale word per block), or plain f32 / f16 rows read the
+// QV vec4<u32> per block, then a block-major plane of one scale word per block, read four rows
+// at a time with one vec4 load when n % 4 == 0), or plain f32 / f16 rows read the
 // same way (QV = 8 / 4). Strict f32: weights are expanded to f32 and every product and sum is
 // f32; the activations x are never quantized (llama.cpp's 8-bit activations move logits by
 // 0.2-0.5).
@@ -37,6 +38,7 @@ const WG: u32 = 16u;
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;
 @group(0) @binding(5) var<storage, read> norm_w: array<vec4<f32>>;
 
+// The scale plane is block-major: scale_word(j * n + row) is block j of W's row `row`.
 fn scale_word(b: u32) -> u32 {
     let i = p.scale_base + b;
     return w[i >> 2u][i & 3u];

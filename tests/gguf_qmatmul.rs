@@ -57,31 +57,34 @@ fn reference(x: &[f32], w: &[f64], m: usize, n: usize, k: usize) -> Vec<f64> {
 
 #[test]
 fn quantized_products_match_host_dequantization() {
-    // n not a multiple of 4 * 64 and m not a multiple of the row tile exercise the edges.
-    let (n, k) = (300, 160);
+    // n not a multiple of the 8 columns an invocation owns and m not a multiple of the row tile
+    // exercise the edges; n = 302 (not a multiple of 4) takes the one-scale-per-load path.
+    let k = 160;
     for variant in VARIANTS {
         let gpu = gpu_with(variant);
         for (ti, ty) in [DType::Q8_0, DType::Q4_0, DType::Q4_1]
             .into_iter()
             .enumerate()
         {
-            let (bytes, w) = random_blocks(ty, n, k, 10 + ti as u64);
-            let wt = Tensor::from_ggml_blocks(&gpu, &[n, k], ty, &bytes).unwrap();
-            // The device layout dequantizes back to the same values on the host.
-            let back = wt.read_f32(&gpu).unwrap();
-            assert_close(&format!("{} readback", ty.name()), &back, &w, 1e-7);
-            for m in [1, 3, 8, 13] {
-                let x = random(100 + m as u64, m * k);
-                let xt = Tensor::from_f32(&gpu, &[m, k], &x).unwrap();
-                let got = gpu
-                    .record(|rec| qmatmul(rec, &xt, &wt, QMatmulOptions::default()))
-                    .unwrap();
-                assert_close(
-                    &format!("{} m={m} {variant:?}", ty.name()),
-                    &got.read_f32(&gpu).unwrap(),
-                    &reference(&x, &w, m, n, k),
-                    1e-5,
-                );
+            for (n, ms) in [(300, &[1, 3, 8, 13][..]), (302, &[1, 5][..])] {
+                let (bytes, w) = random_blocks(ty, n, k, 10 + ti as u64 + n as u64);
+                let wt = Tensor::from_ggml_blocks(&gpu, &[n, k], ty, &bytes).unwrap();
+                // The device layout dequantizes back to the same values on the host.
+                let back = wt.read_f32(&gpu).unwrap();
+                assert_close(&format!("{} readback", ty.name()), &back, &w, 1e-7);
+                for &m in ms {
+                    let x = random(100 + m as u64, m * k);
+                    let xt = Tensor::from_f32(&gpu, &[m, k], &x).unwrap();
+                    let got = gpu
+                        .record(|rec| qmatmul(rec, &xt, &wt, QMatmulOptions::default()))
+                        .unwrap();
+                    assert_close(
+                        &format!("{} n={n} m={m} {variant:?}", ty.name()),
+                        &got.read_f32(&gpu).unwrap(),
+                        &reference(&x, &w, m, n, k),
+                        1e-5,
+                    );
+                }
             }
         }
     }

@@ -12,7 +12,9 @@ use super::error::{GpuError, GpuResult};
 /// The quantized dtypes hold GGUF (ggml) blocks of 32 consecutive elements of a row, repacked
 /// on upload so the kernels can use 16-byte loads: a *quant plane* (block `b` owns
 /// `quant_words()` u32 words at `b * quant_words()`, the block's bytes in ggml order), then a
-/// *scale plane* (one u32 per block at `blocks * quant_words() + b`): Q8_0 and Q4_0 hold the
+/// *scale plane* (one u32 per block, block-major: the scale of block `j` of row `r` at
+/// `blocks * quant_words() + j * rows + r`, so the scales of consecutive rows at one block
+/// are adjacent and a kernel owning 4 rows reads them with one 16-byte load): Q8_0 and Q4_0 hold the
 /// scale `d` as f32, Q4_1 holds `d` (low half) and the minimum `m` (high half) as two f16.
 /// A row's length must be a multiple of 32 so blocks never straddle rows.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -292,7 +294,7 @@ impl Tensor {
                 ),
             ));
         }
-        let words = repack_ggml_blocks(dtype, ggml);
+        let words = repack_ggml_blocks(dtype, ggml, row);
         Self::from_words(gpu, "quantized upload", shape, dtype, &words)
     }
 
@@ -362,7 +364,12 @@ impl Tensor {
             DType::F32 => bytemuck::cast_slice(&words)[..n].to_vec(),
             DType::F16 => unpack_f16(&words, n).into_iter().map(f32::from).collect(),
             DType::U32 => words[..n].iter().map(|&w| w as f32).collect(),
-            DType::Q8_0 | DType::Q4_0 | DType::Q4_1 => dequantize_words(self.dtype, &words, n),
+            DType::Q8_0 | DType::Q4_0 | DType::Q4_1 => dequantize_words(
+                self.dtype,
+                &words,
+                n,
+                self.shape.last().copied().unwrap_or(n),
+            ),
         })
     }
 
@@ -395,38 +402,54 @@ fn f16_bits(lo: u8, hi: u8) -> f32 {
 
 /// GGUF block bytes to the device layout of [`DType`] (quant plane, then scale plane, padded
 /// to whole vec4<u32>).
-pub fn repack_ggml_blocks(dtype: DType, ggml: &[u8]) -> Vec<u32> {
+/// `row_len` is the elements of one row (a multiple of 32).
+pub fn repack_ggml_blocks(dtype: DType, ggml: &[u8], row_len: usize) -> Vec<u32> {
     let bb = dtype.ggml_block_bytes();
     let qw = dtype.quant_words();
-    assert!(bb > 0, "repack_ggml_blocks: {} is not a block format", dtype.name());
+    assert!(
+        bb > 0,
+        "repack_ggml_blocks: {} is not a block format",
+        dtype.name()
+    );
     let blocks = ggml.len() / bb;
+    let nb = row_len / QUANT_BLOCK;
+    let rows = blocks / nb.max(1);
     let mut words = vec![0u32; (blocks * (qw + 1)).div_ceil(4) * 4];
     let (quants, scales) = words.split_at_mut(blocks * qw);
     for (b, blk) in ggml.chunks_exact(bb).enumerate() {
         let (scale_word, qs) = match dtype {
-            DType::Q4_1 => (u32::from_le_bytes([blk[0], blk[1], blk[2], blk[3]]), &blk[4..]),
+            DType::Q4_1 => (
+                u32::from_le_bytes([blk[0], blk[1], blk[2], blk[3]]),
+                &blk[4..],
+            ),
             _ => (f16_bits(blk[0], blk[1]).to_bits(), &blk[2..]),
         };
-        scales[b] = scale_word;
-        for (w, q) in quants[b * qw..(b + 1) * qw].iter_mut().zip(qs.chunks_exact(4)) {
+        scales[(b % nb) * rows + b / nb] = scale_word;
+        for (w, q) in quants[b * qw..(b + 1) * qw]
+            .iter_mut()
+            .zip(qs.chunks_exact(4))
+        {
             *w = u32::from_le_bytes([q[0], q[1], q[2], q[3]]);
         }
     }
     words
 }
 
-/// The first `n` values of a device-layout quantized tensor, dequantized on the host.
-pub fn dequantize_words(dtype: DType, words: &[u32], n: usize) -> Vec<f32> {
+/// The first `n` values of a device-layout quantized tensor with rows of `row_len`
+/// elements, dequantized on the host.
+pub fn dequantize_words(dtype: DType, words: &[u32], n: usize, row_len: usize) -> Vec<f32> {
     let qw = dtype.quant_words();
     let blocks = n.div_ceil(QUANT_BLOCK);
     let scale_base = blocks * qw;
+    let nb = (row_len / QUANT_BLOCK).max(1);
+    let rows = blocks / nb;
     let mut out = Vec::with_capacity(blocks * QUANT_BLOCK);
     for b in 0..blocks {
         let bytes: Vec<u8> = words[b * qw..(b + 1) * qw]
             .iter()
             .flat_map(|w| w.to_le_bytes())
             .collect();
-        let s = words[scale_base + b];
+        let s = words[scale_base + (b % nb) * rows + b / nb];
         match dtype {
             DType::Q8_0 => {
                 let d = f32::from_bits(s);

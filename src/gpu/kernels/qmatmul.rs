@@ -100,26 +100,40 @@ fn block_dot(dtype: DType) -> String {
 }
 
 /// The unrolled per-block code and its setup/finish for `rows` rows of x.
+/// `scales_vec4`: W's row count is a multiple of 4, so the scales of 4 rows at one block are
+/// one aligned vec4 of the block-major scale plane.
 fn unrolled(
     dtype: DType,
     rows: usize,
     cols: usize,
     fuse_norm: bool,
+    scales_vec4: bool,
 ) -> [(&'static str, String); 5] {
+    const C: [&str; 4] = ["x", "y", "z", "w"];
     let qv = block_vec4s(dtype);
     let mut setup = String::new();
     let mut body = String::new();
     let mut finish = String::new();
+    if dtype.is_quantized() && scales_vec4 {
+        for h in 0..cols / 4 {
+            body += &format!(
+                "let sv{h} = w[(p.scale_base + j * p.n + c0 + {}u) >> 2u];\n        ",
+                4 * h
+            );
+        }
+    }
     for c in 0..cols {
-        setup += &format!("let wrow{c} = min(c0 + {c}u, p.n - 1u) * p.nb;\n    ");
+        setup += &format!(
+            "let row{c} = min(c0 + {c}u, p.n - 1u);\n    let wrow{c} = row{c} * p.nb;\n    "
+        );
         body += &format!("let b{c} = wrow{c} + j;\n        ");
         for t in 0..qv {
             body += &format!("let q{c}_{t} = w[b{c} * {qv}u + {t}u];\n        ");
         }
-        let s = if dtype.is_quantized() {
-            format!("scale_word(b{c})")
-        } else {
-            "0u".into()
+        let s = match (dtype.is_quantized(), scales_vec4) {
+            (false, _) => "0u".to_string(),
+            (true, true) => format!("sv{}.{}", c / 4, C[c % 4]),
+            (true, false) => format!("scale_word(j * p.n + row{c})"),
         };
         body += &format!("let s{c} = {s};\n        ");
     }
@@ -258,7 +272,13 @@ pub fn qmatmul(
     };
     let cols = COLS;
     let mut defines = vec![("ROWS", rows.to_string()), ("COLS", cols.to_string())];
-    defines.extend(unrolled(w.dtype(), rows, cols, opts.norm.is_some()));
+    defines.extend(unrolled(
+        w.dtype(),
+        rows,
+        cols,
+        opts.norm.is_some(),
+        n % 4 == 0,
+    ));
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
@@ -359,7 +379,7 @@ pub fn qkv_rope_scatter(
     };
     // The qmatmul placeholders are never used by this entry point; any text compiles.
     let mut defines = vec![("ROWS", "1".to_string()), ("COLS", "4".to_string())];
-    defines.extend(unrolled(DType::Q4_1, 1, 4, false));
+    defines.extend(unrolled(DType::Q4_1, 1, 4, false, false));
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
