@@ -47,6 +47,14 @@ fn parser_reads_numbered_bulleted_and_comma_lists() {
         parse_landmarks(bullets),
         s(&["Key Food", "bike rental", "Dunkin' Donuts"])
     );
+    // Route context around a name is trimmed; a shortened repeat of a name is dropped.
+    assert_eq!(
+        parse_landmarks(
+            "Landmarks: East West Bank to your right; light with the Apple Store; Simply; \
+             Simply Bakery; plaza on the right side"
+        ),
+        s(&["East West Bank", "Apple Store", "Simply Bakery", "plaza"])
+    );
     assert_eq!(
         parse_landmarks("Landmarks: Chase Bank, an ATM, Chase Bank, (1) the park."),
         s(&["Chase Bank", "ATM", "park"])
@@ -73,6 +81,21 @@ fn filter_keeps_only_landmarks_grounded_in_the_instruction() {
     assert!(!grounded("Vbar Hotel", instr), "one content word missing");
     assert!(!grounded("the intersection", instr), "street structure");
     assert!(!grounded("next T-intersection", instr), "street structure");
+    assert!(
+        !grounded("2nd set of lights", "Go to the 2nd set of lights."),
+        "street structure"
+    );
+    assert!(
+        grounded("7-Eleven", "Stop at the 7-Eleven."),
+        "a name with a number"
+    );
+    for nav in [
+        "double intersection",
+        "4-way intersection",
+        "Merge with a road",
+    ] {
+        assert!(!grounded(nav, &format!("At the {nav} go on.")), "{nav}");
+    }
     assert!(
         !grounded("Turn right at the intersection with Vbar Seaport", instr),
         "a sentence, not a phrase"
@@ -360,7 +383,8 @@ fn smollm2_extracts_grounded_landmarks_and_caches_them() {
 }
 
 /// Precision/recall of SmolLM2 (filtered and not) against the GPT-3 lists on the first N
-/// Map2seq unseen dev instructions (N = NAVAGENT_LANDMARK_N, default 20).
+/// Map2seq unseen dev instructions after the first NAVAGENT_LANDMARK_SKIP (N =
+/// NAVAGENT_LANDMARK_N, default 20). Raw outputs are cached in the temp folder.
 #[test]
 #[ignore]
 fn smollm2_against_gpt3_lists() {
@@ -370,6 +394,10 @@ fn smollm2_against_gpt3_lists() {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(20);
+    let skip: usize = std::env::var("NAVAGENT_LANDMARK_SKIP")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0);
     let dev = navagent_gpu::nav::Dataset::load(
         &data,
         navagent_gpu::nav::DatasetName::Map2seq,
@@ -380,11 +408,14 @@ fn smollm2_against_gpt3_lists() {
     let items: Vec<(String, String)> = dev
         .instances
         .iter()
+        .skip(skip)
         .take(n)
         .map(|i| (i.id.clone(), i.navigation_text.clone()))
         .collect();
+    // Raw outputs cached across runs, so filter changes are re-measured for free.
     let config = ExtractorConfig {
         filter: false,
+        cache_dir: Some(std::env::temp_dir().join("navagent-landmark-bench-cache")),
         ..Default::default()
     };
     let ex = LandmarkExtractor::new(model(), &weights(), config).unwrap();
@@ -529,4 +560,66 @@ fn probe_prompt_formats() {
     for ((name, _), g) in prompts.iter().zip(&outs) {
         println!("{name}: {:?}", tok.decode(&g.tokens).unwrap());
     }
+}
+
+/// `navagent-gpu landmarks` on the embedded sample: a VELMA file with the sample's ids, then a
+/// rerun served from the cache.
+#[test]
+fn cli_writes_velma_file_and_reuses_its_cache() {
+    let out = temp("cli_out.json");
+    let cache = temp("cli_cache");
+    let _ = std::fs::remove_dir_all(&cache);
+    let run = || {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_navagent-gpu"))
+            .args([
+                "landmarks",
+                "--limit",
+                "2",
+                "--max-tokens",
+                "16",
+                "--quiet",
+                "--model",
+            ])
+            .arg(weights())
+            .arg("--out")
+            .arg(&out)
+            .arg("--cache-dir")
+            .arg(&cache)
+            .env_remove("NAVAGENT_DATA_DIR")
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
+        assert!(
+            o.status.success(),
+            "{stdout}\n{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        stdout
+    };
+    let first = run();
+    assert!(
+        first.contains("2 instructions (0 from the cache)"),
+        "{first}"
+    );
+    let f = LandmarkFile::read(&out).unwrap();
+    let sample = navagent_gpu::nav::sample::map2seq_sample();
+    assert_eq!(f.instances.len(), 2);
+    for inst in sample.instances.iter().take(2) {
+        let r = &f.instances[&inst.id];
+        assert_eq!(r.instructions, inst.navigation_text);
+        assert!(
+            r.instructions_id.as_ref().is_some_and(|v| v.is_u64()),
+            "{r:?}"
+        );
+        for l in &r.unfiltered {
+            assert!(grounded(l, &r.instructions), "{l:?}");
+        }
+    }
+    assert!(f.prompt_template.ends_with("Instruction: {}\nLandmarks:"));
+    let second = run();
+    assert!(
+        second.contains("2 instructions (2 from the cache)"),
+        "{second}"
+    );
+    assert_eq!(LandmarkFile::read(&out).unwrap(), f);
 }

@@ -225,7 +225,11 @@ const STOP_WORDS: &[&str] = &[
 ];
 
 /// Street structure and route words: a phrase made only of these is not a landmark.
+#[rustfmt::skip]
 const NAV_WORDS: &[&str] = &[
+    "double", "triple", "3-way", "4-way", "merge", "bend", "lane", "crosswalk", "signal",
+    "stoplight", "stoplights", "intersections", "blocks", "corners", "streets", "roads",
+    "exit", "hand",
     "intersection",
     "t-intersection",
     "light",
@@ -328,14 +332,21 @@ fn stem(w: &str) -> &str {
 }
 
 /// Whether `phrase` is a landmark grounded in `instruction`: it has a content word that is not
-/// navigation vocabulary, at most [`MAX_PHRASE_WORDS`] words, and every content word occurs
+/// navigation vocabulary (nor a number or ordinal such as "2nd"), at most [`MAX_PHRASE_WORDS`] words, and every content word occurs
 /// in the instruction (up to a plural or possessive `s`).
 pub fn grounded(phrase: &str, instruction: &str) -> bool {
     let content = content_words(phrase);
     if content.is_empty() || words(phrase).len() > MAX_PHRASE_WORDS {
         return false;
     }
-    if content.iter().all(|w| NAV_WORDS.contains(&w.as_str())) {
+    let nav = |w: &str| {
+        NAV_WORDS.contains(&w)
+            || w.trim_end_matches(|c: char| c.is_ascii_alphabetic())
+                .chars()
+                .all(|c| c.is_ascii_digit())
+                && w.chars().next().is_some_and(|c| c.is_ascii_digit())
+    };
+    if content.iter().all(|w| nav(w)) {
         return false;
     }
     let have: HashSet<String> = words(instruction)
@@ -362,7 +373,63 @@ fn clean_phrase(p: &str) -> String {
     } else {
         p
     };
-    p.split_whitespace().collect::<Vec<_>>().join(" ")
+    trim_context(&p.split_whitespace().collect::<Vec<_>>().join(" "))
+}
+
+/// Drop route context the model copies around a landmark: a trailing "on your left" / "to the
+/// right" and a leading "light with" / "corner with".
+fn trim_context(p: &str) -> String {
+    let mut w: Vec<&str> = p.split(' ').collect();
+    let lower = |s: &str| s.to_lowercase();
+    loop {
+        let n = w.len();
+        if n >= 3 && matches!(lower(w[n - 1]).as_str(), "left" | "right" | "side") {
+            let mut k = n - 1;
+            if lower(w[k]) == "side" && k >= 3 {
+                k -= 1;
+            }
+            if k >= 2
+                && matches!(lower(w[k - 1]).as_str(), "the" | "your")
+                && matches!(lower(w[k - 2]).as_str(), "on" | "to" | "at")
+                && k - 2 >= 1
+            {
+                w.truncate(k - 2);
+                continue;
+            }
+        }
+        break;
+    }
+    if w.len() >= 3
+        && matches!(
+            lower(w[0]).as_str(),
+            "light" | "lights" | "corner" | "intersection"
+        )
+        && lower(w[1]) == "with"
+    {
+        w.drain(..2);
+        if w.len() >= 2 && ARTICLES.contains(&lower(w[0]).as_str()) {
+            w.remove(0);
+        }
+    }
+    w.join(" ")
+}
+
+/// Drop phrases whose words run inside a longer phrase of the list ("Simply" beside "Simply
+/// Bakery"): the model often names a landmark twice, the second time shortened.
+fn drop_subphrases(phrases: Vec<String>) -> Vec<String> {
+    let norm: Vec<Vec<String>> = phrases.iter().map(|p| words(p)).collect();
+    let inside =
+        |a: &[String], b: &[String]| a.len() < b.len() && b.windows(a.len()).any(|win| win == a);
+    phrases
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| {
+            !norm
+                .iter()
+                .any(|o| !norm[*i].is_empty() && inside(&norm[*i], o))
+        })
+        .map(|(_, p)| p.clone())
+        .collect()
 }
 
 /// Strip a list marker: "1.", "2)", "(3)", "-", "*", "•".
@@ -398,7 +465,7 @@ fn strip_label<'a>(line: &'a str, label: &str) -> Option<&'a str> {
 }
 
 /// The landmark phrases of a model output, deduplicated (case-insensitively, first spelling
-/// kept) in order. Reads `Landmarks: a; b`, comma lists, numbered or bulleted lines; stops at a
+/// kept) in order, a phrase inside a longer one of the list dropped. Reads `Landmarks: a; b`, comma lists, numbered or bulleted lines; stops at a
 /// blank line after the list or at a line that starts a new example (`Instruction:`); drops
 /// "none", list markers, leading articles and wrapping quotes. No grounding filter here.
 pub fn parse_landmarks(output: &str) -> Vec<String> {
@@ -430,7 +497,7 @@ pub fn parse_landmarks(output: &str) -> Vec<String> {
             }
         }
     }
-    out
+    drop_subphrases(out)
 }
 
 /// The parsed phrases of `output` split into those grounded in `instruction` and the dropped.
