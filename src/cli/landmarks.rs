@@ -47,8 +47,8 @@ pub struct LandmarksArgs {
     /// Keep phrases whose words are not in the instruction (the filter is on by default).
     #[arg(long)]
     pub no_filter: bool,
-    /// Folder of the extraction cache (reruns cost nothing).
-    #[arg(long, default_value = "target/landmark-cache")]
+    /// Folder of the extraction cache (reruns cost nothing); the same one `run` uses.
+    #[arg(long, default_value = "weights/cache/landmarks")]
     pub cache_dir: PathBuf,
     #[arg(long)]
     pub no_cache: bool,
@@ -148,6 +148,7 @@ pub fn landmarks(args: &LandmarksArgs) -> anyhow::Result<()> {
             },
         );
     }
+    // VELMA's file holds one template; with a set per instruction this is set 0's.
     let file = LandmarkFile {
         model: serde_json::json!(["navagent-gpu", model_name]),
         prompt_template: prompt_template(args.prompt_set.unwrap_or(0)),
