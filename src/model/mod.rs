@@ -4,6 +4,7 @@ pub mod efficientnet;
 pub mod error;
 pub mod llama;
 pub mod loaders;
+pub mod named_weights;
 pub mod panorama;
 pub mod recognizer;
 pub mod tokenizer;

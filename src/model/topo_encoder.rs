@@ -19,7 +19,7 @@ use crate::gpu::kernels::matmul::{matmul, MatmulOptions};
 use crate::gpu::kernels::Activation;
 use crate::gpu::{Gpu, Recorder, Tensor};
 use crate::model::error::{ModelError, ModelResult};
-use crate::model::loaders::safetensors::SafetensorsFiles;
+use crate::model::named_weights;
 use crate::rng::SplitMix64;
 
 #[derive(Clone, Debug, PartialEq)]
@@ -93,7 +93,7 @@ impl TopoEncoderConfig {
 }
 
 /// Host copies of the weights, row-major f32, named as in [`TopoEncoderConfig::tensor_shapes`].
-pub type HostWeights = BTreeMap<String, Vec<f32>>;
+pub use crate::model::named_weights::HostWeights;
 
 /// One episode's map for a forward pass.
 pub struct MapInput<'a> {
@@ -140,23 +140,8 @@ impl TopoEncoder {
         config: TopoEncoderConfig,
         host: &HostWeights,
     ) -> ModelResult<Self> {
-        let mut weights = BTreeMap::new();
-        for (name, shape) in config.tensor_shapes() {
-            let values = host.get(name).ok_or_else(|| ModelError::MissingTensor {
-                path: "topology encoder weights".into(),
-                tensor: name.into(),
-            })?;
-            let n: usize = shape.iter().product();
-            if values.len() != n {
-                return Err(ModelError::ShapeMismatch {
-                    path: "topology encoder weights".into(),
-                    tensor: name.into(),
-                    got: vec![values.len()],
-                    want: shape,
-                });
-            }
-            weights.insert(name.to_string(), Tensor::from_f32(gpu, &shape, values)?);
-        }
+        let source = Path::new("topology encoder weights");
+        let weights = named_weights::upload(gpu, &config.tensor_shapes(), host, source)?;
         Ok(Self { config, weights })
     }
 
@@ -167,54 +152,13 @@ impl TopoEncoder {
 
     /// Load a safetensors file; each tensor must match `config` (names and shapes).
     pub fn load(gpu: &Gpu, config: TopoEncoderConfig, path: &Path) -> ModelResult<Self> {
-        let files = SafetensorsFiles::open(path)?;
-        let mut host = HostWeights::new();
-        for (name, shape) in config.tensor_shapes() {
-            let t = files
-                .tensors
-                .get(name)
-                .ok_or_else(|| ModelError::MissingTensor {
-                    path: path.to_path_buf(),
-                    tensor: name.into(),
-                })?;
-            if t.shape != shape {
-                return Err(ModelError::ShapeMismatch {
-                    path: path.to_path_buf(),
-                    tensor: name.into(),
-                    got: t.shape.clone(),
-                    want: shape,
-                });
-            }
-            host.insert(name.to_string(), t.data.clone());
-        }
+        let host = named_weights::read(path, &config.tensor_shapes())?;
         Self::from_host(gpu, config, &host)
     }
 
     /// Write the weights (read back from the device) with the config as metadata.
     pub fn save(&self, gpu: &Gpu, path: &Path) -> ModelResult<()> {
-        let mut blobs = Vec::new();
-        for (name, t) in &self.weights {
-            let bytes: Vec<u8> = bytemuck::cast_slice(&t.read_f32(gpu)?).to_vec();
-            blobs.push((name.clone(), t.shape().to_vec(), bytes));
-        }
-        let views: Vec<(String, safetensors::tensor::TensorView)> = blobs
-            .iter()
-            .map(|(name, shape, bytes)| {
-                let view = safetensors::tensor::TensorView::new(
-                    safetensors::Dtype::F32,
-                    shape.clone(),
-                    bytes,
-                )
-                .expect("shape and byte count agree by construction");
-                (name.clone(), view)
-            })
-            .collect();
-        safetensors::tensor::serialize_to_file(views, Some(self.config.to_metadata()), path)
-            .map_err(|e| ModelError::Format {
-                path: path.to_path_buf(),
-                format: "safetensors",
-                message: e.to_string(),
-            })
+        named_weights::save(gpu, &self.weights, self.config.to_metadata(), path)
     }
 
     fn w(&self, name: &str) -> &Tensor {

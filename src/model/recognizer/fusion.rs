@@ -37,7 +37,7 @@ use crate::gpu::kernels::pool::{max_pool, mean_pool};
 use crate::gpu::kernels::Activation;
 use crate::gpu::{Gpu, Recorder, Tensor};
 use crate::model::error::{ModelError, ModelResult};
-use crate::model::loaders::safetensors::SafetensorsFiles;
+use crate::model::named_weights;
 use crate::rng::SplitMix64;
 
 /// LayerNorm epsilon of the fusion layers (BERT's).
@@ -154,7 +154,7 @@ impl FusionConfig {
 }
 
 /// Host copies of the weights, row-major f32, named as in [`FusionConfig::tensor_shapes`].
-pub type FusionHostWeights = BTreeMap<String, Vec<f32>>;
+pub type FusionHostWeights = crate::model::named_weights::HostWeights;
 
 /// One forward's results for a views × phrases grid; pair (v, l) is batch entry v·L + l.
 pub struct FusionOutput {
@@ -218,23 +218,7 @@ impl GlipFusion {
         source: &Path,
     ) -> ModelResult<Self> {
         config.check()?;
-        let mut weights = BTreeMap::new();
-        for (name, shape) in config.tensor_shapes() {
-            let values = host.get(&name).ok_or_else(|| ModelError::MissingTensor {
-                path: source.to_path_buf(),
-                tensor: name.clone(),
-            })?;
-            let n: usize = shape.iter().product();
-            if values.len() != n {
-                return Err(ModelError::ShapeMismatch {
-                    path: source.to_path_buf(),
-                    tensor: name,
-                    got: vec![values.len()],
-                    want: shape,
-                });
-            }
-            weights.insert(name, Tensor::from_f32(gpu, &shape, values)?);
-        }
+        let weights = named_weights::upload(gpu, &config.tensor_shapes(), host, source)?;
         Ok(Self {
             logit_scale: host["score.logit_scale"][0],
             logit_bias: host["score.logit_bias"][0],
@@ -246,54 +230,13 @@ impl GlipFusion {
     /// Load a safetensors file written by [`GlipFusion::save`] (or by a trainer using the
     /// documented names); each tensor must match `config` in name and shape.
     pub fn load(gpu: &Gpu, config: FusionConfig, path: &Path) -> ModelResult<Self> {
-        let files = SafetensorsFiles::open(path)?;
-        let mut host = FusionHostWeights::new();
-        for (name, shape) in config.tensor_shapes() {
-            let t = files
-                .tensors
-                .get(&name)
-                .ok_or_else(|| ModelError::MissingTensor {
-                    path: path.to_path_buf(),
-                    tensor: name.clone(),
-                })?;
-            if t.shape != shape {
-                return Err(ModelError::ShapeMismatch {
-                    path: path.to_path_buf(),
-                    tensor: name,
-                    got: t.shape.clone(),
-                    want: shape,
-                });
-            }
-            host.insert(name, t.data.clone());
-        }
+        let host = named_weights::read(path, &config.tensor_shapes())?;
         Self::from_host(gpu, config, &host, path)
     }
 
     /// Write the weights (read back from the device) with the config as metadata.
     pub fn save(&self, gpu: &Gpu, path: &Path) -> ModelResult<()> {
-        let mut blobs = Vec::new();
-        for (name, t) in &self.weights {
-            let bytes: Vec<u8> = bytemuck::cast_slice(&t.read_f32(gpu)?).to_vec();
-            blobs.push((name.clone(), t.shape().to_vec(), bytes));
-        }
-        let views: Vec<(String, safetensors::tensor::TensorView)> = blobs
-            .iter()
-            .map(|(name, shape, bytes)| {
-                let view = safetensors::tensor::TensorView::new(
-                    safetensors::Dtype::F32,
-                    shape.clone(),
-                    bytes,
-                )
-                .expect("shape and byte count agree by construction");
-                (name.clone(), view)
-            })
-            .collect();
-        safetensors::tensor::serialize_to_file(views, Some(self.config.to_metadata()), path)
-            .map_err(|e| ModelError::Format {
-                path: path.to_path_buf(),
-                format: "safetensors",
-                message: e.to_string(),
-            })
+        named_weights::save(gpu, &self.weights, self.config.to_metadata(), path)
     }
 
     fn w(&self, name: &str) -> &Tensor {
