@@ -15,7 +15,8 @@
 //! "airport"); the plain one-line format gave the cleanest lists. The worked examples copy
 //! landmark spans from the instruction word for word (no added articles), which is what the
 //! grounding filter keeps. The few-shot part of the prompt is the same for every instruction
-//! of a set, so its KV cache is computed once per set and copied into each batch slot.
+//! of a set, so its KV cache is computed once per set and copied into each batch slot (a
+//! batch mixes sets freely).
 //!
 //! Grounding filter ([`grounded`]): a tiny model sometimes invents landmarks or echoes parts of
 //! the examples, so a phrase is kept only when every content word of it (lowercase, articles,
@@ -688,22 +689,27 @@ impl<'m> LandmarkExtractor<'m> {
             .to_vec())
     }
 
-    /// Greedy continuations of `prefix` (a one-sequence cache) + each query, all queries
-    /// stepping together: the prefix rows are copied into every slot, then one forward per
-    /// step for the batch, until a stop token or `max_tokens`.
+    /// Greedy continuations of `prefixes[s]` (one-sequence caches) + `queries[s]`, all
+    /// slots stepping together: each prefix's rows are copied into its slot, then one forward
+    /// per step for the batch, until a stop token or `max_tokens`.
     fn generate_after(
         &self,
-        prefix: &LlamaCache,
+        prefixes: &[&LlamaCache],
         queries: &[Vec<u32>],
     ) -> ModelResult<Vec<Vec<u32>>> {
         let llm = self.llm;
         let b = queries.len();
-        let longest = queries.iter().map(|q| q.len()).max().unwrap_or(0);
-        let max_len = prefix.lens()[0] + longest + self.config.max_tokens;
+        let max_len = prefixes
+            .iter()
+            .zip(queries)
+            .map(|(p, q)| p.lens()[0] + q.len())
+            .max()
+            .unwrap_or(0)
+            + self.config.max_tokens;
         let mut cache = llm.new_cache(b, max_len)?;
         let mut rec = Recorder::new(&llm.gpu);
-        for slot in 0..b {
-            cache.copy_sequence(&mut rec, prefix, 0, slot)?;
+        for (slot, p) in prefixes.iter().enumerate() {
+            cache.copy_sequence(&mut rec, p, 0, slot)?;
         }
         rec.submit();
         let inputs: Vec<SeqInput> = queries.iter().map(|q| SeqInput::tokens(q)).collect();
@@ -806,43 +812,42 @@ impl<'m> LandmarkExtractor<'m> {
         }
         let mut done = stats.cached;
         progress(done, items.len());
-        // Grouped by prompt set: one prefill of the set's few-shot prefix, shared by its batches.
-        todo.sort_by_key(|(i, set, _)| (*set, *i));
-        let mut prefix: Option<(usize, LlamaCache, usize)> = None;
-        for chunk in todo.chunk_by(|a, b| a.1 == b.1) {
-            let set = chunk[0].1;
-            if prefix.as_ref().is_none_or(|p| p.0 != set) {
-                let ids = tok.encode(&prompt_prefix(set))?;
-                let mut cache = self.llm.new_cache(1, ids.len())?;
-                self.llm
-                    .forward(&mut cache, &[SeqInput::tokens(&ids)], LogitRows::Last, None)?;
-                prefix = Some((set, cache, ids.len()));
-            }
-            let (_, prefix_cache, prefix_len) = prefix.as_ref().expect("set above");
-            for batch in chunk.chunks(self.config.batch.max(1)) {
-                let queries = batch
-                    .iter()
-                    .map(|(i, _, _)| self.encode_plain(&prompt_query(&items[*i].1)))
-                    .collect::<ModelResult<Vec<_>>>()?;
-                let gens = self.generate_after(prefix_cache, &queries)?;
-                for (((i, set, key), g), q) in batch.iter().zip(gens).zip(&queries) {
-                    stats.generated_tokens += g.len();
-                    stats.prompt_tokens += prefix_len + q.len();
-                    let toks: Vec<u32> = g.into_iter().filter(|t| !self.stop.contains(t)).collect();
-                    let raw = tok.decode(&toks)?;
-                    if let Some(c) = cache.as_mut() {
-                        c.entries.insert(key.clone(), raw.clone());
-                        c.dirty = true;
-                    }
-                    let (id, text) = &items[*i];
-                    out[*i] = Some(self.finish(id, text, *set, raw, false));
+        // Each set's few-shot prefix is prefilled once (on first use) and its KV rows copied
+        // into the slot of every instruction using it; a batch may mix sets.
+        let mut prefixes: HashMap<usize, LlamaCache> = HashMap::new();
+        for batch in todo.chunks(self.config.batch.max(1)) {
+            for (_, set, _) in batch {
+                if !prefixes.contains_key(set) {
+                    let ids = tok.encode(&prompt_prefix(*set))?;
+                    let mut c = self.llm.new_cache(1, ids.len())?;
+                    self.llm
+                        .forward(&mut c, &[SeqInput::tokens(&ids)], LogitRows::Last, None)?;
+                    prefixes.insert(*set, c);
                 }
+            }
+            let queries = batch
+                .iter()
+                .map(|(i, _, _)| self.encode_plain(&prompt_query(&items[*i].1)))
+                .collect::<ModelResult<Vec<_>>>()?;
+            let slots: Vec<&LlamaCache> = batch.iter().map(|(_, set, _)| &prefixes[set]).collect();
+            let gens = self.generate_after(&slots, &queries)?;
+            for ((((i, set, key), g), q), p) in batch.iter().zip(gens).zip(&queries).zip(&slots) {
+                stats.generated_tokens += g.len();
+                stats.prompt_tokens += p.lens()[0] + q.len();
+                let toks: Vec<u32> = g.into_iter().filter(|t| !self.stop.contains(t)).collect();
+                let raw = tok.decode(&toks)?;
                 if let Some(c) = cache.as_mut() {
-                    c.save()?;
+                    c.entries.insert(key.clone(), raw.clone());
+                    c.dirty = true;
                 }
-                done += batch.len();
-                progress(done, items.len());
+                let (id, text) = &items[*i];
+                out[*i] = Some(self.finish(id, text, *set, raw, false));
             }
+            if let Some(c) = cache.as_mut() {
+                c.save()?;
+            }
+            done += batch.len();
+            progress(done, items.len());
         }
         stats.secs = t0.elapsed().as_secs_f64();
         Ok((out.into_iter().map(|e| e.expect("filled")).collect(), stats))
