@@ -41,7 +41,7 @@ pub struct RunArgs {
     /// Episodes live at once (the agent's batch); default 8 for navagent, 64 otherwise.
     #[arg(long, alias = "batch")]
     pub batch_size: Option<usize>,
-    /// Run only the first N instances.
+    /// Run only the first N instances (the embedded NavAgent default: 8).
     #[arg(long)]
     pub limit: Option<usize>,
     /// Trajectories as JSON Lines ({"id", "actions", "path", "stopped", "tc", "spd", "kpa",
@@ -66,6 +66,9 @@ pub struct RunArgs {
     pub resume: bool,
 }
 
+/// Episodes of the embedded sample that `run` with no arguments runs.
+const EMBEDDED_DEFAULT_EPISODES: usize = 8;
+
 /// Where the embedded default writes when no --out/--plot is given.
 const DEFAULT_OUT_DIR: &str = "navagent-run";
 
@@ -76,10 +79,15 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         args.scenario,
         &args.split,
     )?;
-    if let Some(n) = args.limit {
+    let embedded_default = args.data_dir.is_none() && args.agent == AgentKind::Navagent;
+    // The embedded default is a newcomer's first run: one batch of episodes, a few minutes on
+    // a 2-core machine through lavapipe (`--limit 30` runs the whole sample).
+    let limit = args
+        .limit
+        .or(embedded_default.then_some(EMBEDDED_DEFAULT_EPISODES));
+    if let Some(n) = limit {
         dataset.truncate(n);
     }
-    let embedded_default = args.data_dir.is_none() && args.agent == AgentKind::Navagent;
     let (out_path, plot_path) = if embedded_default {
         std::fs::create_dir_all(DEFAULT_OUT_DIR)?;
         (
