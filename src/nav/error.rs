@@ -60,7 +60,8 @@ pub enum NavError {
         got: usize,
     },
     #[error("agent failed: {0}")]
-    Agent(#[source] Box<dyn std::error::Error + Send + Sync>),
+    // No #[source]: the message already carries the cause, which anyhow would print twice.
+    Agent(Box<dyn std::error::Error + Send + Sync>),
     #[error("cannot write {path}: {why}")]
     Output { path: PathBuf, why: String },
 }
