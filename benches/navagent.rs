@@ -10,23 +10,49 @@ use navagent_gpu::nav::sample::map2seq_sample;
 use navagent_gpu::nav::{run_episodes, Agent, SchedulerConfig};
 
 fn main() {
-    let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/cache/SmolLM2-135M-Instruct-Q4_1.gguf");
-    assert!(model.exists(), "{} is missing: run `bash weights/fetch_smollm2.sh`", model.display());
+    let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("weights/cache/SmolLM2-135M-Instruct-Q4_1.gguf");
+    assert!(
+        model.exists(),
+        "{} is missing: run `bash weights/fetch_smollm2.sh`",
+        model.display()
+    );
     let gpu = Gpu::new(&AdapterChoice::from_env()).unwrap_or_else(|e| panic!("{e}"));
     let llm = Llama::load(gpu.clone(), &model, &LoadOptions::default()).unwrap();
-    let episodes: usize = std::env::var("NAVAGENT_BENCH_EPISODES").ok().and_then(|s| s.parse().ok()).unwrap_or(8);
-    println!("adapter: {} ({:?}); {episodes} Map2seq sample episodes", gpu.info.name, gpu.info.backend);
+    let episodes: usize = std::env::var("NAVAGENT_BENCH_EPISODES")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(8);
+    println!(
+        "adapter: {} ({:?}); {episodes} Map2seq sample episodes",
+        gpu.info.name, gpu.info.backend
+    );
     let mut rates = Vec::new();
     for batch in [1usize, 8] {
         let mut data = map2seq_sample();
         data.truncate(episodes);
-        let config = NavAgentConfig { batch_capacity: batch, max_context: 1024, adapter: None };
+        let config = NavAgentConfig {
+            batch_capacity: batch,
+            max_context: 1024,
+            adapter: None,
+        };
         let mut agent = NavAgent::new(&llm, config).unwrap();
         let t0 = Instant::now();
-        let summary = run_episodes(&data, &mut agent, &SchedulerConfig { batch_size: batch, progress: false }).unwrap();
+        let summary = run_episodes(
+            &data,
+            &mut agent,
+            &SchedulerConfig {
+                batch_size: batch,
+                progress: false,
+            },
+        )
+        .unwrap();
         let secs = t0.elapsed().as_secs_f64();
         let rate = summary.steps as f64 / secs;
-        println!("batch {batch}: {} steps in {secs:.1} s = {rate:.2} steps/s; TC {:.1}", summary.steps, summary.aggregate.tc);
+        println!(
+            "batch {batch}: {} steps in {secs:.1} s = {rate:.2} steps/s; TC {:.1}",
+            summary.steps, summary.aggregate.tc
+        );
         println!("{}", agent.report().unwrap_or_default());
         rates.push(rate);
     }
