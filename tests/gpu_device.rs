@@ -105,3 +105,28 @@ fn info_lists_adapters_and_limits() {
     );
     assert!(text.contains("matmul:"), "{text}");
 }
+
+#[test]
+fn pipelines_are_compiled_once_per_kernel_variant() {
+    use navagent_gpu::gpu::kernels::matmul::{matmul, MatmulOptions};
+    // A device of its own, so other tests' pipelines do not change the count.
+    let gpu = Gpu::new(&AdapterChoice::default()).unwrap();
+    let a = Tensor::from_f32(&gpu, &[3, 8], &[0.5; 24]).unwrap();
+    let b = Tensor::from_f32(&gpu, &[8, 5], &[0.25; 40]).unwrap();
+    let before = gpu.pipeline_count();
+    let first = gpu
+        .record(|rec| matmul(rec, &a, &b, None, MatmulOptions::default()))
+        .unwrap();
+    let compiled = gpu.pipeline_count();
+    assert!(compiled > before);
+    for _ in 0..3 {
+        gpu.record(|rec| matmul(rec, &a, &b, None, MatmulOptions::default()))
+            .unwrap();
+    }
+    assert_eq!(
+        gpu.pipeline_count(),
+        compiled,
+        "repeated dispatches must reuse the cached pipelines"
+    );
+    assert_eq!(first.read_f32(&gpu).unwrap(), vec![1.0; 15]);
+}

@@ -199,6 +199,11 @@ impl Gpu {
         (self.limits.max_storage_buffer_binding_size as u64).min(self.limits.max_buffer_size)
     }
 
+    /// Pipelines compiled so far (each kernel/variant/template once).
+    pub fn pipeline_count(&self) -> usize {
+        self.pipelines.len()
+    }
+
     pub fn profile(&self) -> AdapterProfile {
         self.registry.profile
     }
