@@ -15,16 +15,7 @@ struct Params {
 @group(0) @binding(2) var<storage, read> pos: array<u32>;
 @group(0) @binding(3) var<storage, read_write> y: array<f32>;
 
-const INV_TWO_PI: f32 = 0.15915494309189535;
-// 2π split Cody-Waite style: k * TWO_PI_HI is exact for k < 2^16 (8 significant bits).
-const TWO_PI_HI: f32 = 6.28125;
-const TWO_PI_LO: f32 = 0.0019353071795864769;
-
-// Reduce to about [-π, π] before sin/cos: Vulkan only bounds their error on that range.
-fn reduce_angle(a: f32) -> f32 {
-    let k = round(a * INV_TWO_PI);
-    return (a - k * TWO_PI_HI) - k * TWO_PI_LO;
-}
+{{ROPE_ANGLE}}
 
 @compute @workgroup_size(64, 1, 1)
 fn rope(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,

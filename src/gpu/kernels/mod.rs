@@ -89,6 +89,9 @@ pub fn erf_f64(x: f64) -> f64 {
     r.copysign(x)
 }
 
+/// RoPE's angle range reduction, pasted where a shader says {{ROPE_ANGLE}}.
+pub(crate) const ROPE_ANGLE_WGSL: &str = include_str!("../../../shaders/rope_angle.wgsl");
+
 /// The shared activation snippet, pasted where a shader says {{ACTIVATIONS}}.
 pub(crate) const ACTIVATIONS_WGSL: &str = include_str!("../../../shaders/activation.wgsl");
 

@@ -103,7 +103,7 @@ pub fn rope(
         family: KERNEL,
         source: SOURCE,
         entry: "rope",
-        defines: &[],
+        defines: &[("ROPE_ANGLE", super::ROPE_ANGLE_WGSL.to_string())],
         bindings: &[Access::Read, Access::Read, Access::ReadWrite],
     };
     let groups = grid_1d(gpu, total_pairs.div_ceil(64));
