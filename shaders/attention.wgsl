@@ -7,13 +7,16 @@
 //                         accumulates its own output dims over the tile.
 // Layouts (row-major): q, out [batch, q_len, n_heads, D]; k, v [batch, kv_cap, n_kv_heads, D];
 // seq [batch, 2] u32 = (kv_len, q_offset); lse [batch, q_len, n_heads] (natural log of the
-// sum of exp(scaled scores)). Head h reads KV head h / (n_heads / n_kv_heads) (grouped query).
+// sum of exp(scaled scores)). Packed mode (`packed`): q and out are [rows, n_heads, D] holding
+// the new rows of all sequences back to back, and row_seq [rows, 2] u32 = (sequence, index
+// among its new rows) says whose each row is, so sequences of different lengths are never
+// padded to the longest; the kernel then sees batch = 1, q_len = rows. Head h reads KV head h / (n_heads / n_kv_heads) (grouped query).
 // Query row i of sequence b sees keys j < kv_len, and with `causal` only j <= q_offset + i.
 // A row that sees no key writes 0 and lse = -inf.
 struct Params {
     batch: u32, q_len: u32, n_heads: u32, n_kv_heads: u32,
     kv_cap: u32, causal: u32, has_seq: u32, write_lse: u32,
-    scale: f32, group: u32, _pad0: u32, _pad1: u32,
+    scale: f32, group: u32, packed: u32, _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -23,6 +26,7 @@ struct Params {
 @group(0) @binding(4) var<storage, read> seq: array<u32>;
 @group(0) @binding(5) var<storage, read_write> out: array<f32>;
 @group(0) @binding(6) var<storage, read_write> lse: array<f32>;
+@group(0) @binding(7) var<storage, read> row_seq: array<u32>;
 // The vec4 loads of the register variant read the same buffers (head_dim a multiple of 4).
 @group(0) @binding(1) var<storage, read> q4: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> k4: array<vec4<f32>>;
@@ -49,6 +53,14 @@ fn visible_keys(b: u32, i: u32) -> u32 {
     return kv_len;
 }
 
+// (sequence, index among its query rows) of query row bi (= b * q_len + i when not packed).
+fn row_owner(bi: u32) -> vec2<u32> {
+    if (p.packed != 0u) {
+        return vec2<u32>(row_seq[2u * bi], row_seq[2u * bi + 1u]);
+    }
+    return vec2<u32>(bi / p.q_len, bi % p.q_len);
+}
+
 fn finish_lse(row: u32, m: f32, l: f32) {
     if (p.write_lse != 0u) {
         if (l > 0.0) {
@@ -71,10 +83,9 @@ fn attention_register(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgr
         return;
     }
     let h = row % p.n_heads;
-    let bi = row / p.n_heads;
-    let b = bi / p.q_len;
-    let i = bi % p.q_len;
-    let n_keys = visible_keys(b, i);
+    let owner = row_owner(row / p.n_heads);
+    let b = owner.x;
+    let n_keys = visible_keys(b, owner.y);
     let kvh = h / p.group;
     let q_base = row * D;
     var qs: array<vec4<f32>, D4>;
@@ -137,10 +148,9 @@ fn attention_workgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workg
     let live = row < p.batch * p.q_len * p.n_heads;
     let r = min(row, p.batch * p.q_len * p.n_heads - 1u);
     let h = r % p.n_heads;
-    let bi = r / p.n_heads;
-    let b = bi / p.q_len;
-    let i = bi % p.q_len;
-    let n_keys = visible_keys(b, i);
+    let owner = row_owner(r / p.n_heads);
+    let b = owner.x;
+    let n_keys = visible_keys(b, owner.y);
     let kvh = h / p.group;
     let q_base = r * D;
     for (var d = lid.x; d < D; d = d + 64u) {

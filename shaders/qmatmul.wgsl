@@ -120,13 +120,14 @@ fn qmatmul(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) 
 
 // ---------------------------------------------------------------------------------------
 // qkv_rope_scatter: the LLaMA attention glue after one fused QKV projection. qkv is
-// [batch * t, (H + 2 KV) · D] (q heads, then k heads, then v heads per row). Writes q with RoPE
-// to q_out [batch * t, H, D], and for the first n_rows of each sequence k with RoPE and v into
-// the KV cache [batch, max_len, KV, D] at rows old_len.. (seq_rows[b] = (old_len, n_rows)).
+// [rows, (H + 2 KV) · D] (q heads, then k heads, then v heads per row), the new rows of all
+// sequences back to back; row_seq[r] = (sequence b, index i among b's new rows). Writes q with
+// RoPE to q_out [rows, H, D], and k with RoPE and v into the KV cache [batch, max_len, KV, D]
+// at row old_len + i (seq_rows[b] = (old_len, n_rows)).
 // Angles as shaders/rope.wgsl: pos · theta^(-2i / D), range-reduced before sin/cos.
 // One invocation per (row, head, pair).
 struct RopeParams {
-    total: u32, t: u32, n_heads: u32, n_kv: u32,
+    total: u32, _pad: u32, n_heads: u32, n_kv: u32,
     head_dim: u32, max_len: u32, half_split: u32, log2_theta: f32,
 }
 
@@ -136,15 +137,9 @@ struct RopeParams {
 @group(0) @binding(3) var<storage, read_write> q_out: array<f32>;
 @group(0) @binding(4) var<storage, read_write> k_cache: array<f32>;
 @group(0) @binding(5) var<storage, read_write> v_cache: array<f32>;
+@group(0) @binding(6) var<storage, read> row_seq: array<u32>;
 
-const INV_TWO_PI: f32 = 0.15915494309189535;
-const TWO_PI_HI: f32 = 6.28125;
-const TWO_PI_LO: f32 = 0.0019353071795864769;
-
-fn reduce_angle(a: f32) -> f32 {
-    let kk = round(a * INV_TWO_PI);
-    return (a - kk * TWO_PI_HI) - kk * TWO_PI_LO;
-}
+{{ROPE_ANGLE}}
 
 @compute @workgroup_size(64, 1, 1)
 fn qkv_rope_scatter(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -159,8 +154,8 @@ fn qkv_rope_scatter(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgrou
     let i = id % pairs;
     let head = (id / pairs) % heads;
     let row = id / (pairs * heads);
-    let b = row / rp.t;
-    let ti = row % rp.t;
+    let b = row_seq[2u * row];
+    let ti = row_seq[2u * row + 1u];
     let old_len = seq_rows[2u * b];
     var ia = 2u * i;
     var ib = ia + 1u;

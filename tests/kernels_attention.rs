@@ -1,11 +1,12 @@
 //! attention and KvCache against an f64 CPU reference on seeded random inputs: head_dim 1, 5,
 //! 64 (and other non-multiples of 4), key lengths 1, 7 and past one 64-key tile, GQA ratios 1
-//! and 3, causal and padded, cross-attention, batches of different lengths, both variants.
+//! and 3, causal and padded, cross-attention, batches of different lengths, packed rows of
+//! sequences of different lengths, both variants.
 mod common;
 
 use common::*;
 use navagent_gpu::gpu::kernels::attention::{
-    attention, attention_with_lse, seq_info, AttentionOptions, KvCache,
+    attention, attention_packed, attention_with_lse, seq_info, AttentionOptions, KvCache,
 };
 use navagent_gpu::gpu::{Tensor, Variant};
 
@@ -399,5 +400,68 @@ fn attention_matches_numpy_fixture() {
             // The fixture holds f64 values printed to 17 digits; inputs round to f32 here.
             assert_close(&label, &out.read_f32(&gpu).unwrap(), &want, TOL_F32);
         }
+    }
+}
+
+/// Packed rows (sequences with 5, 0, 1 and 3 new rows back to back, no padding) equal the
+/// padded f64 reference row for row, in both variants; a bad row table is refused.
+#[test]
+fn packed_rows_of_different_lengths_match_padded_reference() {
+    let new_rows = [5usize, 0, 1, 3];
+    let old_lens = [2usize, 7, 70, 0];
+    let s = Shape {
+        batch: 4,
+        q_len: 5,
+        n_heads: 6,
+        n_kv_heads: 2,
+        head_dim: 64,
+        kv_cap: 80,
+    };
+    let (h, d) = (s.n_heads, s.head_dim);
+    let q_pad = random(31, s.batch * s.q_len * h * d);
+    let k = random(32, s.batch * s.kv_cap * s.n_kv_heads * d);
+    let v = random(33, k.len());
+    let seq: Vec<(usize, usize)> = old_lens
+        .iter()
+        .zip(&new_rows)
+        .map(|(&o, &n)| (o + n, o))
+        .collect();
+    let (want_pad, _) = attention_f64(&s, &q_pad, &k, &v, &seq, true, 1.0 / 8.0);
+    let (mut q, mut want, mut table) = (Vec::new(), Vec::new(), Vec::new());
+    for (b, &n) in new_rows.iter().enumerate() {
+        for i in 0..n {
+            let r = (b * s.q_len + i) * h * d;
+            q.extend_from_slice(&q_pad[r..r + h * d]);
+            want.extend_from_slice(&want_pad[r..r + h * d]);
+            table.extend([b as u32, i as u32]);
+        }
+    }
+    let rows = table.len() / 2;
+    let kv_shape = [s.batch, s.kv_cap, s.n_kv_heads, d];
+    for variant in VARIANTS {
+        let gpu = gpu_with(variant);
+        let tq = Tensor::from_f32(&gpu, &[rows, h, d], &q).unwrap();
+        let tk = Tensor::from_f32(&gpu, &kv_shape, &k).unwrap();
+        let tv = Tensor::from_f32(&gpu, &kv_shape, &v).unwrap();
+        let lens: Vec<usize> = seq.iter().map(|x| x.0).collect();
+        let offs: Vec<usize> = seq.iter().map(|x| x.1).collect();
+        let tseq = seq_info(&gpu, &lens, &offs).unwrap();
+        let trows = Tensor::from_u32(&gpu, &[rows, 2], &table).unwrap();
+        let opts = AttentionOptions {
+            causal: true,
+            scale: None,
+        };
+        let out = gpu
+            .record(|rec| attention_packed(rec, &tq, &tk, &tv, &tseq, &trows, opts))
+            .unwrap();
+        assert_eq!(out.shape(), &[rows, h, d]);
+        let label = format!("packed attention[{}]", variant.name());
+        assert_close(&label, &out.read_f32(&gpu).unwrap(), &want, TOL_F32);
+        let short = Tensor::from_u32(&gpu, &[rows - 1, 2], &table[2..]).unwrap();
+        let err = gpu
+            .record(|rec| attention_packed(rec, &tq, &tk, &tv, &tseq, &short, opts))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("row_seq"), "{err}");
     }
 }

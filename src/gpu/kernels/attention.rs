@@ -10,6 +10,9 @@
 //! - `seq` (optional): u32 `[batch, 2]` holding `(kv_len, q_offset)` per sequence: query row
 //!   `i` sits at position `q_offset + i`, sees keys `j < kv_len` and, when causal, only
 //!   `j <= q_offset + i`. Without `seq` every sequence has `kv_len = kv_cap`, `q_offset = 0`.
+//! - packed ([`attention_packed`]): q and the output are `[rows, n_heads, head_dim]`, the new
+//!   rows of every sequence back to back (no padding to the longest), with `row_seq` u32
+//!   `[rows, 2]` = (sequence, index among its new rows); `seq` is required.
 //! - log-sum-exp (optional, for a later backward pass): f32 `[batch, q_len, n_heads]`,
 //!   `ln Σ_j exp(scale · q·k_j)` over the visible keys. A row that sees no key gets output 0
 //!   and log-sum-exp -inf.
@@ -41,7 +44,8 @@ struct AttentionParams {
     write_lse: u32,
     scale: f32,
     group: u32,
-    _pad: [u32; 2],
+    packed: u32,
+    _pad: u32,
 }
 
 /// The three load helpers of the register variant, vec4 when head_dim allows it.
@@ -90,7 +94,38 @@ pub fn attention(
     seq: Option<&Tensor>,
     opts: AttentionOptions,
 ) -> GpuResult<Tensor> {
-    Ok(record(rec, q, k, v, seq, opts, false)?.0)
+    Ok(record(rec, q, k, v, seq, None, opts, false)?.0)
+}
+
+/// [`attention`] over packed query rows: q `[rows, n_heads, head_dim]` holds the new rows of
+/// all sequences back to back and `row_seq` u32 `[rows, 2]` names each row's (sequence, index
+/// among its new rows); row `i` of sequence `b` sits at position `q_offset[b] + i`.
+#[track_caller]
+pub fn attention_packed(
+    rec: &mut Recorder,
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    seq: &Tensor,
+    row_seq: &Tensor,
+    opts: AttentionOptions,
+) -> GpuResult<Tensor> {
+    guard(q.rank() == 3, KERNEL, || {
+        format!("packed q must be f32 [rows, heads, head_dim], got {q:?}")
+    })?;
+    guard(
+        row_seq.dtype() == DType::U32 && row_seq.shape() == [q.dim(0), 2],
+        KERNEL,
+        || {
+            format!(
+                "row_seq must be u32 [rows = {}, 2], got {row_seq:?}",
+                q.dim(0)
+            )
+        },
+    )?;
+    let q4 = q.reshape(&[1, q.dim(0), q.dim(1), q.dim(2)])?;
+    let out = record(rec, &q4, k, v, Some(seq), Some(row_seq), opts, false)?.0;
+    out.reshape(q.shape())
 }
 
 /// [`attention`] that also returns the per-row log-sum-exp `[batch, q_len, n_heads]`.
@@ -103,17 +138,20 @@ pub fn attention_with_lse(
     seq: Option<&Tensor>,
     opts: AttentionOptions,
 ) -> GpuResult<(Tensor, Tensor)> {
-    let (out, lse) = record(rec, q, k, v, seq, opts, true)?;
+    let (out, lse) = record(rec, q, k, v, seq, None, opts, true)?;
     Ok((out, lse.expect("lse requested")))
 }
 
+/// `row_seq`: packed mode (q is `[1, rows, ..]`, each row's sequence read from the table).
 #[track_caller]
+#[allow(clippy::too_many_arguments)]
 fn record(
     rec: &mut Recorder,
     q: &Tensor,
     k: &Tensor,
     v: &Tensor,
     seq: Option<&Tensor>,
+    row_seq: Option<&Tensor>,
     opts: AttentionOptions,
     want_lse: bool,
 ) -> GpuResult<(Tensor, Option<Tensor>)> {
@@ -127,7 +165,9 @@ fn record(
     guard(k.shape() == v.shape(), KERNEL, || {
         format!("k {k:?} and v {v:?} must have the same shape")
     })?;
-    guard(k.dim(0) == batch, KERNEL, || {
+    // Packed rows belong to the sequences of k (q's batch is 1).
+    let kv_batch = if row_seq.is_some() { k.dim(0) } else { batch };
+    guard(k.dim(0) == kv_batch, KERNEL, || {
         format!(
             "q {q:?} has batch {batch} but k {k:?} has batch {}",
             k.dim(0)
@@ -144,9 +184,9 @@ fn record(
     })?;
     if let Some(s) = seq {
         guard(
-            s.dtype() == DType::U32 && s.shape() == [batch, 2],
+            s.dtype() == DType::U32 && s.shape() == [kv_batch, 2],
             KERNEL,
-            || format!("seq must be u32 [batch = {batch}, 2] (kv_len, q_offset), got {s:?}"),
+            || format!("seq must be u32 [batch = {kv_batch}, 2] (kv_len, q_offset), got {s:?}"),
         )?;
     }
     let gpu = rec.gpu();
@@ -158,7 +198,11 @@ fn record(
         Tensor::empty(gpu, &[1], DType::F32)?
     };
     let rows = u32_of(batch * q_len * n_heads, KERNEL, "batch*q_len*n_heads")?;
-    u32_of(batch * kv_cap * n_kv_heads * head_dim, KERNEL, "k elements")?;
+    u32_of(
+        kv_batch * kv_cap * n_kv_heads * head_dim,
+        KERNEL,
+        "k elements",
+    )?;
     u32_of(batch * q_len * n_heads * head_dim, KERNEL, "q elements")?;
     let params = AttentionParams {
         batch: batch as u32,
@@ -171,7 +215,8 @@ fn record(
         write_lse: want_lse as u32,
         scale: opts.scale.unwrap_or(1.0 / (head_dim as f32).sqrt()),
         group: (n_heads / n_kv_heads) as u32,
-        _pad: [0; 2],
+        packed: row_seq.is_some() as u32,
+        _pad: 0,
     };
     let defines = vec![
         ("HEAD_DIM", head_dim.to_string()),
@@ -195,14 +240,16 @@ fn record(
             Access::Read,
             Access::ReadWrite,
             Access::ReadWrite,
+            Access::Read,
         ],
     };
-    // Without seq, q stands in for the unused (read-only) binding.
+    // Without seq or row_seq, q stands in for the unused (read-only) bindings.
     let seq_t = seq.unwrap_or(q);
+    let row_seq_t = row_seq.unwrap_or(q);
     rec.dispatch(
         &spec,
         &params,
-        &[q, k, v, seq_t, &out, &lse],
+        &[q, k, v, seq_t, &out, &lse, row_seq_t],
         grid_1d(gpu, groups),
     )?;
     Ok((out, want_lse.then_some(lse)))

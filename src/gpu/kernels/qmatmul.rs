@@ -271,7 +271,11 @@ pub fn qmatmul(
         _pad: [0; 3],
     };
     let cols = COLS;
-    let mut defines = vec![("ROWS", rows.to_string()), ("COLS", cols.to_string())];
+    let mut defines = vec![
+        ("ROWS", rows.to_string()),
+        ("COLS", cols.to_string()),
+        ("ROPE_ANGLE", super::ROPE_ANGLE_WGSL.to_string()),
+    ];
     defines.extend(unrolled(
         w.dtype(),
         rows,
@@ -308,7 +312,7 @@ pub fn qmatmul(
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct RopeScatterParams {
     total: u32,
-    t: u32,
+    _pad: u32,
     n_heads: u32,
     n_kv: u32,
     head_dim: u32,
@@ -317,17 +321,19 @@ struct RopeScatterParams {
     log2_theta: f32,
 }
 
-/// After a fused QKV projection `qkv` f32 `[batch * t, (H + 2 KV) · D]`: returns q with RoPE
-/// `[batch, t, H, D]` and writes k (with RoPE) and v of the first `seq_rows[b].1` rows of each
-/// sequence into `k_cache`/`v_cache` `[batch, max_len, KV, D]` at rows `seq_rows[b].0..`.
+/// After a fused QKV projection `qkv` f32 `[rows, (H + 2 KV) · D]` (the new rows of all
+/// sequences back to back, `row_seq` u32 `[rows, 2]` = (sequence, index among its new rows)):
+/// returns q with RoPE `[rows, H, D]` and writes k (with RoPE) and v into
+/// `k_cache`/`v_cache` `[batch, max_len, KV, D]` at rows `seq_rows[b].0 + index`.
 /// `seq_rows` is u32 `[batch, 2]` = (cached length before this step, new rows). Positions are
-/// cached length + row, frequencies theta^(-2i / D) over the whole head.
+/// cached length + index, frequencies theta^(-2i / D) over the whole head.
 #[track_caller]
 #[allow(clippy::too_many_arguments)]
 pub fn qkv_rope_scatter(
     rec: &mut Recorder,
     qkv: &Tensor,
     seq_rows: &Tensor,
+    row_seq: &Tensor,
     k_cache: &Tensor,
     v_cache: &Tensor,
     n_heads: usize,
@@ -350,26 +356,25 @@ pub fn qkv_rope_scatter(
     );
     let width = (n_heads + 2 * n_kv) * d;
     guard(
-        qkv.dtype() == DType::F32
-            && qkv.rank() == 2
-            && qkv.dim(1) == width
-            && qkv.dim(0).is_multiple_of(batch)
-            && d % 2 == 0,
+        qkv.dtype() == DType::F32 && qkv.rank() == 2 && qkv.dim(1) == width && d % 2 == 0,
         K,
-        || {
-            format!("qkv must be f32 [batch * t, (H + 2 KV) · D = {width}] for batch {batch}, got {qkv:?}")
-        },
+        || format!("qkv must be f32 [rows, (H + 2 KV) · D = {width}], got {qkv:?}"),
+    )?;
+    let rows = qkv.dim(0);
+    guard(
+        row_seq.dtype() == DType::U32 && row_seq.shape() == [rows, 2],
+        K,
+        || format!("row_seq must be u32 [{rows}, 2] (sequence, index), got {row_seq:?}"),
     )?;
     guard(
         seq_rows.dtype() == DType::U32 && seq_rows.shape() == [batch, 2],
         K,
         || format!("seq_rows must be u32 [{batch}, 2], got {seq_rows:?}"),
     )?;
-    let t = qkv.dim(0) / batch;
-    let total = u32_of(qkv.dim(0) * (n_heads + 2 * n_kv) * d / 2, K, "pairs")?;
+    let total = u32_of(rows * (n_heads + 2 * n_kv) * d / 2, K, "pairs")?;
     let params = RopeScatterParams {
         total,
-        t: t as u32,
+        _pad: 0,
         n_heads: n_heads as u32,
         n_kv: n_kv as u32,
         head_dim: d as u32,
@@ -378,7 +383,11 @@ pub fn qkv_rope_scatter(
         log2_theta: (theta as f64).log2() as f32,
     };
     // The qmatmul placeholders are never used by this entry point; any text compiles.
-    let mut defines = vec![("ROWS", "1".to_string()), ("COLS", "4".to_string())];
+    let mut defines = vec![
+        ("ROWS", "1".to_string()),
+        ("COLS", "4".to_string()),
+        ("ROPE_ANGLE", super::ROPE_ANGLE_WGSL.to_string()),
+    ];
     defines.extend(unrolled(DType::Q4_1, 1, 4, false, false));
     let spec = KernelSpec {
         family: KERNEL,
@@ -391,14 +400,15 @@ pub fn qkv_rope_scatter(
             Access::ReadWrite,
             Access::ReadWrite,
             Access::ReadWrite,
+            Access::Read,
         ],
     };
-    let q = Tensor::empty(rec.gpu(), &[batch, t, n_heads, d], DType::F32)?;
+    let q = Tensor::empty(rec.gpu(), &[rows, n_heads, d], DType::F32)?;
     let groups = grid_1d(rec.gpu(), total.div_ceil(64));
     rec.dispatch(
         &spec,
         &params,
-        &[qkv, seq_rows, &q, k_cache, v_cache],
+        &[qkv, seq_rows, &q, k_cache, v_cache, row_seq],
         groups,
     )?;
     Ok(q)

@@ -2,7 +2,8 @@
 //! prefix embeddings simply replace rows), RMSNorm, RoPE, grouped-query attention over a KV
 //! cache, SwiGLU MLP, final norm, (tied) LM head. One [`Llama::forward`] records every dispatch
 //! of a step into one Recorder, runs a batch of independent sequences of different lengths
-//! (prefill and decode alike), and reads back only the logits asked for.
+//! (prefill and decode alike, their new rows packed back to back with no padding), and reads
+//! back only the logits asked for.
 //!
 //! A layer is six dispatches (without LoRA): the fused QKV projection with its RMSNorm folded
 //! in, `qkv_rope_scatter` (RoPE on q and k, k and v written into the cache), attention, the
@@ -29,7 +30,7 @@ use weights::{
     Raw, Source,
 };
 
-use crate::gpu::kernels::attention::{attention, seq_info, AttentionOptions};
+use crate::gpu::kernels::attention::{attention_packed, seq_info, AttentionOptions};
 use crate::gpu::kernels::elementwise::add;
 use crate::gpu::kernels::matmul::{matmul, MatmulOptions};
 use crate::gpu::kernels::norm::rms_norm;
@@ -404,12 +405,23 @@ impl Llama {
                 ))
             })?),
         };
-        let t = inputs.iter().map(|s| s.tokens.len()).max().unwrap_or(0);
-        if t == 0 {
+        // The new rows of all sequences back to back (no padding to the longest): sequence b's
+        // rows start at starts[b].
+        let n_rows: Vec<usize> = inputs.iter().map(|s| s.tokens.len()).collect();
+        let starts: Vec<usize> = n_rows
+            .iter()
+            .scan(0, |acc, &n| {
+                let s = *acc;
+                *acc += n;
+                Some(s)
+            })
+            .collect();
+        let total: usize = n_rows.iter().sum();
+        if total == 0 {
             return Ok(vec![Vec::new(); batch]);
         }
         let h = c.hidden;
-        let mut x_host = vec![0.0f32; batch * t * h];
+        let mut x_host = vec![0.0f32; total * h];
         for (b, s) in inputs.iter().enumerate() {
             let old = cache.lens[b];
             if old + s.tokens.len() > cache.max_len {
@@ -420,7 +432,7 @@ impl Llama {
                 )));
             }
             for (i, &id) in s.tokens.iter().enumerate() {
-                let r = b * t + i;
+                let r = starts[b] + i;
                 self.embed_row(id, &mut x_host[r * h..(r + 1) * h])?;
             }
             if let Some(p) = s.prefix {
@@ -433,11 +445,10 @@ impl Llama {
                         p.at
                     )));
                 }
-                let r = b * t + p.at;
+                let r = starts[b] + p.at;
                 x_host[r * h..(r + n) * h].copy_from_slice(p.embeddings);
             }
         }
-        let n_rows: Vec<usize> = inputs.iter().map(|s| s.tokens.len()).collect();
         let old_lens = cache.lens.clone();
         let new_lens: Vec<usize> = old_lens.iter().zip(&n_rows).map(|(a, b)| a + b).collect();
         let seq = seq_info(gpu, &new_lens, &old_lens)?;
@@ -447,7 +458,13 @@ impl Llama {
             .flat_map(|(&o, &n)| [o as u32, n as u32])
             .collect();
         let seq_rows = Tensor::from_u32(gpu, &[batch, 2], &seq_rows)?;
-        let mut x = Tensor::from_f32(gpu, &[batch * t, h], &x_host)?;
+        let row_seq: Vec<u32> = n_rows
+            .iter()
+            .enumerate()
+            .flat_map(|(b, &n)| (0..n as u32).flat_map(move |i| [b as u32, i]))
+            .collect();
+        let row_seq = Tensor::from_u32(gpu, &[total, 2], &row_seq)?;
+        let mut x = Tensor::from_f32(gpu, &[total, h], &x_host)?;
         let half_split = c.rope_layout == RopeLayout::HalfSplit;
         let mut rec = Recorder::new(gpu);
         // Per layer: QKV (RMSNorm fused) → RoPE + KV-cache scatter → attention → O + residual →
@@ -467,24 +484,26 @@ impl Llama {
                 &mut rec,
                 &qkv,
                 &seq_rows,
+                &row_seq,
                 &cache.k[l],
                 &cache.v[l],
                 c.n_heads,
                 c.rope_theta,
                 half_split,
             )?;
-            let att = attention(
+            let att = attention_packed(
                 &mut rec,
-                &q.reshape(&[batch, t, c.n_heads, c.head_dim])?,
+                &q,
                 &cache.k[l],
                 &cache.v[l],
-                Some(&seq),
+                &seq,
+                &row_seq,
                 AttentionOptions {
                     causal: true,
                     scale: None,
                 },
             )?;
-            let att = att.reshape(&[batch * t, c.q_dim()])?;
+            let att = att.reshape(&[total, c.q_dim()])?;
             x = linear(
                 &mut rec,
                 &att,
@@ -514,7 +533,7 @@ impl Llama {
         let picked: Vec<(usize, usize)> = match rows {
             LogitRows::Last => (0..batch)
                 .filter(|&b| n_rows[b] > 0)
-                .map(|b| (b, b * t + n_rows[b] - 1))
+                .map(|b| (b, starts[b] + n_rows[b] - 1))
                 .collect(),
             LogitRows::All => Vec::new(),
         };
@@ -555,7 +574,7 @@ impl Llama {
             }
             LogitRows::All => {
                 for b in 0..batch {
-                    out[b] = all[b * t * v..(b * t + n_rows[b]) * v].to_vec();
+                    out[b] = all[starts[b] * v..(starts[b] + n_rows[b]) * v].to_vec();
                 }
             }
         }
