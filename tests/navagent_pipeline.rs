@@ -46,6 +46,10 @@ fn run(
     .unwrap();
     assert_eq!(summary.results.len(), episodes);
     assert!(agent.times.llm_forwards > 0);
+    assert_eq!(
+        agent.times.shared_header_reuses, episodes,
+        "every episode should start from the shared header's KV rows"
+    );
     eprintln!("batch {batch}: {:?}", agent.times);
     summary
         .results

@@ -75,6 +75,8 @@ pub struct StageTimes {
     pub decisions: usize,
     /// Episodes stopped because their prompt reached `max_context`.
     pub context_stops: usize,
+    /// Episodes whose prompt started from the shared header's cached KV rows.
+    pub shared_header_reuses: usize,
 }
 
 struct Slot {
@@ -95,6 +97,8 @@ pub struct NavAgent<'m> {
     slots: HashMap<usize, Slot>,
     free: Vec<usize>,
     placeholder: u32,
+    /// prompt::SHARED_HEADER's tokens and their KV rows (one sequence), made on first use.
+    shared_header: Option<(Vec<u32>, LlamaCache)>,
     pub times: StageTimes,
 }
 
@@ -134,6 +138,7 @@ impl<'m> NavAgent<'m> {
             landmarks: HashMap::new(),
             slots: HashMap::new(),
             placeholder,
+            shared_header: None,
             times: StageTimes::default(),
         })
     }
@@ -174,6 +179,34 @@ impl<'m> NavAgent<'m> {
             .map_err(|e| ModelError::Tokenizer(e.to_string()))?
             .get_ids()
             .to_vec())
+    }
+
+    /// Tokens of an episode's header (`full`) still to feed after copying the shared header's
+    /// KV rows into `slot`: every episode's prompt starts with prompt::SHARED_HEADER, whose rows
+    /// are computed once per agent. When the tokenizer merges across the boundary, nothing is
+    /// copied and the whole header is fed.
+    fn reuse_shared_header(&mut self, slot: usize, full: Vec<u32>) -> ModelResult<Vec<u32>> {
+        if self.shared_header.is_none() {
+            let tok = self.llm.tokenizer.as_ref().expect("checked in new");
+            let ids = tok.encode(prompt::SHARED_HEADER)?;
+            let mut one = self.llm.new_cache(1, ids.len())?;
+            self.llm.forward(
+                &mut one,
+                &[SeqInput::tokens(&ids)],
+                LogitRows::Last,
+                self.config.adapter.as_deref(),
+            )?;
+            self.shared_header = Some((ids, one));
+        }
+        let (ids, rows) = self.shared_header.as_ref().expect("made above");
+        if !full.starts_with(ids) || full.len() == ids.len() {
+            return Ok(full);
+        }
+        let mut rec = Recorder::new(&self.llm.gpu);
+        self.cache.copy_sequence(&mut rec, rows, 0, slot)?;
+        rec.submit();
+        self.times.shared_header_reuses += 1;
+        Ok(full[ids.len()..].to_vec())
     }
 
     /// Prefix embeddings for every request, [k * hidden] each (None without a map encoder).
@@ -238,14 +271,15 @@ impl<'m> NavAgent<'m> {
         let mut result: Vec<Option<Action>> = vec![None; batch.len()];
         let k = self.map.map_or(0, |m| m.config.prefix_tokens);
         for (i, r) in batch.iter().enumerate() {
-            let slot = &self.slots[&r.episode];
+            let slot_index = self.slots[&r.episode].index;
             let mut tokens = Vec::new();
             if r.step == 0 {
                 let header = prompt::episode_header(r.instruction(), r.dataset);
                 let tok = self.llm.tokenizer.as_ref().expect("checked in new");
-                tokens.extend(tok.encode(&header)?);
+                let full = tok.encode(&header)?;
+                tokens = self.reuse_shared_header(slot_index, full)?;
             } else {
-                tokens.extend_from_slice(&slot.owed);
+                tokens.extend_from_slice(&self.slots[&r.episode].owed);
                 tokens.extend(self.encode("\n")?);
             }
             let mut lines: Vec<String> = prompt::intersection_line(r).into_iter().collect();
@@ -261,15 +295,15 @@ impl<'m> NavAgent<'m> {
                 tokens.extend(std::iter::repeat_n(self.placeholder, k));
             }
             tokens.extend(self.encode(&after)?);
-            let used = self.cache.lens()[slot.index];
+            let used = self.cache.lens()[slot_index];
             if used + tokens.len() + self.choices.longest() + 1 > self.config.max_context {
                 // Out of context: stop here rather than silently truncate the history.
                 self.times.context_stops += 1;
                 result[i] = Some(Action::Stop);
                 continue;
             }
-            prefix_at[slot.index] = map_at;
-            feed[slot.index] = tokens;
+            prefix_at[slot_index] = map_at;
+            feed[slot_index] = tokens;
         }
         // Decide, feeding shared candidate prefixes; usually one forward.
         loop {

@@ -3,12 +3,17 @@
 //! step and the action taken. Each step only appends text, so the KV cache is never rebuilt.
 use crate::nav::{DatasetName, StepRequest};
 
-pub const HEADER: &str = "Navigate to the described target location!\nAction Space: forward, left, right, turn_around, stop\n";
+/// The start of every episode's prompt, up to the instruction: its KV rows are computed once
+/// and copied into each new episode's cache.
+pub const SHARED_HEADER: &str = concat!(
+    "Navigate to the described target location!\nAction Space: forward, left, right, turn_around, stop\n",
+    "Navigation Instructions: \""
+);
 
 /// The text before the first step's number.
 pub fn episode_header(instruction: &str, dataset: DatasetName) -> String {
     let mut s = format!(
-        "{HEADER}Navigation Instructions: \"{}\"\nAction Sequence:\n",
+        "{SHARED_HEADER}{}\"\nAction Sequence:\n",
         instruction.trim()
     );
     if dataset == DatasetName::Map2seq {
@@ -57,6 +62,7 @@ mod tests {
             h.ends_with("Navigation Instructions: \"Go left.\"\nAction Sequence:\n1. forward\n"),
             "{h}"
         );
+        assert!(h.starts_with(SHARED_HEADER), "{h}");
         assert_eq!(step_number(0, DatasetName::Map2seq), 2);
         assert_eq!(step_number(0, DatasetName::Touchdown), 1);
         let (a, b) = step_text(3, &["There is a 4-way intersection.".into()], false);
