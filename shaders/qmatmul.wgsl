@@ -104,12 +104,10 @@ fn finish(row: u32, c0: u32, acc_in: vec4<f32>, ss: f32) {
 }
 
 @compute @workgroup_size(WG, 1, 1)
-fn qmatmul(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
+fn qmatmul(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>{{EXTRA_BUILTINS}}) {
     let c0 = (wid.x * WG + lid.x) * COLS;
     let r0 = wid.y * ROWS;
-    if (c0 >= p.n) {
-        return;
-    }
+    {{EARLY_EXIT}}
     let k4 = p.k / 4u;
     {{SETUP}}
     for (var j = 0u; j < p.nb; j = j + 1u) {

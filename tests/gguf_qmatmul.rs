@@ -92,7 +92,12 @@ fn quantized_products_match_host_dequantization() {
 
 #[test]
 fn dense_rows_residual_and_fused_swiglu() {
-    let gpu = gpu_with(VARIANTS[0]);
+    for variant in VARIANTS {
+        dense_rows_residual_and_fused_swiglu_on(&gpu_with(variant));
+    }
+}
+
+fn dense_rows_residual_and_fused_swiglu_on(gpu: &navagent_gpu::gpu::Gpu) {
     let (n, k, m) = (96, 64, 5);
     let w = random(1, n * k);
     let x = random(2, m * k);

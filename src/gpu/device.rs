@@ -93,6 +93,15 @@ const WANTED_FEATURES: wgpu::Features = wgpu::Features::SHADER_F16
     .union(wgpu::Features::SUBGROUP)
     .union(wgpu::Features::TIMESTAMP_QUERY);
 
+/// The adapter's smallest subgroup size when the device has subgroups enabled, else 0.
+fn subgroup_min(features: &wgpu::Features, info: &wgpu::AdapterInfo) -> u32 {
+    if features.contains(wgpu::Features::SUBGROUP) {
+        info.subgroup_min_size
+    } else {
+        0
+    }
+}
+
 /// The device, its queue, what it can do, and the compiled-pipeline cache.
 pub struct Gpu {
     pub device: wgpu::Device,
@@ -103,6 +112,15 @@ pub struct Gpu {
     pub registry: KernelRegistry,
     pub(crate) pipelines: PipelineCache,
     poison_new_tensors: AtomicBool,
+}
+
+impl Gpu {
+    /// Allow (true, where the adapter supports it) or forbid subgroup-shared loads in the
+    /// kernels recorded from now on; returns the setting in force.
+    pub fn set_subgroup_loads(&self, on: bool) -> bool {
+        let supported = subgroup_min(&self.features, &self.info) >= 8;
+        self.registry.set_subgroup_loads(on, supported)
+    }
 }
 
 impl std::fmt::Debug for Gpu {
@@ -175,7 +193,7 @@ impl Gpu {
         Ok(Arc::new(Gpu {
             device,
             queue,
-            registry: KernelRegistry::for_profile(profile),
+            registry: KernelRegistry::for_profile(profile, subgroup_min(&features, &info)),
             info,
             limits,
             features,

@@ -4,6 +4,7 @@
 //! storage or workgroup-memory load into a per-lane loop, so it wants few load instructions,
 //! register tiles and no barriers. A GPU wants workgroup-memory tiles shared by many threads.
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::RwLock;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -61,18 +62,38 @@ pub struct KernelRegistry {
     overrides: RwLock<HashMap<&'static str, Variant>>,
     /// `NAVAGENT_VARIANT=register|workgroup` forces every family (for benchmarks and bisecting).
     env_override: Option<Variant>,
+    /// Kernels may share loads across subgroup lanes (one lane loads, `subgroupBroadcast`
+    /// hands the value to the others): the adapter has subgroups of at least 8 lanes, and
+    /// `NAVAGENT_SUBGROUP_LOADS=0` was not set.
+    subgroup_loads: AtomicBool,
 }
 
 impl KernelRegistry {
-    pub fn for_profile(profile: AdapterProfile) -> Self {
+    /// `min_subgroup`: the adapter's smallest subgroup size, 0 without subgroup support.
+    pub fn for_profile(profile: AdapterProfile, min_subgroup: u32) -> Self {
         let env_override = std::env::var("NAVAGENT_VARIANT")
             .ok()
             .and_then(|s| Variant::parse(&s));
+        let env_off = std::env::var("NAVAGENT_SUBGROUP_LOADS").is_ok_and(|v| v == "0");
         Self {
             profile,
             overrides: RwLock::new(HashMap::new()),
             env_override,
+            subgroup_loads: AtomicBool::new(min_subgroup >= 8 && !env_off),
         }
+    }
+
+    /// Whether launchers may record kernels that share loads across 8 subgroup lanes.
+    pub fn subgroup_loads(&self) -> bool {
+        self.subgroup_loads.load(Ordering::Relaxed)
+    }
+
+    /// Turn subgroup-shared loads off (tests check both paths); turning them on is refused
+    /// unless the adapter supports them, so this returns the setting now in force.
+    pub fn set_subgroup_loads(&self, on: bool, adapter_supports: bool) -> bool {
+        let v = on && adapter_supports;
+        self.subgroup_loads.store(v, Ordering::Relaxed);
+        v
     }
 
     pub fn default_variant(profile: AdapterProfile, _family: &str) -> Variant {

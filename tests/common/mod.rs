@@ -11,8 +11,11 @@ fn open(variant: Variant) -> Arc<Gpu> {
     let gpu = Gpu::new(&AdapterChoice::default()).unwrap_or_else(|e| panic!("{e}"));
     gpu.registry.force_all(Some(variant));
     gpu.set_poison_new_tensors(true);
+    // Subgroup-shared loads (where the adapter has them) on the register device only, so a
+    // test that loops over VARIANTS checks kernels with and without them.
+    let shared = gpu.set_subgroup_loads(variant == Variant::Register);
     eprintln!(
-        "testing on {} ({:?}), variant {}",
+        "testing on {} ({:?}), variant {}, subgroup loads {shared}",
         gpu.info.name,
         gpu.info.backend,
         variant.name()

@@ -102,18 +102,25 @@ fn block_dot(dtype: DType) -> String {
 /// The unrolled per-block code and its setup/finish for `rows` rows of x.
 /// `scales_vec4`: W's row count is a multiple of 4, so the scales of 4 rows at one block are
 /// one aligned vec4 of the block-major scale plane.
+/// `shared_x`: the 8 vec4 of x per block and row are loaded one per subgroup lane and
+/// broadcast (subgroups of at least 8 lanes, all active), so each lane issues 1 load instead
+/// of 8: on lavapipe every load is a per-lane loop, so this cuts most of the multi-row cost.
 fn unrolled(
     dtype: DType,
     rows: usize,
     cols: usize,
     fuse_norm: bool,
     scales_vec4: bool,
-) -> [(&'static str, String); 5] {
+    shared_x: bool,
+) -> [(&'static str, String); 7] {
     const C: [&str; 4] = ["x", "y", "z", "w"];
     let qv = block_vec4s(dtype);
     let mut setup = String::new();
     let mut body = String::new();
     let mut finish = String::new();
+    if shared_x {
+        setup += "let lane8 = sg_lane & 7u;\n    ";
+    }
     if dtype.is_quantized() && scales_vec4 {
         for h in 0..cols / 4 {
             body += &format!(
@@ -149,13 +156,21 @@ fn unrolled(
             setup += &format!("var acc{r}_{h} = vec4<f32>(0.0);\n    ");
         }
         body += &format!("let xb{r} = xrow{r} + j * 8u;\n        ");
+        if shared_x {
+            body += &format!("let xl{r} = x[xb{r} + lane8];\n        ");
+        }
         for t in 0..8 {
+            let load = if shared_x {
+                format!("subgroupBroadcast(xl{r}, {t}u)")
+            } else {
+                format!("x[xb{r} + {t}u]")
+            };
             if fuse_norm {
                 body += &format!(
-                    "let xr{r}_{t} = x[xb{r} + {t}u];\n        ss{r} = ss{r} + dot(xr{r}_{t}, xr{r}_{t});\n        let x{r}_{t} = xr{r}_{t} * g{t};\n        "
+                    "let xr{r}_{t} = {load};\n        ss{r} = ss{r} + dot(xr{r}_{t}, xr{r}_{t});\n        let x{r}_{t} = xr{r}_{t} * g{t};\n        "
                 );
             } else {
-                body += &format!("let x{r}_{t} = x[xb{r} + {t}u];\n        ");
+                body += &format!("let x{r}_{t} = {load};\n        ");
             }
         }
         let xs: Vec<String> = (0..8).map(|t| format!("x{r}_{t}")).collect();
@@ -191,6 +206,26 @@ fn unrolled(
         ("FINISH", finish),
         ("BLOCK_DOT_PARAMS", params.join(", ")),
         ("BLOCK_DOT", block_dot(dtype)),
+        (
+            "EXTRA_BUILTINS",
+            if shared_x {
+                ", @builtin(subgroup_invocation_id) sg_lane: u32"
+            } else {
+                ""
+            }
+            .to_string(),
+        ),
+        (
+            // Broadcasts need every lane of the subgroup; spare lanes compute clamped rows and
+            // write nothing (finish() checks the column).
+            "EARLY_EXIT",
+            if shared_x {
+                ""
+            } else {
+                "if (c0 >= p.n) {\n        return;\n    }"
+            }
+            .to_string(),
+        ),
     ]
 }
 
@@ -282,6 +317,7 @@ pub fn qmatmul(
         cols,
         opts.norm.is_some(),
         n % 4 == 0,
+        rec.gpu().registry.subgroup_loads(),
     ));
     let spec = KernelSpec {
         family: KERNEL,
@@ -388,7 +424,7 @@ pub fn qkv_rope_scatter(
         ("COLS", "4".to_string()),
         ("ROPE_ANGLE", super::ROPE_ANGLE_WGSL.to_string()),
     ];
-    defines.extend(unrolled(DType::Q4_1, 1, 4, false, false));
+    defines.extend(unrolled(DType::Q4_1, 1, 4, false, false, false));
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
