@@ -54,7 +54,17 @@ fn main() {
             summary.steps, summary.aggregate.tc
         );
         println!("{}", agent.report().unwrap_or_default());
-        rates.push(rate);
+        let t = &agent.times;
+        let later = t.later_decisions as f64 / t.llm_later_steps.as_secs_f64().max(1e-9);
+        println!(
+            "  LLM decisions/s in steps where no episode started: {later:.2} ({} decisions)",
+            t.later_decisions
+        );
+        rates.push((rate, later));
     }
-    println!("batch 8 / batch 1 = {:.2}x", rates[1] / rates[0]);
+    println!(
+        "batch 8 / batch 1 = {:.2}x steps/s; {:.2}x LLM decisions/s in steps where no episode started",
+        rates[1].0 / rates[0].0,
+        rates[1].1 / rates[0].1
+    );
 }

@@ -2,6 +2,9 @@
 // stored, each query row keeps a running max m, a running sum l and a rescaled accumulator.
 //   attention_register  – CPU adapters: one invocation per (sequence, query row, head) loops
 //                         over its keys with vec4 loads of head_dim, no workgroup memory.
+//   attention_subgroup  – CPU adapters with 8-lane subgroups, prefill (8+ query rows per
+//                         sequence): lanes of one head share k/v loads (shaders/attention_subgroup.wgsl,
+//                         pasted in at the end).
 //   attention_workgroup – GPUs: one 64-thread workgroup per (sequence, query row, head); each
 //                         tile of 64 keys is scored one key per thread, then every thread
 //                         accumulates its own output dims over the tile.
@@ -227,3 +230,5 @@ fn attention_workgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workg
         finish_lse(r, m, l);
     }
 }
+
+{{SUBGROUP_ENTRY}}

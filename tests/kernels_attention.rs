@@ -403,15 +403,19 @@ fn attention_matches_numpy_fixture() {
     }
 }
 
-/// Packed rows (sequences with 5, 0, 1 and 3 new rows back to back, no padding) equal the
-/// padded f64 reference row for row, in both variants; a bad row table is refused.
+/// Packed rows (sequences with 5, 0, 1 and 3 new rows back to back, no padding; then 13, 1,
+/// 20 and 6, enough rows for the subgroup kernel, whose 8-lane groups then straddle sequences)
+/// equal the padded f64 reference row for row, in both variants; a bad row table is refused.
 #[test]
 fn packed_rows_of_different_lengths_match_padded_reference() {
-    let new_rows = [5usize, 0, 1, 3];
-    let old_lens = [2usize, 7, 70, 0];
+    packed_case([5, 0, 1, 3], [2, 7, 70, 0]);
+    packed_case([13, 1, 20, 6], [2, 7, 50, 0]);
+}
+
+fn packed_case(new_rows: [usize; 4], old_lens: [usize; 4]) {
     let s = Shape {
         batch: 4,
-        q_len: 5,
+        q_len: *new_rows.iter().max().unwrap(),
         n_heads: 6,
         n_kv_heads: 2,
         head_dim: 64,
@@ -455,7 +459,7 @@ fn packed_rows_of_different_lengths_match_padded_reference() {
             .record(|rec| attention_packed(rec, &tq, &tk, &tv, &tseq, &trows, opts))
             .unwrap();
         assert_eq!(out.shape(), &[rows, h, d]);
-        let label = format!("packed attention[{}]", variant.name());
+        let label = format!("packed attention[{}] {new_rows:?}", variant.name());
         assert_close(&label, &out.read_f32(&gpu).unwrap(), &want, TOL_F32);
         let short = Tensor::from_u32(&gpu, &[rows - 1, 2], &table[2..]).unwrap();
         let err = gpu

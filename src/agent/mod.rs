@@ -73,6 +73,11 @@ pub struct StageTimes {
     pub llm: Duration,
     pub llm_forwards: usize,
     pub decisions: usize,
+    /// LLM time and decisions of the steps in which no episode started: each episode appends
+    /// a few tokens (decode-like work, where batching pays), unlike a first step, which
+    /// prefills the episode's whole prompt.
+    pub llm_later_steps: Duration,
+    pub later_decisions: usize,
     /// Episodes stopped because their prompt reached `max_context`.
     pub context_stops: usize,
     /// Episodes whose prompt started from the shared header's cached KV rows.
@@ -386,6 +391,10 @@ impl<'m> NavAgent<'m> {
         }
         self.times.llm += t1.elapsed();
         self.times.decisions += batch.len();
+        if batch.iter().all(|r| r.step > 0) {
+            self.times.llm_later_steps += t1.elapsed();
+            self.times.later_decisions += batch.len();
+        }
         Ok(result
             .into_iter()
             .map(|a| a.expect("every request decided"))
@@ -435,14 +444,17 @@ impl Agent for NavAgent<'_> {
     fn report(&self) -> Option<String> {
         let t = &self.times;
         let per = |d: Duration| d.as_secs_f64() * 1e3 / t.decisions.max(1) as f64;
+        let later = t.llm_later_steps.as_secs_f64() * 1e3 / t.later_decisions.max(1) as f64;
         Some(format!(
-            "time per decision: recognizer {:.2} ms, map encoder {:.2} ms, LLM {:.2} ms ({} forwards for {} decisions)\n\
+            "time per decision: recognizer {:.2} ms, map encoder {:.2} ms, LLM {:.2} ms ({} forwards for {} decisions; \
+             {later:.2} ms in the {} decisions of steps where no episode started)\n\
              device memory per live episode: KV cache {:.1} MiB ({} rows); episodes stopped at the context limit: {}",
             per(t.observe),
             per(t.map_encoder),
             per(t.llm),
             t.llm_forwards,
             t.decisions,
+            t.later_decisions,
             self.kv_bytes_per_episode() as f64 / (1 << 20) as f64,
             self.config.max_context,
             t.context_stops

@@ -67,6 +67,43 @@ fn load_fns(head_dim: usize) -> String {
     text
 }
 
+const SUBGROUP_SOURCE: &str = include_str!("../../../shaders/attention_subgroup.wgsl");
+
+/// shaders/attention_subgroup.wgsl with its per-key code unrolled over the head's vec4s.
+/// Shared: lane `L` loads vec4s `L·per .. L·per + per` of the key's k (then v) row and vec4
+/// `c` comes from lane `c / per` by broadcast. Own: each lane loads every vec4 itself.
+fn subgroup_entry(per: usize) -> String {
+    let d4 = per * 8;
+    let (mut shared_score, mut shared_acc) = (String::new(), String::new());
+    for t in 0..per {
+        shared_score += &format!("let kl{t} = k4[kv4 + lane * PER + {t}u];\n            ");
+        shared_acc += &format!("let vl{t} = v4[kv4 + lane * PER + {t}u];\n            ");
+    }
+    let (mut own_score, mut own_acc) = (String::new(), String::new());
+    for c in 0..d4 {
+        let (from, t) = (c / per, c % per);
+        shared_score +=
+            &format!("s4 = fma(qs[{c}], subgroupBroadcast(kl{t}, {from}u), s4);\n            ");
+        shared_acc += &format!(
+            "acc[{c}] = fma(vec4<f32>(pj), subgroupBroadcast(vl{t}, {from}u), acc[{c}] * corr);\n            "
+        );
+        own_score += &format!("s4 = fma(qs[{c}], k4[kv4 + {c}u], s4);\n            ");
+        own_acc += &format!(
+            "acc[{c}] = fma(vec4<f32>(pj), v4[kv4 + {c}u], acc[{c}] * corr);\n            "
+        );
+    }
+    crate::gpu::pipelines::expand_template(
+        SUBGROUP_SOURCE,
+        &[
+            ("PER_LANE", per.to_string()),
+            ("SHARED_SCORE", shared_score),
+            ("SHARED_ACC", shared_acc),
+            ("OWN_SCORE", own_score),
+            ("OWN_ACC", own_acc),
+        ],
+    )
+}
+
 /// Per-sequence `(kv_len, q_offset)` as the u32 `[batch, 2]` tensor `attention` reads.
 pub fn seq_info(gpu: &Gpu, kv_lens: &[usize], q_offsets: &[usize]) -> GpuResult<Tensor> {
     guard(kv_lens.len() == q_offsets.len(), KERNEL, || {
@@ -218,13 +255,30 @@ fn record(
         packed: row_seq.is_some() as u32,
         _pad: 0,
     };
-    let defines = vec![
+    let variant = gpu.registry.variant(KERNEL);
+    // Lanes share k/v loads when 8 lanes can split a head's vec4s evenly and sequences have
+    // 8 query rows or more on average (prefill); with fewer (decode) lanes rarely share a
+    // sequence and the plain register loop is faster.
+    let subgroup = variant == Variant::Register
+        && gpu.registry.subgroup_loads()
+        && head_dim.is_multiple_of(32)
+        && batch * q_len >= 8 * kv_batch;
+    let mut defines = vec![
         ("HEAD_DIM", head_dim.to_string()),
         ("HEAD_DIM4", head_dim.div_ceil(4).to_string()),
         ("HEAD_CHUNKS", head_dim.div_ceil(64).to_string()),
         ("LOAD_FNS", load_fns(head_dim)),
     ];
-    let (entry, groups) = match gpu.registry.variant(KERNEL) {
+    defines.push((
+        "SUBGROUP_ENTRY",
+        if subgroup {
+            subgroup_entry(head_dim / 32)
+        } else {
+            String::new()
+        },
+    ));
+    let (entry, groups) = match variant {
+        Variant::Register if subgroup => ("attention_subgroup", rows.div_ceil(64)),
         Variant::Register => ("attention_register", rows.div_ceil(64)),
         Variant::Workgroup => ("attention_workgroup", rows),
     };
