@@ -66,7 +66,7 @@ fn quantized_products_match_host_dequantization() {
             .into_iter()
             .enumerate()
         {
-            for (n, ms) in [(300, &[1, 3, 8, 13][..]), (302, &[1, 5][..])] {
+            for (n, ms) in [(300, &[1, 3, 8, 13, 37][..]), (302, &[1, 5, 48][..])] {
                 let (bytes, w) = random_blocks(ty, n, k, 10 + ti as u64 + n as u64);
                 let wt = Tensor::from_ggml_blocks(&gpu, &[n, k], ty, &bytes).unwrap();
                 // The device layout dequantizes back to the same values on the host.

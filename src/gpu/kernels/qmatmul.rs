@@ -284,6 +284,8 @@ pub fn qmatmul(
     u32_of(n * k, KERNEL, "n*k")?;
     u32_of(m * k.max(n), KERNEL, "m*k")?;
     let qv = block_vec4s(w.dtype());
+    // 16 rows per invocation ran ~1.1x faster per row in a 344-row prefill on lavapipe, but
+    // its unrolled shader takes LLVM over ten seconds to compile: not worth it.
     let rows = match m {
         1 => 1,
         2..=4 => 4,
