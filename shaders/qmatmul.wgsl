@@ -20,11 +20,13 @@
 //   swiglu      – W's rows are interleaved (gate_i, up_i) = (2i, 2i+1) and
 //                 out[r, i] = silu(gate) · up (the MLP's gate, up and SwiGLU in one dispatch);
 //   has_residual: 0 none; 1 residual [m, out] added to the output; 2 (swiglu only) addend
-//                 [m, n] added to gate and up before the SwiGLU (an unmerged LoRA update).
+//                 [m, n] added to gate and up before the SwiGLU (an unmerged LoRA update);
+//   has_bias, act – (not with swiglu) y = act(x · Wᵀ + bias) (+ residual), the epilogue of
+//                 gpu::kernels::matmul, which sends Linear-layer products here.
 struct Params {
     m: u32, n: u32, k: u32, nb: u32,
     scale_base: u32, has_residual: u32, swiglu: u32, fuse_norm: u32,
-    eps: f32, _pad0: u32, _pad1: u32, _pad2: u32,
+    eps: f32, has_bias: u32, act: u32, _pad2: u32,
 }
 
 const COLS: u32 = {{COLS}}u;
@@ -37,6 +39,9 @@ const WG: u32 = 16u;
 @group(0) @binding(3) var<storage, read> residual: array<f32>;
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;
 @group(0) @binding(5) var<storage, read> norm_w: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read> bias: array<f32>;
+
+{{ACTIVATIONS}}
 
 // The scale plane is block-major: scale_word(j * n + row) is block j of W's row `row`.
 fn scale_word(b: u32) -> u32 {
@@ -76,6 +81,10 @@ fn finish(row: u32, c0: u32, acc_in: vec4<f32>, ss: f32) {
             let col = c0 + c;
             if (col < p.n) {
                 var v = acc[c];
+                if (p.has_bias != 0u) {
+                    v = v + bias[col];
+                }
+                v = activate(v, p.act);
                 if (p.has_residual == 1u) {
                     v = v + residual[row * p.n + col];
                 }

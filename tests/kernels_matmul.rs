@@ -168,6 +168,20 @@ fn matmul_batched_b_and_epilogues_match_reference() {
                 act: *act,
             };
             run_case(variant, &c, 900 + i as u64);
+            // A Linear layer (shared B [n, k], k a multiple of 32): the register device sends
+            // it to the qmatmul kernel with the bias/activation epilogue.
+            let linear = Case {
+                batch: 2,
+                m: 9,
+                k: 64,
+                n: 12,
+                transpose_b: true,
+                f16_b: i % 2 == 1,
+                batched_b: false,
+                bias: true,
+                act: *act,
+            };
+            run_case(variant, &linear, 950 + i as u64);
         }
     }
 }

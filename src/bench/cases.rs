@@ -6,6 +6,7 @@ use crate::gpu::kernels::gcn::{gcn_layer, Adjacency, GcnOptions};
 use crate::gpu::kernels::gemv::gemv;
 use crate::gpu::kernels::matmul::{matmul, MatmulOptions};
 use crate::gpu::kernels::norm::{layer_norm, rms_norm};
+use crate::gpu::kernels::qmatmul::{qmatmul, QMatmulOptions};
 use crate::gpu::kernels::rope::{rope, RopeOptions};
 use crate::gpu::kernels::softmax::{softmax, SoftmaxOptions};
 use crate::gpu::kernels::Activation;
@@ -77,8 +78,32 @@ fn matmul_device(
     }))
 }
 
+/// qmatmul with plain f32/f16 weights W `[n, k]` (the LLM's linear layers when not quantized).
+fn qmatmul_device(
+    gpu: &Gpu,
+    m: usize,
+    k: usize,
+    n: usize,
+    _transpose_b: bool,
+    f16: bool,
+) -> GpuResult<DeviceWork> {
+    let x = Tensor::from_f32(gpu, &[m, k], &data(1, m * k))?;
+    let wd = data(2, k * n);
+    let w = if f16 {
+        Tensor::from_f32_as_f16(gpu, &[n, k], &wd)?
+    } else {
+        Tensor::from_f32(gpu, &[n, k], &wd)?
+    };
+    Ok(Box::new(move |rec| {
+        qmatmul(rec, &x, &w, QMatmulOptions::default()).map(drop)
+    }))
+}
+
 macro_rules! product_case {
     ($kernel:expr, $m:expr, $k:expr, $n:expr, $tb:expr, $f16:expr) => {
+        product_case!($kernel, $m, $k, $n, $tb, $f16, matmul_device)
+    };
+    ($kernel:expr, $m:expr, $k:expr, $n:expr, $tb:expr, $f16:expr, $device:ident) => {
         BenchCase {
             kernel: $kernel,
             shape: format!(
@@ -92,7 +117,7 @@ macro_rules! product_case {
             flops: 2.0 * ($m * $k * $n) as f64,
             bytes: 4.0 * ($m * $k + $m * $n) as f64
                 + if $f16 { 2.0 } else { 4.0 } * ($k * $n) as f64,
-            device: |gpu| matmul_device(gpu, $m, $k, $n, $tb, $f16),
+            device: |gpu| $device(gpu, $m, $k, $n, $tb, $f16),
             baseline_name: "matrixmultiply-sgemm",
             baseline: || sgemm_work($m, $k, $n, $tb),
         }
@@ -502,6 +527,10 @@ pub fn all_cases() -> Vec<BenchCase> {
         product_case!("matmul", 1024, 1024, 1024, true, false),
         product_case!("matmul", 1024, 1024, 1024, true, true),
         product_case!("matmul", 128, 576, 1536, true, false),
+        product_case!("qmatmul", 1024, 1024, 1024, true, false, qmatmul_device),
+        product_case!("qmatmul", 128, 576, 1536, true, false, qmatmul_device),
+        product_case!("qmatmul", 128, 576, 1536, true, true, qmatmul_device),
+        product_case!("qmatmul", 1, 576, 1536, true, false, qmatmul_device),
         product_case!("gemv", 1, 576, 1536, true, false),
         product_case!("gemv", 1, 576, 1536, true, true),
         product_case!("gemv", 1, 1536, 576, false, false),

@@ -46,6 +46,16 @@ pub fn info(args: &InfoArgs) -> anyhow::Result<()> {
     for family in navagent_gpu::gpu::registry::FAMILIES_WITH_VARIANTS {
         println!("  {family}: {}", gpu.registry.variant(family).name());
     }
+    println!(
+        "subgroup-shared loads: {} (subgroup size {}..{})",
+        if gpu.registry.subgroup_loads() {
+            "on"
+        } else {
+            "off"
+        },
+        gpu.info.subgroup_min_size,
+        gpu.info.subgroup_max_size
+    );
     let l = &gpu.limits;
     println!("limits:");
     println!(

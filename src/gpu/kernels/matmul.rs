@@ -127,6 +127,22 @@ pub fn matmul(
         return super::gemv::gemv(rec, a, b, bias, opts);
     }
     let gpu = rec.gpu();
+    if opts.transpose_b
+        && !s.b_batched
+        && s.k.is_multiple_of(32)
+        && matches!(b.dtype(), DType::F32 | DType::F16)
+        && gpu.registry.variant(KERNEL) == Variant::Register
+        && gpu.registry.subgroup_loads()
+    {
+        // A Linear layer (one B [n, k] for every row): the quantized-matmul kernel, whose
+        // lanes share each row's loads, runs it ~2x faster on lavapipe (BENCHMARKS.md).
+        let qopts = super::qmatmul::QMatmulOptions {
+            bias,
+            activation: opts.activation,
+            ..Default::default()
+        };
+        return super::qmatmul::qmatmul(rec, a, b, qopts);
+    }
     let out = Tensor::empty(gpu, &s.out_shape, DType::F32)?;
     let (b_stride_k, b_stride_n) = if opts.transpose_b { (1, s.k) } else { (s.n, 1) };
     let params = MatmulParams {

@@ -7,7 +7,7 @@
 //! residual added behind, and `swiglu`, which reads W as interleaved gate/up rows (`2i` =
 //! gate_i, `2i + 1` = up_i, see [`interleave_rows`]) and returns silu(gate) · up, `[.., n / 2]`.
 //! [`qkv_rope_scatter`] is the attention glue after a fused QKV projection.
-use super::u32_of;
+use super::{u32_of, Activation, ACTIVATIONS_WGSL};
 use crate::gpu::error::{guard, GpuResult};
 use crate::gpu::tensor::QUANT_BLOCK;
 use crate::gpu::{grid_1d, Access, DType, KernelSpec, Recorder, Tensor};
@@ -33,6 +33,10 @@ pub struct QMatmulOptions<'a> {
     pub pre_swiglu: Option<&'a Tensor>,
     /// RMS-normalise x first with this f32 `[k]` weight and epsilon (LLaMA's RMSNorm).
     pub norm: Option<(&'a Tensor, f32)>,
+    /// f32 `[n]` added before the activation (not with `swiglu`).
+    pub bias: Option<&'a Tensor>,
+    /// Applied after the bias, before the residual (not with `swiglu`).
+    pub activation: Activation,
 }
 
 #[repr(C)]
@@ -47,7 +51,9 @@ struct QMatmulParams {
     swiglu: u32,
     fuse_norm: u32,
     eps: f32,
-    _pad: [u32; 3],
+    has_bias: u32,
+    act: u32,
+    _pad: u32,
 }
 
 /// vec4<u32> words of one 32-element block of W.
@@ -275,6 +281,16 @@ pub fn qmatmul(
             || format!("pre_swiglu needs swiglu, no residual and f32 [{m}, {n}], got {a:?}"),
         )?;
     }
+    guard(
+        !opts.swiglu || (opts.bias.is_none() && opts.activation == Activation::None),
+        KERNEL,
+        || "bias and activation do not combine with swiglu".to_string(),
+    )?;
+    if let Some(b) = opts.bias {
+        guard(b.dtype() == DType::F32 && b.numel() == n, KERNEL, || {
+            format!("bias must be f32 [{n}], got {b:?}")
+        })?;
+    }
     if let Some((g, _)) = opts.norm {
         guard(g.dtype() == DType::F32 && g.numel() == k, KERNEL, || {
             format!("norm weight must be f32 [{k}], got {g:?}")
@@ -305,13 +321,16 @@ pub fn qmatmul(
         swiglu: opts.swiglu as u32,
         fuse_norm: opts.norm.is_some() as u32,
         eps: opts.norm.map_or(0.0, |(_, e)| e),
-        _pad: [0; 3],
+        has_bias: opts.bias.is_some() as u32,
+        act: opts.activation.code(),
+        _pad: 0,
     };
     let cols = COLS;
     let mut defines = vec![
         ("ROWS", rows.to_string()),
         ("COLS", cols.to_string()),
         ("ROPE_ANGLE", super::ROPE_ANGLE_WGSL.to_string()),
+        ("ACTIVATIONS", ACTIVATIONS_WGSL.to_string()),
     ];
     defines.extend(unrolled(
         w.dtype(),
@@ -332,17 +351,24 @@ pub fn qmatmul(
             Access::Read,
             Access::ReadWrite,
             Access::Read,
+            Access::Read,
         ],
     };
     let out = Tensor::empty(rec.gpu(), &out_shape, DType::F32)?;
     let residual = opts.residual.or(opts.pre_swiglu).unwrap_or(x);
     let norm_w = opts.norm.map_or(x, |(g, _)| g);
+    let bias = opts.bias.unwrap_or(x);
     let groups = [
         u32_of(n.div_ceil(WG * cols), KERNEL, "column groups")?,
         u32_of(m.div_ceil(rows), KERNEL, "row groups")?,
         1,
     ];
-    rec.dispatch(&spec, &params, &[x, w, residual, &out, norm_w], groups)?;
+    rec.dispatch(
+        &spec,
+        &params,
+        &[x, w, residual, &out, norm_w, bias],
+        groups,
+    )?;
     Ok(out)
 }
 
@@ -425,6 +451,7 @@ pub fn qkv_rope_scatter(
         ("ROWS", "1".to_string()),
         ("COLS", "4".to_string()),
         ("ROPE_ANGLE", super::ROPE_ANGLE_WGSL.to_string()),
+        ("ACTIVATIONS", ACTIVATIONS_WGSL.to_string()),
     ];
     defines.extend(unrolled(DType::Q4_1, 1, 4, false, false, false));
     let spec = KernelSpec {

@@ -784,8 +784,7 @@ fn swiglu_linear(
         QMatmulOptions {
             swiglu: true,
             pre_swiglu: pre.as_ref(),
-            residual: None,
-            norm: None,
+            ..Default::default()
         },
     )?)
 }
