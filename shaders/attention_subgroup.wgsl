@@ -37,33 +37,44 @@ fn attention_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgr
     var kv_base = (b * p.kv_cap * p.n_kv_heads + kvh) * D;
     let source = b * p.n_kv_heads + kvh;
     let lanes_share = sg_size == 8u && subgroupAll(source == subgroupBroadcast(source, 0u));
-    var n_loop = n_keys;
     if (lanes_share) {
-        n_loop = subgroupMax(n_keys);
-    }
-    // Branch-free online softmax: every key rescales (corr = 1 while the max holds), keys a
-    // lane must not see (causal, past its own n_keys) score NEG_BIG and weigh 0.
-    for (var j = 0u; j < n_loop; j = j + 1u) {
-        let kv4 = kv_base >> 2u;
-        let visible = j < n_keys;
-        var s4 = vec4<f32>(0.0);
-        if (lanes_share) {
+        // Branch-free online softmax: every key rescales (corr = 1 while the max holds); keys
+        // a lane must not see (causal, past its own n_keys) score NEG_BIG and weigh 0.
+        let n_loop = subgroupMax(n_keys);
+        for (var j = 0u; j < n_loop; j = j + 1u) {
+            let kv4 = kv_base >> 2u;
+            let visible = j < n_keys;
+            var s4 = vec4<f32>(0.0);
             {{SHARED_SCORE}}
-        } else {
-            {{OWN_SCORE}}
-        }
-        let s = select(NEG_BIG, s4.x + s4.y + s4.z + s4.w, visible);
-        let m_new = max(m, s);
-        let corr = exp(m - m_new);
-        let pj = select(0.0, exp(s - m_new), visible);
-        l = l * corr + pj;
-        m = m_new;
-        if (lanes_share) {
+            let s = select(NEG_BIG, s4.x + s4.y + s4.z + s4.w, visible);
+            let m_new = max(m, s);
+            let corr = exp(m - m_new);
+            let pj = select(0.0, exp(s - m_new), visible);
+            l = l * corr + pj;
+            m = m_new;
             {{SHARED_ACC}}
-        } else {
-            {{OWN_ACC}}
+            kv_base = kv_base + kv_stride;
         }
-        kv_base = kv_base + kv_stride;
+    } else {
+        // Each lane on its own, as attention_register: rescale only when the max moves.
+        for (var j = 0u; j < n_keys; j = j + 1u) {
+            let kv4 = kv_base >> 2u;
+            var s4 = vec4<f32>(0.0);
+            {{OWN_SCORE}}
+            let s = s4.x + s4.y + s4.z + s4.w;
+            if (s > m) {
+                let corr = exp(m - s);
+                l = l * corr;
+                for (var c = 0u; c < D4; c = c + 1u) {
+                    acc[c] = acc[c] * corr;
+                }
+                m = s;
+            }
+            let pj = exp(s - m);
+            l = l + pj;
+            {{OWN_ACC}}
+            kv_base = kv_base + kv_stride;
+        }
     }
     if (!live) {
         return;

@@ -88,9 +88,8 @@ fn subgroup_entry(per: usize) -> String {
             "acc[{c}] = fma(vec4<f32>(pj), subgroupBroadcast(vl{t}, {from}u), acc[{c}] * corr);\n            "
         );
         own_score += &format!("s4 = fma(qs[{c}], k4[kv4 + {c}u], s4);\n            ");
-        own_acc += &format!(
-            "acc[{c}] = fma(vec4<f32>(pj), v4[kv4 + {c}u], acc[{c}] * corr);\n            "
-        );
+        own_acc +=
+            &format!("acc[{c}] = fma(vec4<f32>(pj), v4[kv4 + {c}u], acc[{c}]);\n            ");
     }
     crate::gpu::pipelines::expand_template(
         SUBGROUP_SOURCE,
