@@ -78,6 +78,23 @@ fn finish_lse(row: u32, m: f32, l: f32) {
 // zero past D (vec4 loads when D % 4 == 0, else guarded scalar loads).
 {{LOAD_FNS}}
 
+// One key of the online softmax: fold score s into the running max m and sum l, rescaling
+// what acc holds when the max moves; returns the key's weight exp(s - m).
+fn online_fold(s: f32, m: ptr<function, f32>, l: ptr<function, f32>,
+               acc: ptr<function, array<vec4<f32>, D4>>) -> f32 {
+    if (s > *m) {
+        let corr = exp(*m - s);
+        *l = *l * corr;
+        for (var c = 0u; c < D4; c = c + 1u) {
+            (*acc)[c] = (*acc)[c] * corr;
+        }
+        *m = s;
+    }
+    let pj = exp(s - *m);
+    *l = *l + pj;
+    return pj;
+}
+
 @compute @workgroup_size(64, 1, 1)
 fn attention_register(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                       @builtin(local_invocation_id) lid: vec3<u32>) {
@@ -106,18 +123,7 @@ fn attention_register(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgr
         for (var c = 0u; c < D4; c = c + 1u) {
             s4 = fma(qs[c], load_k4(kv_base, c), s4);
         }
-        let s = s4.x + s4.y + s4.z + s4.w;
-        if (s > m) {
-            // New running max: rescale what was accumulated under the old one.
-            let corr = exp(m - s);
-            l = l * corr;
-            for (var c = 0u; c < D4; c = c + 1u) {
-                acc[c] = acc[c] * corr;
-            }
-            m = s;
-        }
-        let pj = exp(s - m);
-        l = l + pj;
+        let pj = online_fold(s4.x + s4.y + s4.z + s4.w, &m, &l, &acc);
         for (var c = 0u; c < D4; c = c + 1u) {
             acc[c] = fma(vec4<f32>(pj), load_v4(kv_base, c), acc[c]);
         }

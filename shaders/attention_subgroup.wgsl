@@ -61,17 +61,7 @@ fn attention_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgr
             let kv4 = kv_base >> 2u;
             var s4 = vec4<f32>(0.0);
             {{OWN_SCORE}}
-            let s = s4.x + s4.y + s4.z + s4.w;
-            if (s > m) {
-                let corr = exp(m - s);
-                l = l * corr;
-                for (var c = 0u; c < D4; c = c + 1u) {
-                    acc[c] = acc[c] * corr;
-                }
-                m = s;
-            }
-            let pj = exp(s - m);
-            l = l + pj;
+            let pj = online_fold(s4.x + s4.y + s4.z + s4.w, &m, &l, &acc);
             {{OWN_ACC}}
             kv_base = kv_base + kv_stride;
         }
