@@ -95,6 +95,24 @@ fn online_fold(s: f32, m: ptr<function, f32>, l: ptr<function, f32>,
     return pj;
 }
 
+// The output row acc / l (0 where no key was seen) and its log-sum-exp.
+fn write_row(row: u32, q_base: u32, acc: ptr<function, array<vec4<f32>, D4>>, m: f32, l: f32) {
+    var inv = 0.0;
+    if (l > 0.0) {
+        inv = 1.0 / l;
+    }
+    for (var c = 0u; c < D4; c = c + 1u) {
+        let o = (*acc)[c] * inv;
+        for (var t = 0u; t < 4u; t = t + 1u) {
+            let d = c * 4u + t;
+            if (d < D) {
+                out[q_base + d] = o[t];
+            }
+        }
+    }
+    finish_lse(row, m, l);
+}
+
 @compute @workgroup_size(64, 1, 1)
 fn attention_register(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                       @builtin(local_invocation_id) lid: vec3<u32>) {
@@ -129,20 +147,7 @@ fn attention_register(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgr
         }
         kv_base = kv_base + kv_stride;
     }
-    var inv = 0.0;
-    if (l > 0.0) {
-        inv = 1.0 / l;
-    }
-    for (var c = 0u; c < D4; c = c + 1u) {
-        let o = acc[c] * inv;
-        for (var t = 0u; t < 4u; t = t + 1u) {
-            let d = c * 4u + t;
-            if (d < D) {
-                out[q_base + d] = o[t];
-            }
-        }
-    }
-    finish_lse(row, m, l);
+    write_row(row, q_base, &acc, m, l);
 }
 
 const TILE_KEYS: u32 = 64u;

@@ -66,18 +66,7 @@ fn attention_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgr
             kv_base = kv_base + kv_stride;
         }
     }
-    if (!live) {
-        return;
+    if (live) {
+        write_row(row, q_base, &acc, m, l);
     }
-    var inv = 0.0;
-    if (l > 0.0) {
-        inv = 1.0 / l;
-    }
-    for (var c = 0u; c < D4; c = c + 1u) {
-        let o = acc[c] * inv;
-        for (var t = 0u; t < 4u; t = t + 1u) {
-            out[q_base + c * 4u + t] = o[t];
-        }
-    }
-    finish_lse(row, m, l);
 }
