@@ -130,7 +130,7 @@ fn qmatmul(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) 
 // [rows, (H + 2 KV) · D] (q heads, then k heads, then v heads per row), the new rows of all
 // sequences back to back; row_seq[r] = (sequence b, index i among b's new rows). Writes q with
 // RoPE to q_out [rows, H, D], and k with RoPE and v into the KV cache [batch, max_len, KV, D]
-// at row old_len + i (seq_rows[b] = (old_len, n_rows)).
+// at row old_len + i (seq[b] = (kv_len, old_len), the tensor attention reads next).
 // Angles as shaders/rope.wgsl: pos · theta^(-2i / D), range-reduced before sin/cos.
 // One invocation per (row, head, pair).
 struct RopeParams {
@@ -140,7 +140,7 @@ struct RopeParams {
 
 @group(0) @binding(0) var<uniform> rp: RopeParams;
 @group(0) @binding(1) var<storage, read> qkv: array<f32>;
-@group(0) @binding(2) var<storage, read> seq_rows: array<u32>;
+@group(0) @binding(2) var<storage, read> seq: array<u32>;
 @group(0) @binding(3) var<storage, read_write> q_out: array<f32>;
 @group(0) @binding(4) var<storage, read_write> k_cache: array<f32>;
 @group(0) @binding(5) var<storage, read_write> v_cache: array<f32>;
@@ -163,7 +163,7 @@ fn qkv_rope_scatter(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgrou
     let row = id / (pairs * heads);
     let b = row_seq[2u * row];
     let ti = row_seq[2u * row + 1u];
-    let old_len = seq_rows[2u * b];
+    let old_len = seq[2u * b + 1u];
     var ia = 2u * i;
     var ib = ia + 1u;
     if (rp.half_split != 0u) {
@@ -181,9 +181,6 @@ fn qkv_rope_scatter(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgrou
         let dst = (row * rp.n_heads + head) * d;
         q_out[dst + ia] = xa * c - xb * s;
         q_out[dst + ib] = xb * c + xa * s;
-        return;
-    }
-    if (ti >= seq_rows[2u * b + 1u]) {
         return;
     }
     let cache_row = b * rp.max_len + old_len + ti;

@@ -388,15 +388,16 @@ struct RopeScatterParams {
 /// After a fused QKV projection `qkv` f32 `[rows, (H + 2 KV) · D]` (the new rows of all
 /// sequences back to back, `row_seq` u32 `[rows, 2]` = (sequence, index among its new rows)):
 /// returns q with RoPE `[rows, H, D]` and writes k (with RoPE) and v into
-/// `k_cache`/`v_cache` `[batch, max_len, KV, D]` at rows `seq_rows[b].0 + index`.
-/// `seq_rows` is u32 `[batch, 2]` = (cached length before this step, new rows). Positions are
-/// cached length + index, frequencies theta^(-2i / D) over the whole head.
+/// `k_cache`/`v_cache` `[batch, max_len, KV, D]` at rows `seq[b].1 + index`.
+/// `seq` is the u32 `[batch, 2]` tensor attention reads, `(kv_len, q_offset)` with q_offset the
+/// cached length before this step. Positions are cached length + index, frequencies
+/// theta^(-2i / D) over the whole head.
 #[track_caller]
 #[allow(clippy::too_many_arguments)]
 pub fn qkv_rope_scatter(
     rec: &mut Recorder,
     qkv: &Tensor,
-    seq_rows: &Tensor,
+    seq: &Tensor,
     row_seq: &Tensor,
     k_cache: &Tensor,
     v_cache: &Tensor,
@@ -431,9 +432,9 @@ pub fn qkv_rope_scatter(
         || format!("row_seq must be u32 [{rows}, 2] (sequence, index), got {row_seq:?}"),
     )?;
     guard(
-        seq_rows.dtype() == DType::U32 && seq_rows.shape() == [batch, 2],
+        seq.dtype() == DType::U32 && seq.shape() == [batch, 2],
         K,
-        || format!("seq_rows must be u32 [{batch}, 2], got {seq_rows:?}"),
+        || format!("seq must be u32 [{batch}, 2] (kv_len, q_offset), got {seq:?}"),
     )?;
     let total = u32_of(rows * (n_heads + 2 * n_kv) * d / 2, K, "pairs")?;
     let params = RopeScatterParams {
@@ -473,7 +474,7 @@ pub fn qkv_rope_scatter(
     rec.dispatch(
         &spec,
         &params,
-        &[qkv, seq_rows, &q, k_cache, v_cache, row_seq],
+        &[qkv, seq, &q, k_cache, v_cache, row_seq],
         groups,
     )?;
     Ok(q)

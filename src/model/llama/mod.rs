@@ -452,12 +452,6 @@ impl Llama {
         let old_lens = cache.lens.clone();
         let new_lens: Vec<usize> = old_lens.iter().zip(&n_rows).map(|(a, b)| a + b).collect();
         let seq = seq_info(gpu, &new_lens, &old_lens)?;
-        let seq_rows: Vec<u32> = old_lens
-            .iter()
-            .zip(&n_rows)
-            .flat_map(|(&o, &n)| [o as u32, n as u32])
-            .collect();
-        let seq_rows = Tensor::from_u32(gpu, &[batch, 2], &seq_rows)?;
         let row_seq: Vec<u32> = n_rows
             .iter()
             .enumerate()
@@ -483,7 +477,7 @@ impl Llama {
             let q = qkv_rope_scatter(
                 &mut rec,
                 &qkv,
-                &seq_rows,
+                &seq,
                 &row_seq,
                 &cache.k[l],
                 &cache.v[l],
