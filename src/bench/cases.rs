@@ -48,6 +48,15 @@ fn sgemm_work(m: usize, k: usize, n: usize, transpose_b: bool) -> HostWork {
     })
 }
 
+/// A product's B operand, stored as f16 (packed) or f32.
+fn weight(gpu: &Gpu, shape: &[usize], values: &[f32], f16: bool) -> GpuResult<Tensor> {
+    if f16 {
+        Tensor::from_f32_as_f16(gpu, shape, values)
+    } else {
+        Tensor::from_f32(gpu, shape, values)
+    }
+}
+
 fn matmul_device(
     gpu: &Gpu,
     m: usize,
@@ -58,12 +67,7 @@ fn matmul_device(
 ) -> GpuResult<DeviceWork> {
     let a = Tensor::from_f32(gpu, &[m, k], &data(1, m * k))?;
     let shape = if transpose_b { [n, k] } else { [k, n] };
-    let bd = data(2, k * n);
-    let b = if f16 {
-        Tensor::from_f32_as_f16(gpu, &shape, &bd)?
-    } else {
-        Tensor::from_f32(gpu, &shape, &bd)?
-    };
+    let b = weight(gpu, &shape, &data(2, k * n), f16)?;
     let opts = MatmulOptions {
         transpose_b,
         ..Default::default()
@@ -88,12 +92,7 @@ fn qmatmul_device(
     f16: bool,
 ) -> GpuResult<DeviceWork> {
     let x = Tensor::from_f32(gpu, &[m, k], &data(1, m * k))?;
-    let wd = data(2, k * n);
-    let w = if f16 {
-        Tensor::from_f32_as_f16(gpu, &[n, k], &wd)?
-    } else {
-        Tensor::from_f32(gpu, &[n, k], &wd)?
-    };
+    let w = weight(gpu, &[n, k], &data(2, k * n), f16)?;
     Ok(Box::new(move |rec| {
         qmatmul(rec, &x, &w, QMatmulOptions::default()).map(drop)
     }))

@@ -114,15 +114,6 @@ pub struct Gpu {
     poison_new_tensors: AtomicBool,
 }
 
-impl Gpu {
-    /// Allow (true, where the adapter supports it) or forbid subgroup-shared loads in the
-    /// kernels recorded from now on; returns the setting in force.
-    pub fn set_subgroup_loads(&self, on: bool) -> bool {
-        let supported = subgroup_min(&self.features, &self.info) >= 8;
-        self.registry.set_subgroup_loads(on, supported)
-    }
-}
-
 impl std::fmt::Debug for Gpu {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(f, "Gpu({} on {:?})", self.info.name, self.info.backend)

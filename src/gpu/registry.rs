@@ -62,9 +62,11 @@ pub struct KernelRegistry {
     overrides: RwLock<HashMap<&'static str, Variant>>,
     /// `NAVAGENT_VARIANT=register|workgroup` forces every family (for benchmarks and bisecting).
     env_override: Option<Variant>,
+    /// The adapter has subgroups of at least 8 lanes.
+    subgroups_of_8: bool,
     /// Kernels may share loads across subgroup lanes (one lane loads, `subgroupBroadcast`
-    /// hands the value to the others): the adapter has subgroups of at least 8 lanes, and
-    /// `NAVAGENT_SUBGROUP_LOADS=0` was not set.
+    /// hands the value to the others): `subgroups_of_8`, and `NAVAGENT_SUBGROUP_LOADS=0` was
+    /// not set.
     subgroup_loads: AtomicBool,
 }
 
@@ -79,6 +81,7 @@ impl KernelRegistry {
             profile,
             overrides: RwLock::new(HashMap::new()),
             env_override,
+            subgroups_of_8: min_subgroup >= 8,
             subgroup_loads: AtomicBool::new(min_subgroup >= 8 && !env_off),
         }
     }
@@ -88,10 +91,10 @@ impl KernelRegistry {
         self.subgroup_loads.load(Ordering::Relaxed)
     }
 
-    /// Turn subgroup-shared loads off (tests check both paths); turning them on is refused
-    /// unless the adapter supports them, so this returns the setting now in force.
-    pub fn set_subgroup_loads(&self, on: bool, adapter_supports: bool) -> bool {
-        let v = on && adapter_supports;
+    /// Allow (where the adapter supports them) or forbid subgroup-shared loads in kernels
+    /// recorded from now on (tests check both paths); returns the setting now in force.
+    pub fn set_subgroup_loads(&self, on: bool) -> bool {
+        let v = on && self.subgroups_of_8;
         self.subgroup_loads.store(v, Ordering::Relaxed);
         v
     }

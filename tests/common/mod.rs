@@ -13,7 +13,9 @@ fn open(variant: Variant) -> Arc<Gpu> {
     gpu.set_poison_new_tensors(true);
     // Subgroup-shared loads (where the adapter has them) on the register device only, so a
     // test that loops over VARIANTS checks kernels with and without them.
-    let shared = gpu.set_subgroup_loads(variant == Variant::Register);
+    let shared = gpu
+        .registry
+        .set_subgroup_loads(variant == Variant::Register);
     eprintln!(
         "testing on {} ({:?}), variant {}, subgroup loads {shared}",
         gpu.info.name,
