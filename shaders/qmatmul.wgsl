@@ -35,7 +35,7 @@ const WG: u32 = 16u;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;
-@group(0) @binding(2) var<storage, read> w: array<vec4<u32>>;
+{{W_DECL}}
 @group(0) @binding(3) var<storage, read> residual: array<f32>;
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;
 @group(0) @binding(5) var<storage, read> norm_w: array<vec4<f32>>;
@@ -46,7 +46,7 @@ const WG: u32 = 16u;
 // The scale plane is block-major: scale_word(j * n + row) is block j of W's row `row`.
 fn scale_word(b: u32) -> u32 {
     let i = p.scale_base + b;
-    return w[i >> 2u][i & 3u];
+    return wload(i >> 2u)[i & 3u];
 }
 
 // Byte j of a word holds element j (low nibble) and element j + 16 (high nibble) of a block.

@@ -5,7 +5,7 @@ mod common;
 
 use common::{assert_close, gpu_with, random, VARIANTS};
 use navagent_gpu::gpu::kernels::qmatmul::{interleave_rows, qmatmul, QMatmulOptions};
-use navagent_gpu::gpu::{DType, Tensor};
+use navagent_gpu::gpu::{DType, Tensor, Variant};
 use navagent_gpu::rng::SplitMix64;
 
 /// Random ggml blocks of `ty` for an [n, k] weight, and their values in f64.
@@ -68,7 +68,9 @@ fn quantized_products_match_host_dequantization() {
         {
             for (n, ms) in [(300, &[1, 3, 8, 13, 37][..]), (302, &[1, 5, 48][..])] {
                 let (bytes, w) = random_blocks(ty, n, k, 10 + ti as u64 + n as u64);
-                let wt = Tensor::from_ggml_blocks(&gpu, &[n, k], ty, &bytes).unwrap();
+                let wt = Tensor::from_ggml_blocks(&gpu, &[n, k], ty, &bytes)
+                    .unwrap()
+                    .into_weight(&gpu);
                 // The device layout dequantizes back to the same values on the host.
                 let back = wt.read_f32(&gpu).unwrap();
                 assert_close(&format!("{} readback", ty.name()), &back, &w, 1e-7);
@@ -110,10 +112,18 @@ fn dense_rows_residual_and_fused_swiglu_on(gpu: &navagent_gpu::gpu::Gpu) {
     }
     let rt = Tensor::from_f32(&gpu, &[m, n], &res).unwrap();
     for (name, wt, tol) in [
-        ("f32", Tensor::from_f32(&gpu, &[n, k], &w).unwrap(), 1e-6),
+        (
+            "f32",
+            Tensor::from_f32(&gpu, &[n, k], &w)
+                .unwrap()
+                .into_weight(gpu),
+            1e-6,
+        ),
         (
             "f16",
-            Tensor::from_f32_as_f16(&gpu, &[n, k], &w).unwrap(),
+            Tensor::from_f32_as_f16(&gpu, &[n, k], &w)
+                .unwrap()
+                .into_weight(gpu),
             2e-3,
         ),
     ] {
@@ -148,7 +158,8 @@ fn dense_rows_residual_and_fused_swiglu_on(gpu: &navagent_gpu::gpu::Gpu) {
         DType::Q4_1,
         &interleave_rows(&gb, &ub, row_bytes),
     )
-    .unwrap();
+    .unwrap()
+    .into_weight(gpu);
     let (g, u) = (
         reference(&x, &gv, m, inter, k),
         reference(&x, &uv, m, inter, k),
@@ -185,4 +196,32 @@ fn shape_errors_are_reported_before_recording() {
         .unwrap_err();
     assert!(err.to_string().contains("multiple of 32"), "{err}");
     assert!(Tensor::from_ggml_blocks(&gpu, &[2, 32], DType::Q4_1, &[0u8; 20]).is_err());
+}
+
+#[test]
+fn texture_copy_of_a_weight_gives_the_buffer_result_and_refuses_writes() {
+    let gpu = gpu_with(Variant::Register);
+    if !gpu.registry.texture_weights() {
+        return;
+    }
+    // 4100 rows of 32 Q8_0 values: 8200 + 1025 texels, so the copy spans a full texture row
+    // and a partial one.
+    let (n, k, m) = (4100, 32, 3);
+    let (bytes, _) = random_blocks(DType::Q8_0, n, k, 21);
+    let plain = Tensor::from_ggml_blocks(&gpu, &[n, k], DType::Q8_0, &bytes).unwrap();
+    let textured = plain.reshape(&[n, k]).unwrap().into_weight(&gpu);
+    let x = Tensor::from_f32(&gpu, &[m, k], &random(22, m * k)).unwrap();
+    let run = |w: &Tensor| {
+        gpu.record(|rec| qmatmul(rec, &x, w, QMatmulOptions::default()))
+            .unwrap()
+            .read_f32(&gpu)
+            .unwrap()
+    };
+    assert_eq!(
+        run(&plain),
+        run(&textured),
+        "texture and buffer reads differ"
+    );
+    let err = textured.write_f32(&gpu, 0, &[1.0]).unwrap_err();
+    assert!(err.to_string().contains("read-only"), "{err}");
 }

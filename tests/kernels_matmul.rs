@@ -79,11 +79,13 @@ fn run_case(variant: Variant, c: &Case, seed: u64) {
         (false, false) => vec![c.k, c.n],
     };
     let ta = Tensor::from_f32(&gpu, &[c.batch, c.m, c.k], &a).unwrap();
+    // As the models upload weights (a texture copy on the register device).
     let tb = if c.f16_b {
         Tensor::from_f32_as_f16(&gpu, &b_shape, &b_dev).unwrap()
     } else {
         Tensor::from_f32(&gpu, &b_shape, &b_dev).unwrap()
-    };
+    }
+    .into_weight(&gpu);
     let tbias = Tensor::from_f32(&gpu, &[c.n], &bias).unwrap();
     let opts = MatmulOptions {
         transpose_b: c.transpose_b,
@@ -283,7 +285,8 @@ fn matmul_and_gemv_match_numpy_fixtures() {
             } else {
                 Tensor::from_f32(&gpu, &b_shape, &b_vals)
             }
-            .unwrap();
+            .unwrap()
+            .into_weight(&gpu);
             let bias = Tensor::from_f32(&gpu, &[n], &json_f32(&c, "bias_values")).unwrap();
             let opts = MatmulOptions {
                 transpose_b,

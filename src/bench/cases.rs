@@ -49,12 +49,14 @@ fn sgemm_work(m: usize, k: usize, n: usize, transpose_b: bool) -> HostWork {
 }
 
 /// A product's B operand, stored as f16 (packed) or f32.
+/// A weight as the models upload it (with a texture copy where the registry wants one).
 fn weight(gpu: &Gpu, shape: &[usize], values: &[f32], f16: bool) -> GpuResult<Tensor> {
-    if f16 {
-        Tensor::from_f32_as_f16(gpu, shape, values)
+    let t = if f16 {
+        Tensor::from_f32_as_f16(gpu, shape, values)?
     } else {
-        Tensor::from_f32(gpu, shape, values)
-    }
+        Tensor::from_f32(gpu, shape, values)?
+    };
+    Ok(t.into_weight(gpu))
 }
 
 fn matmul_device(

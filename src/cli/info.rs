@@ -56,6 +56,14 @@ pub fn info(args: &InfoArgs) -> anyhow::Result<()> {
         gpu.info.subgroup_min_size,
         gpu.info.subgroup_max_size
     );
+    println!(
+        "texture copies of weights: {}",
+        if gpu.registry.texture_weights() {
+            "on"
+        } else {
+            "off"
+        }
+    );
     let l = &gpu.limits;
     println!("limits:");
     println!(
@@ -63,6 +71,10 @@ pub fn info(args: &InfoArgs) -> anyhow::Result<()> {
         l.max_storage_buffer_binding_size
     );
     println!("  max_buffer_size: {}", l.max_buffer_size);
+    println!(
+        "  max_texture_dimension_2d: {}",
+        l.max_texture_dimension_2d
+    );
     println!(
         "  max_storage_buffers_per_shader_stage: {}",
         l.max_storage_buffers_per_shader_stage

@@ -6,6 +6,7 @@ pub mod pipelines;
 pub mod recorder;
 pub mod registry;
 pub mod tensor;
+pub mod weight_texture;
 
 pub use device::{list_adapters, AdapterChoice, AdapterSummary, Gpu};
 pub use error::{GpuError, GpuResult};

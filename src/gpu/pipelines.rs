@@ -10,6 +10,8 @@ pub enum Access {
     ReadWrite,
     /// A 2-D float texture read with textureLoad (lavapipe loads these cheaper than buffers).
     Texture,
+    /// A 2-D rgba32uint texture read with textureLoad (quantized weights, see qmatmul).
+    TextureU32,
     /// A write-only rgba32float storage texture (packs a tensor into a texture).
     TextureWrite,
 }
@@ -105,6 +107,11 @@ impl PipelineCache {
                 },
                 Access::Texture => wgpu::BindingType::Texture {
                     sample_type: wgpu::TextureSampleType::Float { filterable: false },
+                    view_dimension: wgpu::TextureViewDimension::D2,
+                    multisampled: false,
+                },
+                Access::TextureU32 => wgpu::BindingType::Texture {
+                    sample_type: wgpu::TextureSampleType::Uint,
                     view_dimension: wgpu::TextureViewDimension::D2,
                     multisampled: false,
                 },

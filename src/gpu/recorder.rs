@@ -4,7 +4,7 @@ use wgpu::util::DeviceExt;
 
 use super::device::Gpu;
 use super::error::{shape_error, GpuResult};
-use super::pipelines::KernelSpec;
+use super::pipelines::{Access, KernelSpec};
 use super::tensor::Tensor;
 
 /// What one binding of a dispatch refers to.
@@ -71,6 +71,20 @@ impl<'g> Recorder<'g> {
             tensors.len(),
             spec.bindings.len()
         );
+        for (t, access) in tensors.iter().zip(spec.bindings) {
+            if let (Binding::Tensor(t), Access::ReadWrite) = (t, access) {
+                if t.weight_texture().is_some() {
+                    return Err(shape_error(
+                        spec.family,
+                        format!(
+                            "{} would write {t:?}, a weight with a texture copy (into_weight), \
+                             which must stay read-only",
+                            spec.entry
+                        ),
+                    ));
+                }
+            }
+        }
         let max = self.gpu.limits.max_compute_workgroups_per_dimension;
         if workgroups.iter().any(|&w| w > max) {
             return Err(shape_error(
@@ -141,6 +155,10 @@ impl<'g> Recorder<'g> {
         dst_offset: u64,
         bytes: u64,
     ) {
+        assert!(
+            dst.weight_texture().is_none(),
+            "copy into {dst:?}, a read-only weight with a texture copy"
+        );
         self.encoder
             .copy_buffer_to_buffer(&src.buffer, src_offset, &dst.buffer, dst_offset, bytes);
     }

@@ -68,6 +68,11 @@ pub struct KernelRegistry {
     /// hands the value to the others): `subgroups_of_8`, and `NAVAGENT_SUBGROUP_LOADS=0` was
     /// not set.
     subgroup_loads: AtomicBool,
+    /// Weights marked with `Tensor::into_weight` get an rgba32uint texture copy that qmatmul
+    /// reads instead of the buffer: on lavapipe a texel fetch is a vector gather, a storage
+    /// load a per-lane loop (1.3x less CPU per decode token, 1.6-2x in the GEMV benches).
+    /// On for CPU adapters unless `NAVAGENT_TEXTURE_WEIGHTS=0`.
+    texture_weights: AtomicBool,
 }
 
 impl KernelRegistry {
@@ -76,13 +81,18 @@ impl KernelRegistry {
         let env_override = std::env::var("NAVAGENT_VARIANT")
             .ok()
             .and_then(|s| Variant::parse(&s));
-        let env_off = std::env::var("NAVAGENT_SUBGROUP_LOADS").is_ok_and(|v| v == "0");
+        let env_off = |name: &str| std::env::var(name).is_ok_and(|v| v == "0");
         Self {
             profile,
             overrides: RwLock::new(HashMap::new()),
             env_override,
             subgroups_of_8: min_subgroup >= 8,
-            subgroup_loads: AtomicBool::new(min_subgroup >= 8 && !env_off),
+            subgroup_loads: AtomicBool::new(
+                min_subgroup >= 8 && !env_off("NAVAGENT_SUBGROUP_LOADS"),
+            ),
+            texture_weights: AtomicBool::new(
+                profile == AdapterProfile::Cpu && !env_off("NAVAGENT_TEXTURE_WEIGHTS"),
+            ),
         }
     }
 
@@ -97,6 +107,17 @@ impl KernelRegistry {
         let v = on && self.subgroups_of_8;
         self.subgroup_loads.store(v, Ordering::Relaxed);
         v
+    }
+
+    /// Whether weights uploaded from now on get a texture copy for qmatmul.
+    pub fn texture_weights(&self) -> bool {
+        self.texture_weights.load(Ordering::Relaxed)
+    }
+
+    /// Turn texture copies of weights uploaded from now on on or off (tests check both
+    /// paths; weights already uploaded keep what they have).
+    pub fn set_texture_weights(&self, on: bool) {
+        self.texture_weights.store(on, Ordering::Relaxed);
     }
 
     pub fn default_variant(profile: AdapterProfile, _family: &str) -> Variant {

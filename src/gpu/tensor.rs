@@ -5,6 +5,7 @@ use wgpu::util::DeviceExt;
 
 use super::device::Gpu;
 use super::error::{GpuError, GpuResult};
+use super::weight_texture::WeightTexture;
 
 /// Element types on the device. F16 is stored two to a u32 (element `i` in word `i / 2`, low
 /// half first) and read with `unpack2x16float`, so no `shader-f16` feature is needed.
@@ -101,6 +102,8 @@ pub struct Tensor {
     pub(crate) buffer: Arc<wgpu::Buffer>,
     shape: Vec<usize>,
     dtype: DType,
+    /// A read-only copy for kernels that read weights as a texture (see [`Tensor::into_weight`]).
+    texture: Option<Arc<WeightTexture>>,
 }
 
 impl std::fmt::Debug for Tensor {
@@ -156,6 +159,7 @@ impl Tensor {
             buffer: self.buffer.clone(),
             shape: shape.to_vec(),
             dtype: self.dtype,
+            texture: self.texture.clone(),
         })
     }
 
@@ -200,6 +204,7 @@ impl Tensor {
             buffer: Arc::new(buffer),
             shape: shape.to_vec(),
             dtype,
+            texture: None,
         })
     }
 
@@ -226,6 +231,7 @@ impl Tensor {
             buffer: Arc::new(buffer),
             shape: shape.to_vec(),
             dtype,
+            texture: None,
         })
     }
 
@@ -298,8 +304,30 @@ impl Tensor {
         Self::from_words(gpu, "quantized upload", shape, dtype, &words)
     }
 
+    /// Declare this tensor a weight: nothing writes it from now on. Where the registry wants
+    /// texture-read weights (CPU adapters) it also gets a texture copy that qmatmul reads
+    /// instead of the buffer, which costs the weight's size a second time in device memory.
+    pub fn into_weight(mut self, gpu: &Gpu) -> Tensor {
+        if gpu.registry.texture_weights() && self.texture.is_none() {
+            let bytes = self.dtype.storage_bytes(self.numel());
+            self.texture = WeightTexture::copy_of(gpu, &self.buffer, bytes);
+        }
+        self
+    }
+
+    /// The texture copy made by [`Tensor::into_weight`], if any.
+    pub(crate) fn weight_texture(&self) -> Option<&wgpu::TextureView> {
+        self.texture.as_ref().map(|t| &t.view)
+    }
+
     /// Overwrite the first elements from the host (the queue orders it before later work).
     pub fn write_f32(&self, gpu: &Gpu, offset_elems: usize, data: &[f32]) -> GpuResult<()> {
+        if self.texture.is_some() {
+            return Err(super::error::shape_error(
+                "write_f32",
+                format!("{self:?} is a weight with a texture copy (into_weight): it is read-only"),
+            ));
+        }
         if self.dtype != DType::F32 || offset_elems + data.len() > self.numel() {
             return Err(super::error::shape_error(
                 "write_f32",

@@ -11,16 +11,20 @@ fn open(variant: Variant) -> Arc<Gpu> {
     let gpu = Gpu::new(&AdapterChoice::default()).unwrap_or_else(|e| panic!("{e}"));
     gpu.registry.force_all(Some(variant));
     gpu.set_poison_new_tensors(true);
-    // Subgroup-shared loads (where the adapter has them) on the register device only, so a
-    // test that loops over VARIANTS checks kernels with and without them.
+    // Subgroup-shared loads (where the adapter has them) and texture copies of weights on the
+    // register device only, so a test that loops over VARIANTS checks kernels with and
+    // without them.
     let shared = gpu
         .registry
         .set_subgroup_loads(variant == Variant::Register);
+    gpu.registry
+        .set_texture_weights(variant == Variant::Register);
     eprintln!(
-        "testing on {} ({:?}), variant {}, subgroup loads {shared}",
+        "testing on {} ({:?}), variant {}, subgroup loads {shared}, texture weights {}",
         gpu.info.name,
         gpu.info.backend,
-        variant.name()
+        variant.name(),
+        variant == Variant::Register
     );
     gpu
 }

@@ -132,10 +132,11 @@ pub fn matmul(
         && s.k.is_multiple_of(32)
         && matches!(b.dtype(), DType::F32 | DType::F16)
         && gpu.registry.variant(KERNEL) == Variant::Register
-        && gpu.registry.subgroup_loads()
+        && (gpu.registry.subgroup_loads() || b.weight_texture().is_some())
     {
         // A Linear layer (one B [n, k] for every row): the quantized-matmul kernel, whose
-        // lanes share each row's loads, runs it ~2x faster on lavapipe (BENCHMARKS.md).
+        // lanes share each row's loads and which reads B's texture copy where it has one,
+        // runs it 2-3x faster on lavapipe (BENCHMARKS.md).
         let qopts = super::qmatmul::QMatmulOptions {
             bias,
             activation: opts.activation,

@@ -10,7 +10,8 @@
 use super::{u32_of, Activation, ACTIVATIONS_WGSL};
 use crate::gpu::error::{guard, GpuResult};
 use crate::gpu::tensor::QUANT_BLOCK;
-use crate::gpu::{grid_1d, Access, DType, KernelSpec, Recorder, Tensor};
+use crate::gpu::weight_texture::{wgsl_buffer_load, wgsl_texture_load};
+use crate::gpu::{grid_1d, Access, Binding, DType, KernelSpec, Recorder, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/qmatmul.wgsl");
 const KERNEL: &str = "qmatmul";
@@ -130,7 +131,7 @@ fn unrolled(
     if dtype.is_quantized() && scales_vec4 {
         for h in 0..cols / 4 {
             body += &format!(
-                "let sv{h} = w[(p.scale_base + j * p.n + c0 + {}u) >> 2u];\n        ",
+                "let sv{h} = wload((p.scale_base + j * p.n + c0 + {}u) >> 2u);\n        ",
                 4 * h
             );
         }
@@ -141,7 +142,7 @@ fn unrolled(
         );
         body += &format!("let b{c} = wrow{c} + j;\n        ");
         for t in 0..qv {
-            body += &format!("let q{c}_{t} = w[b{c} * {qv}u + {t}u];\n        ");
+            body += &format!("let q{c}_{t} = wload(b{c} * {qv}u + {t}u);\n        ");
         }
         let s = match (dtype.is_quantized(), scales_vec4) {
             (false, _) => "0u".to_string(),
@@ -340,6 +341,15 @@ pub fn qmatmul(
         n % 4 == 0,
         rec.gpu().registry.subgroup_loads(),
     ));
+    // Weights with a texture copy are read through it (see gpu::weight_texture).
+    let w_texture = w.weight_texture();
+    defines.push((
+        "W_DECL",
+        match w_texture {
+            Some(_) => wgsl_texture_load(2, "w"),
+            None => wgsl_buffer_load(2, "w"),
+        },
+    ));
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
@@ -347,7 +357,11 @@ pub fn qmatmul(
         defines: &defines,
         bindings: &[
             Access::Read,
-            Access::Read,
+            if w_texture.is_some() {
+                Access::TextureU32
+            } else {
+                Access::Read
+            },
             Access::Read,
             Access::ReadWrite,
             Access::Read,
@@ -363,10 +377,21 @@ pub fn qmatmul(
         u32_of(m.div_ceil(rows), KERNEL, "row groups")?,
         1,
     ];
-    rec.dispatch(
+    let w_binding = match w_texture {
+        Some(view) => Binding::Texture(view),
+        None => Binding::Tensor(w),
+    };
+    rec.dispatch_bindings(
         &spec,
         &params,
-        &[x, w, residual, &out, norm_w, bias],
+        &[
+            Binding::Tensor(x),
+            w_binding,
+            Binding::Tensor(residual),
+            Binding::Tensor(&out),
+            Binding::Tensor(norm_w),
+            Binding::Tensor(bias),
+        ],
         groups,
     )?;
     Ok(out)
@@ -455,6 +480,7 @@ pub fn qkv_rope_scatter(
         ("ACTIVATIONS", ACTIVATIONS_WGSL.to_string()),
     ];
     defines.extend(unrolled(DType::Q4_1, 1, 4, false, false, false));
+    defines.push(("W_DECL", wgsl_buffer_load(2, "w")));
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,

@@ -14,7 +14,7 @@ use crate::gpu::kernels::matmul::{matmul, MatmulOptions};
 use crate::gpu::kernels::norm::{layer_norm, rms_norm};
 use crate::gpu::kernels::pool::mean_pool;
 use crate::gpu::kernels::Activation;
-use crate::gpu::{Gpu, GpuResult, Recorder, Tensor, Variant};
+use crate::gpu::{Gpu, GpuResult, Recorder, Tensor};
 
 /// What one forward returns, per input sequence in input order.
 #[derive(Clone, Debug, Default)]
@@ -265,25 +265,11 @@ impl Rows {
 /// 4096 grid rows: MiniLM's largest intermediate is then 4096 × 1536 f32 = 25 MB.
 const DEFAULT_MAX_GRID_ROWS: usize = 4096;
 
-/// Rows from which a product reads the [in, out] weight when there is one. Measured with
-/// benches/text_encoder.rs on lavapipe (2 busy cores, 2026-12-12): a 7-token forward took
-/// 2.6x longer through the texture path than with the [out, in] weight (packing the weight
-/// dominates), a 64-phrase (896-row) forward 1.4x less.
-const IN_OUT_MIN_ROWS: usize = 32;
-
 /// act(x · Wᵀ + b).
 fn linear(rec: &mut Recorder, x: &Tensor, l: &Linear, activation: Activation) -> GpuResult<Tensor> {
-    let rows = x.numel() / x.dim(-1);
-    let in_out = l.weight_in_out.as_ref().filter(|_| {
-        rows >= IN_OUT_MIN_ROWS && rec.gpu().registry.variant("matmul") == Variant::Register
-    });
-    let (weight, transpose_b) = match in_out {
-        Some(w) => (w, false),
-        None => (&l.weight, true),
-    };
     let opts = MatmulOptions {
-        transpose_b,
+        transpose_b: true,
         activation,
     };
-    matmul(rec, x, weight, Some(&l.bias), opts)
+    matmul(rec, x, &l.weight, Some(&l.bias), opts)
 }

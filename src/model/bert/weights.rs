@@ -5,16 +5,13 @@ use std::path::{Path, PathBuf};
 use safetensors::{Dtype, SafeTensorError, SafeTensors};
 
 use super::{BertConfig, BertError};
-use crate::gpu::{Gpu, Tensor, Variant};
+use crate::gpu::{Gpu, Tensor};
 
 /// A Linear layer: weight as PyTorch stores it [out, in], bias [out], and on adapters whose
 /// matmul runs the register variant also the weight transposed to [in, out].
 pub struct Linear {
     pub weight: Tensor,
     pub bias: Tensor,
-    /// [in, out]: the layout the register matmul reads through textures, which pays off on
-    /// lavapipe once a product has enough rows to amortise packing the weight (encoder.rs).
-    pub weight_in_out: Option<Tensor>,
 }
 
 pub struct Norm {
@@ -159,23 +156,10 @@ impl BertWeights {
             let data = file.f32_tensor(name, shape)?;
             Ok(Tensor::from_f32(gpu, shape, &data)?)
         };
-        let keep_in_out = gpu.registry.variant("matmul") == Variant::Register;
         let to_device = |w: Vec<f32>, b: Vec<f32>, out: usize, inp: usize| {
-            let weight_in_out = if keep_in_out {
-                let mut t = vec![0.0f32; w.len()];
-                for (o, row) in w.chunks_exact(inp).enumerate() {
-                    for (i, &v) in row.iter().enumerate() {
-                        t[i * out + o] = v;
-                    }
-                }
-                Some(Tensor::from_f32(gpu, &[inp, out], &t)?)
-            } else {
-                None
-            };
             Ok::<_, BertError>(Linear {
-                weight: Tensor::from_f32(gpu, &[out, inp], &w)?,
+                weight: Tensor::from_f32(gpu, &[out, inp], &w)?.into_weight(gpu),
                 bias: Tensor::from_f32(gpu, &[out], &b)?,
-                weight_in_out,
             })
         };
         let read_linear = |name: &str, out: usize, inp: usize| {

@@ -75,9 +75,10 @@ impl Raw<'_> {
         }
     }
 
-    /// Upload: quantized blocks as they are, f16 as f16, everything else as f32.
+    /// Upload a weight matrix: quantized blocks as they are, f16 as f16, everything else as
+    /// f32 (read-only from then on, see `Tensor::into_weight`).
     pub fn upload(&self, gpu: &Gpu) -> ModelResult<Tensor> {
-        Ok(match self {
+        let tensor = match self {
             Raw::F32 { shape, data } => Tensor::from_f32(gpu, shape, data)?,
             Raw::Ggml { shape, ty, bytes } => match ty.device_dtype() {
                 Some(dt) => Tensor::from_ggml_blocks(gpu, shape, dt, bytes)?,
@@ -90,7 +91,8 @@ impl Raw<'_> {
                 }
                 None => Tensor::from_f32(gpu, shape, &dequantize_ggml(*ty, bytes))?,
             },
-        })
+        };
+        Ok(tensor.into_weight(gpu))
     }
 }
 

@@ -1,0 +1,109 @@
+//! Read-only texture copies of weight tensors. lavapipe runs a storage-buffer load as a loop
+//! over the 8 SIMD lanes (one scalar load and a bounds check each) but a texel fetch as one
+//! vector gather, so kernels that stream weights (qmatmul) read them from a texture there.
+//!
+//! The buffer's bytes are laid out unchanged, 16 per rgba32uint texel, in rows of
+//! `1 << WIDTH_SHIFT` texels: the vec4<u32> at index `i` of the buffer is texel
+//! `(i & (width - 1), i >> WIDTH_SHIFT)`, so a kernel swaps `w[i]` for [`WGSL_LOAD`]'s `wload(i)`.
+use std::sync::Arc;
+
+use super::device::Gpu;
+
+/// log2 of the texture width in texels: 4096 texels, 64 KiB a row (the 256-byte row pitch
+/// a buffer-to-texture copy needs), so 16384 rows hold 1 GiB.
+pub const WIDTH_SHIFT: u32 = 12;
+const WIDTH: u32 = 1 << WIDTH_SHIFT;
+const TEXEL_BYTES: u64 = 16;
+
+/// WGSL for a kernel whose weights are bound at `binding` as a texture: `wload(i)`.
+pub fn wgsl_texture_load(binding: u32, name: &str) -> String {
+    format!(
+        "@group(0) @binding({binding}) var {name}_tex: texture_2d<u32>;\n\
+         fn wload(i: u32) -> vec4<u32> {{\n    \
+         return textureLoad({name}_tex, vec2<u32>(i & {}u, i >> {WIDTH_SHIFT}u), 0);\n}}",
+        WIDTH - 1
+    )
+}
+
+/// The same `wload(i)` over a storage buffer of vec4<u32>.
+pub fn wgsl_buffer_load(binding: u32, name: &str) -> String {
+    format!(
+        "@group(0) @binding({binding}) var<storage, read> {name}: array<vec4<u32>>;\n\
+         fn wload(i: u32) -> vec4<u32> {{\n    return {name}[i];\n}}"
+    )
+}
+
+/// A weight's texture copy; the view keeps the texture alive.
+pub struct WeightTexture {
+    pub(crate) view: wgpu::TextureView,
+}
+
+impl WeightTexture {
+    /// Copy `buffer` (`bytes` long) into a new texture; None when its size is not whole
+    /// texels or the adapter's texture limit cannot hold it (the caller keeps reading the buffer).
+    pub(crate) fn copy_of(gpu: &Gpu, buffer: &wgpu::Buffer, bytes: u64) -> Option<Arc<Self>> {
+        let max_dim = gpu.limits.max_texture_dimension_2d;
+        let texels = bytes / TEXEL_BYTES;
+        if bytes == 0 || bytes % TEXEL_BYTES != 0 || max_dim < WIDTH {
+            return None;
+        }
+        let full_rows = texels / WIDTH as u64;
+        let rest = (texels % WIDTH as u64) as u32;
+        let height = full_rows + (rest > 0) as u64;
+        if height > max_dim as u64 {
+            return None;
+        }
+        let texture = gpu.device.create_texture(&wgpu::TextureDescriptor {
+            label: Some("weight texture"),
+            size: wgpu::Extent3d {
+                width: WIDTH,
+                height: height as u32,
+                depth_or_array_layers: 1,
+            },
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: wgpu::TextureFormat::Rgba32Uint,
+            usage: wgpu::TextureUsages::COPY_DST | wgpu::TextureUsages::TEXTURE_BINDING,
+            view_formats: &[],
+        });
+        let mut encoder = gpu.device.create_command_encoder(&Default::default());
+        let mut copy = |first_row: u32, width: u32, rows: u32| {
+            encoder.copy_buffer_to_texture(
+                wgpu::TexelCopyBufferInfo {
+                    buffer,
+                    layout: wgpu::TexelCopyBufferLayout {
+                        offset: first_row as u64 * WIDTH as u64 * TEXEL_BYTES,
+                        bytes_per_row: Some(WIDTH * TEXEL_BYTES as u32),
+                        rows_per_image: None,
+                    },
+                },
+                wgpu::TexelCopyTextureInfo {
+                    texture: &texture,
+                    mip_level: 0,
+                    origin: wgpu::Origin3d {
+                        x: 0,
+                        y: first_row,
+                        z: 0,
+                    },
+                    aspect: wgpu::TextureAspect::All,
+                },
+                wgpu::Extent3d {
+                    width,
+                    height: rows,
+                    depth_or_array_layers: 1,
+                },
+            );
+        };
+        if full_rows > 0 {
+            copy(0, WIDTH, full_rows as u32);
+        }
+        if rest > 0 {
+            copy(full_rows as u32, rest, 1);
+        }
+        gpu.queue.submit([encoder.finish()]);
+        Some(Arc::new(Self {
+            view: texture.create_view(&Default::default()),
+        }))
+    }
+}
