@@ -5,6 +5,9 @@
 //   attention_subgroup  – CPU adapters with 8-lane subgroups, prefill (8+ query rows per
 //                         sequence): lanes of one head share k/v loads (shaders/attention_subgroup.wgsl,
 //                         pasted in at the end).
+//   attention_split     – CPU adapters, few query rows (decode): keys split into chunks over
+//                         the cores, each KV head's keys read once for all its query heads,
+//                         then combined (shaders/attention_split.wgsl, pasted in at the end).
 //   attention_workgroup – GPUs: one 64-thread workgroup per (sequence, query row, head); each
 //                         tile of 64 keys is scored one key per thread, then every thread
 //                         accumulates its own output dims over the tile.
@@ -19,7 +22,7 @@
 struct Params {
     batch: u32, q_len: u32, n_heads: u32, n_kv_heads: u32,
     kv_cap: u32, causal: u32, has_seq: u32, write_lse: u32,
-    scale: f32, group: u32, packed: u32, _pad1: u32,
+    scale: f32, group: u32, packed: u32, chunk: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -243,3 +246,4 @@ fn attention_workgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workg
 }
 
 {{SUBGROUP_ENTRY}}
+{{SPLIT_ENTRY}}

@@ -71,10 +71,7 @@ pub fn info(args: &InfoArgs) -> anyhow::Result<()> {
         l.max_storage_buffer_binding_size
     );
     println!("  max_buffer_size: {}", l.max_buffer_size);
-    println!(
-        "  max_texture_dimension_2d: {}",
-        l.max_texture_dimension_2d
-    );
+    println!("  max_texture_dimension_2d: {}", l.max_texture_dimension_2d);
     println!(
         "  max_storage_buffers_per_shader_stage: {}",
         l.max_storage_buffers_per_shader_stage

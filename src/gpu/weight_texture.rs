@@ -44,7 +44,7 @@ impl WeightTexture {
     pub(crate) fn copy_of(gpu: &Gpu, buffer: &wgpu::Buffer, bytes: u64) -> Option<Arc<Self>> {
         let max_dim = gpu.limits.max_texture_dimension_2d;
         let texels = bytes / TEXEL_BYTES;
-        if bytes == 0 || bytes % TEXEL_BYTES != 0 || max_dim < WIDTH {
+        if bytes == 0 || !bytes.is_multiple_of(TEXEL_BYTES) || max_dim < WIDTH {
             return None;
         }
         let full_rows = texels / WIDTH as u64;

@@ -45,7 +45,8 @@ struct AttentionParams {
     scale: f32,
     group: u32,
     packed: u32,
-    _pad: u32,
+    /// Keys per chunk of the split (decode) path.
+    chunk: u32,
 }
 
 /// The three load helpers of the register variant, vec4 when head_dim allows it.
@@ -68,6 +69,68 @@ fn load_fns(head_dim: usize) -> String {
 }
 
 const SUBGROUP_SOURCE: &str = include_str!("../../../shaders/attention_subgroup.wgsl");
+const SPLIT_SOURCE: &str = include_str!("../../../shaders/attention_split.wgsl");
+
+/// Query rows (all sequences) up to which CPU adapters split keys into chunks instead of
+/// giving each (row, head) one invocation: decode and short steps. A one-token decode step of
+/// SmolLM2 at 512 keys took 1.96 ms per layer the old way, 9 lanes on one core.
+const SPLIT_MAX_ROWS: usize = 64;
+
+/// shaders/attention_split.wgsl with its per-key code unrolled over the `group` query heads
+/// of a KV head and the `d4` vec4s of a head.
+fn split_entry(group: usize, d4: usize) -> String {
+    let (mut init, mut key, mut write) = (String::new(), String::new(), String::new());
+    for c in 0..d4 {
+        key += &format!("let k{c} = load_k4(kv_base, {c}u);\n        ");
+    }
+    for g in 0..group {
+        init += &format!(
+            "let qb{g} = (bi * p.n_heads + kvh * GROUP + {g}u) * D;\n    \
+             var m{g} = NEG_BIG;\n    var l{g} = 0.0;\n    "
+        );
+        let (mut score, mut rescale) = (Vec::new(), String::new());
+        for c in 0..d4 {
+            let i = g * d4 + c;
+            init += &format!(
+                "qs[{i}] = load_q4(qb{g}, {c}u) * p.scale;\n    acc[{i}] = vec4<f32>(0.0);\n    "
+            );
+            score.push(format!("qs[{i}] * k{c}"));
+            rescale += &format!("acc[{i}] = acc[{i}] * corr;\n            ");
+            write += &format!("part[slot0 + {g}u * head_stride + {c}u] = acc[{i}];\n    ");
+        }
+        write += &format!(
+            "part[slot0 + {g}u * head_stride + D4] = vec4<f32>(m{g}, l{g}, 0.0, 0.0);\n    "
+        );
+        key += &format!(
+            "let s4_{g} = {};\n        let s{g} = s4_{g}.x + s4_{g}.y + s4_{g}.z + s4_{g}.w;\n        \
+             if (s{g} > m{g}) {{\n            let corr = exp(m{g} - s{g});\n            \
+             l{g} = l{g} * corr;\n            {rescale}m{g} = s{g};\n        }}\n        \
+             let p{g} = exp(s{g} - m{g});\n        l{g} = l{g} + p{g};\n        ",
+            score.join(" + ")
+        );
+    }
+    for c in 0..d4 {
+        key += &format!("let v{c} = load_v4(kv_base, {c}u);\n        ");
+        for g in 0..group {
+            let i = g * d4 + c;
+            key += &format!("acc[{i}] = fma(vec4<f32>(p{g}), v{c}, acc[{i}]);\n        ");
+        }
+    }
+    crate::gpu::pipelines::expand_template(
+        SPLIT_SOURCE,
+        &[
+            ("GROUP", group.to_string()),
+            ("SPLIT_INIT", init),
+            ("SPLIT_KEY", key),
+            ("SPLIT_WRITE", write),
+        ],
+    )
+}
+
+/// Keys per chunk of the split path: about 32 chunks over the cache, at least 8 keys each.
+fn split_chunk(kv_cap: usize) -> usize {
+    kv_cap.div_ceil(32).max(8)
+}
 
 /// shaders/attention_subgroup.wgsl with its per-key code unrolled over the head's vec4s.
 /// Shared: lane `L` loads vec4s `L·per .. L·per + per` of the key's k (then v) row and vec4
@@ -252,7 +315,7 @@ fn record(
         scale: opts.scale.unwrap_or(1.0 / (head_dim as f32).sqrt()),
         group: (n_heads / n_kv_heads) as u32,
         packed: row_seq.is_some() as u32,
-        _pad: 0,
+        chunk: split_chunk(kv_cap) as u32,
     };
     let variant = gpu.registry.variant(KERNEL);
     // Lanes share k/v loads when 8 lanes can split a head's vec4s evenly and sequences have
@@ -262,6 +325,7 @@ fn record(
         && gpu.registry.subgroup_loads()
         && head_dim.is_multiple_of(32)
         && batch * q_len >= 8 * kv_batch;
+    let split = variant == Variant::Register && !subgroup && batch * q_len <= SPLIT_MAX_ROWS;
     let mut defines = vec![
         ("HEAD_DIM", head_dim.to_string()),
         ("HEAD_DIM4", head_dim.div_ceil(4).to_string()),
@@ -276,6 +340,60 @@ fn record(
             String::new()
         },
     ));
+    defines.push((
+        "SPLIT_ENTRY",
+        if split {
+            split_entry(n_heads / n_kv_heads, head_dim.div_ceil(4))
+        } else {
+            String::new()
+        },
+    ));
+    // Without seq or row_seq, q stands in for the unused (read-only) bindings.
+    let seq_t = seq.unwrap_or(q);
+    let row_seq_t = row_seq.unwrap_or(q);
+    if split {
+        let n_chunks = kv_cap.div_ceil(split_chunk(kv_cap));
+        let part = Tensor::empty(
+            gpu,
+            &[
+                batch * q_len * n_heads * n_chunks.max(1),
+                head_dim.div_ceil(4) + 1,
+                4,
+            ],
+            DType::F32,
+        )?;
+        let invocations = u32_of(
+            batch * q_len * n_kv_heads * n_chunks,
+            KERNEL,
+            "split invocations",
+        )?;
+        let mut bindings = vec![Access::Read; 4];
+        bindings.extend([
+            Access::ReadWrite,
+            Access::ReadWrite,
+            Access::Read,
+            Access::ReadWrite,
+        ]);
+        for (entry, groups) in [
+            ("attention_split", invocations.div_ceil(8)),
+            ("attention_split_combine", rows.div_ceil(8)),
+        ] {
+            let spec = KernelSpec {
+                family: KERNEL,
+                source: SOURCE,
+                entry,
+                defines: &defines,
+                bindings: &bindings,
+            };
+            rec.dispatch(
+                &spec,
+                &params,
+                &[q, k, v, seq_t, &out, &lse, row_seq_t, &part],
+                grid_1d(gpu, groups),
+            )?;
+        }
+        return Ok((out, want_lse.then_some(lse)));
+    }
     let (entry, groups) = match variant {
         Variant::Register if subgroup => ("attention_subgroup", rows.div_ceil(64)),
         Variant::Register => ("attention_register", rows.div_ceil(64)),
@@ -296,9 +414,6 @@ fn record(
             Access::Read,
         ],
     };
-    // Without seq or row_seq, q stands in for the unused (read-only) bindings.
-    let seq_t = seq.unwrap_or(q);
-    let row_seq_t = row_seq.unwrap_or(q);
     rec.dispatch(
         &spec,
         &params,
