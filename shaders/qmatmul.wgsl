@@ -6,6 +6,10 @@
 // f32; the activations x are never quantized (llama.cpp's 8-bit activations move logits by
 // 0.2-0.5).
 //
+// W's vec4 words are read through wload(i): from its storage buffer, or on CPU
+// adapters from the weight's rgba32uint texture copy (gpu::weight_texture), which lavapipe
+// fetches with one vector gather instead of a loop over the lanes.
+//
 // One invocation owns COLS (8) consecutive rows of W (output columns)
 // and ROWS rows of x. Per block it issues COLS·(QV + 1) weight loads and ROWS·8 vec4 loads of
 // x, all 16 bytes wide; on
