@@ -1,6 +1,7 @@
 //! `cargo bench --bench navagent`: steps/s of the full agent (SmolLM2-135M Q4_1 decisions) on
 //! the embedded Map2seq sample at batch 1 and batch 8, in one process on one adapter, with the
-//! time per stage and device memory per live episode.
+//! time per stage and device memory per live episode. Each batch size runs once untimed
+//! first, so neither is charged for compiling the shader variants its steps need.
 use std::time::Instant;
 
 use navagent_gpu::agent::{NavAgent, NavAgentConfig};
@@ -28,9 +29,9 @@ fn main() {
         gpu.info.name, gpu.info.backend
     );
     let mut rates = Vec::new();
-    for batch in [1usize, 8] {
-        let mut data = map2seq_sample();
-        data.truncate(episodes);
+    let mut data = map2seq_sample();
+    data.truncate(episodes);
+    let run = |batch: usize| {
         let config = NavAgentConfig {
             batch_capacity: batch,
             max_context: 1024,
@@ -47,7 +48,11 @@ fn main() {
             },
         )
         .unwrap();
-        let secs = t0.elapsed().as_secs_f64();
+        (agent, summary, t0.elapsed().as_secs_f64())
+    };
+    for batch in [1usize, 8] {
+        run(batch);
+        let (agent, summary, secs) = run(batch);
         let rate = summary.steps as f64 / secs;
         println!(
             "batch {batch}: {} steps in {secs:.1} s = {rate:.2} steps/s; TC {:.1}",
