@@ -100,6 +100,41 @@ fn qmatmul_device(
     }))
 }
 
+/// qmatmul with Q4_1 weights W `[n, k]` (SmolLM2's projections): random GGUF blocks, uploaded
+/// as the model loader does.
+fn qmatmul_q4_1_device(gpu: &Gpu, m: usize, k: usize, n: usize) -> GpuResult<DeviceWork> {
+    let mut rng = SplitMix64::new(3);
+    let blocks = n * k / 32;
+    let mut bytes = Vec::with_capacity(blocks * 20);
+    for _ in 0..blocks {
+        let d = half::f16::from_f32(rng.uniform(0.001, 0.05) as f32);
+        let min = half::f16::from_f32(rng.uniform(-0.2, 0.2) as f32);
+        bytes.extend_from_slice(&d.to_le_bytes());
+        bytes.extend_from_slice(&min.to_le_bytes());
+        bytes.extend((0..16).map(|_| (rng.next_u64() & 0xff) as u8));
+    }
+    let x = Tensor::from_f32(gpu, &[m, k], &data(1, m * k))?;
+    let w =
+        Tensor::from_ggml_blocks(gpu, &[n, k], crate::gpu::DType::Q4_1, &bytes)?.into_weight(gpu);
+    Ok(Box::new(move |rec| {
+        qmatmul(rec, &x, &w, QMatmulOptions::default()).map(drop)
+    }))
+}
+
+macro_rules! q4_1_case {
+    ($m:expr, $k:expr, $n:expr) => {
+        BenchCase {
+            kernel: "qmatmul",
+            shape: format!("{}x{}x{} Bt q4_1", $m, $k, $n),
+            flops: 2.0 * ($m * $k * $n) as f64,
+            bytes: 4.0 * ($m * $k + $m * $n) as f64 + 20.0 / 32.0 * ($k * $n) as f64,
+            device: |gpu| qmatmul_q4_1_device(gpu, $m, $k, $n),
+            baseline_name: "matrixmultiply-sgemm",
+            baseline: || sgemm_work($m, $k, $n, true),
+        }
+    };
+}
+
 macro_rules! product_case {
     ($kernel:expr, $m:expr, $k:expr, $n:expr, $tb:expr, $f16:expr) => {
         product_case!($kernel, $m, $k, $n, $tb, $f16, matmul_device)
@@ -532,6 +567,9 @@ pub fn all_cases() -> Vec<BenchCase> {
         product_case!("qmatmul", 128, 576, 1536, true, false, qmatmul_device),
         product_case!("qmatmul", 128, 576, 1536, true, true, qmatmul_device),
         product_case!("qmatmul", 1, 576, 1536, true, false, qmatmul_device),
+        q4_1_case!(1, 576, 1536),
+        q4_1_case!(1, 576, 3072),
+        q4_1_case!(128, 576, 1536),
         product_case!("gemv", 1, 576, 1536, true, false),
         product_case!("gemv", 1, 576, 1536, true, true),
         product_case!("gemv", 1, 1536, 576, false, false),
