@@ -16,6 +16,7 @@
 //! - log-sum-exp (optional, for a later backward pass): f32 `[batch, q_len, n_heads]`,
 //!   `ln Σ_j exp(scale · q·k_j)` over the visible keys. A row that sees no key gets output 0
 //!   and log-sum-exp -inf.
+use super::attention_wgsl::{load_fns, split_entry, subgroup_entry};
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
 use crate::gpu::{grid_1d, Access, DType, Gpu, KernelSpec, Recorder, Tensor, Variant};
@@ -49,121 +50,14 @@ struct AttentionParams {
     chunk: u32,
 }
 
-/// The three load helpers of the register variant, vec4 when head_dim allows it.
-fn load_fns(head_dim: usize) -> String {
-    let mut text = String::new();
-    for (name, buf) in [("q", "q"), ("k", "k"), ("v", "v")] {
-        let body = if head_dim.is_multiple_of(4) {
-            format!("return {buf}4[(base >> 2u) + c];")
-        } else {
-            format!(
-                "var r = vec4<f32>(0.0);\n    for (var t = 0u; t < 4u; t = t + 1u) {{\n        \
-                 let d = c * 4u + t;\n        if (d < D) {{ r[t] = {buf}[base + d]; }}\n    }}\n    return r;"
-            )
-        };
-        text.push_str(&format!(
-            "fn load_{name}4(base: u32, c: u32) -> vec4<f32> {{\n    {body}\n}}\n"
-        ));
-    }
-    text
-}
-
-const SUBGROUP_SOURCE: &str = include_str!("../../../shaders/attention_subgroup.wgsl");
-const SPLIT_SOURCE: &str = include_str!("../../../shaders/attention_split.wgsl");
-
 /// Query rows (all sequences) up to which CPU adapters split keys into chunks instead of
 /// giving each (row, head) one invocation: decode and short steps. A one-token decode step of
 /// SmolLM2 at 512 keys took 1.96 ms per layer the old way, 9 lanes on one core.
 const SPLIT_MAX_ROWS: usize = 64;
 
-/// shaders/attention_split.wgsl with its per-key code unrolled over the `group` query heads
-/// of a KV head and the `d4` vec4s of a head.
-fn split_entry(group: usize, d4: usize) -> String {
-    let (mut init, mut key, mut write) = (String::new(), String::new(), String::new());
-    for c in 0..d4 {
-        key += &format!("let k{c} = load_k4(kv_base, {c}u);\n        ");
-    }
-    for g in 0..group {
-        init += &format!(
-            "let qb{g} = (bi * p.n_heads + kvh * GROUP + {g}u) * D;\n    \
-             var m{g} = NEG_BIG;\n    var l{g} = 0.0;\n    "
-        );
-        let (mut score, mut rescale) = (Vec::new(), String::new());
-        for c in 0..d4 {
-            let i = g * d4 + c;
-            init += &format!(
-                "qs[{i}] = load_q4(qb{g}, {c}u) * p.scale;\n    acc[{i}] = vec4<f32>(0.0);\n    "
-            );
-            score.push(format!("qs[{i}] * k{c}"));
-            rescale += &format!("acc[{i}] = acc[{i}] * corr;\n            ");
-            write += &format!("part[slot0 + {g}u * head_stride + {c}u] = acc[{i}];\n    ");
-        }
-        write += &format!(
-            "part[slot0 + {g}u * head_stride + D4] = vec4<f32>(m{g}, l{g}, 0.0, 0.0);\n    "
-        );
-        key += &format!(
-            "let s4_{g} = {};\n        let s{g} = s4_{g}.x + s4_{g}.y + s4_{g}.z + s4_{g}.w;\n        \
-             if (s{g} > m{g}) {{\n            let corr = exp(m{g} - s{g});\n            \
-             l{g} = l{g} * corr;\n            {rescale}m{g} = s{g};\n        }}\n        \
-             let p{g} = exp(s{g} - m{g});\n        l{g} = l{g} + p{g};\n        ",
-            score.join(" + ")
-        );
-    }
-    for c in 0..d4 {
-        key += &format!("let v{c} = load_v4(kv_base, {c}u);\n        ");
-        for g in 0..group {
-            let i = g * d4 + c;
-            key += &format!("acc[{i}] = fma(vec4<f32>(p{g}), v{c}, acc[{i}]);\n        ");
-        }
-    }
-    crate::gpu::pipelines::expand_template(
-        SPLIT_SOURCE,
-        &[
-            ("GROUP", group.to_string()),
-            ("SPLIT_INIT", init),
-            ("SPLIT_KEY", key),
-            ("SPLIT_WRITE", write),
-        ],
-    )
-}
-
 /// Keys per chunk of the split path: about 32 chunks over the cache, at least 8 keys each.
 fn split_chunk(kv_cap: usize) -> usize {
     kv_cap.div_ceil(32).max(8)
-}
-
-/// shaders/attention_subgroup.wgsl with its per-key code unrolled over the head's vec4s.
-/// Shared: lane `L` loads vec4s `L·per .. L·per + per` of the key's k (then v) row and vec4
-/// `c` comes from lane `c / per` by broadcast. Own: each lane loads every vec4 itself.
-fn subgroup_entry(per: usize) -> String {
-    let d4 = per * 8;
-    let (mut shared_score, mut shared_acc) = (String::new(), String::new());
-    for t in 0..per {
-        shared_score += &format!("let kl{t} = k4[kv4 + lane * PER + {t}u];\n            ");
-        shared_acc += &format!("let vl{t} = v4[kv4 + lane * PER + {t}u];\n            ");
-    }
-    let (mut own_score, mut own_acc) = (String::new(), String::new());
-    for c in 0..d4 {
-        let (from, t) = (c / per, c % per);
-        shared_score +=
-            &format!("s4 = fma(qs[{c}], subgroupBroadcast(kl{t}, {from}u), s4);\n            ");
-        shared_acc += &format!(
-            "acc[{c}] = fma(vec4<f32>(pj), subgroupBroadcast(vl{t}, {from}u), acc[{c}] * corr);\n            "
-        );
-        own_score += &format!("s4 = fma(qs[{c}], k4[kv4 + {c}u], s4);\n            ");
-        own_acc +=
-            &format!("acc[{c}] = fma(vec4<f32>(pj), v4[kv4 + {c}u], acc[{c}]);\n            ");
-    }
-    crate::gpu::pipelines::expand_template(
-        SUBGROUP_SOURCE,
-        &[
-            ("PER_LANE", per.to_string()),
-            ("SHARED_SCORE", shared_score),
-            ("SHARED_ACC", shared_acc),
-            ("OWN_SCORE", own_score),
-            ("OWN_ACC", own_acc),
-        ],
-    )
 }
 
 /// Per-sequence `(kv_len, q_offset)` as the u32 `[batch, 2]` tensor `attention` reads.
@@ -351,75 +245,47 @@ fn record(
     // Without seq or row_seq, q stands in for the unused (read-only) bindings.
     let seq_t = seq.unwrap_or(q);
     let row_seq_t = row_seq.unwrap_or(q);
-    if split {
+    let mut tensors = vec![q, k, v, seq_t, &out, &lse, row_seq_t];
+    let mut bindings = vec![Access::Read; 4];
+    bindings.extend([Access::ReadWrite, Access::ReadWrite, Access::Read]);
+    let part: Tensor;
+    let passes = if split {
+        // The chunks' partial results, then the pass that merges them.
         let n_chunks = kv_cap.div_ceil(split_chunk(kv_cap));
-        let part = Tensor::empty(
+        let d4 = head_dim.div_ceil(4);
+        part = Tensor::empty(
             gpu,
-            &[
-                batch * q_len * n_heads * n_chunks.max(1),
-                head_dim.div_ceil(4) + 1,
-                4,
-            ],
+            &[rows as usize * n_chunks.max(1), d4 + 1, 4],
             DType::F32,
         )?;
+        tensors.push(&part);
+        bindings.push(Access::ReadWrite);
         let invocations = u32_of(
             batch * q_len * n_kv_heads * n_chunks,
             KERNEL,
             "split invocations",
         )?;
-        let mut bindings = vec![Access::Read; 4];
-        bindings.extend([
-            Access::ReadWrite,
-            Access::ReadWrite,
-            Access::Read,
-            Access::ReadWrite,
-        ]);
-        for (entry, groups) in [
+        vec![
             ("attention_split", invocations.div_ceil(8)),
             ("attention_split_combine", rows.div_ceil(8)),
-        ] {
-            let spec = KernelSpec {
-                family: KERNEL,
-                source: SOURCE,
-                entry,
-                defines: &defines,
-                bindings: &bindings,
-            };
-            rec.dispatch(
-                &spec,
-                &params,
-                &[q, k, v, seq_t, &out, &lse, row_seq_t, &part],
-                grid_1d(gpu, groups),
-            )?;
-        }
-        return Ok((out, want_lse.then_some(lse)));
+        ]
+    } else {
+        vec![match variant {
+            Variant::Register if subgroup => ("attention_subgroup", rows.div_ceil(64)),
+            Variant::Register => ("attention_register", rows.div_ceil(64)),
+            Variant::Workgroup => ("attention_workgroup", rows),
+        }]
+    };
+    for (entry, groups) in passes {
+        let spec = KernelSpec {
+            family: KERNEL,
+            source: SOURCE,
+            entry,
+            defines: &defines,
+            bindings: &bindings,
+        };
+        rec.dispatch(&spec, &params, &tensors, grid_1d(gpu, groups))?;
     }
-    let (entry, groups) = match variant {
-        Variant::Register if subgroup => ("attention_subgroup", rows.div_ceil(64)),
-        Variant::Register => ("attention_register", rows.div_ceil(64)),
-        Variant::Workgroup => ("attention_workgroup", rows),
-    };
-    let spec = KernelSpec {
-        family: KERNEL,
-        source: SOURCE,
-        entry,
-        defines: &defines,
-        bindings: &[
-            Access::Read,
-            Access::Read,
-            Access::Read,
-            Access::Read,
-            Access::ReadWrite,
-            Access::ReadWrite,
-            Access::Read,
-        ],
-    };
-    rec.dispatch(
-        &spec,
-        &params,
-        &[q, k, v, seq_t, &out, &lse, row_seq_t],
-        grid_1d(gpu, groups),
-    )?;
     Ok((out, want_lse.then_some(lse)))
 }
 

@@ -6,6 +6,7 @@
 //! - outputs are allocated with `Tensor::empty` (NaN-poisoned under test) and returned;
 //! - shape/dtype guards run before anything is recorded and name the caller's location.
 pub mod attention;
+mod attention_wgsl;
 pub mod conv;
 pub mod elementwise;
 pub mod embedding;
