@@ -567,6 +567,7 @@ pub fn all_cases() -> Vec<BenchCase> {
         product_case!("qmatmul", 128, 576, 1536, true, false, qmatmul_device),
         product_case!("qmatmul", 128, 576, 1536, true, true, qmatmul_device),
         product_case!("qmatmul", 1, 576, 1536, true, false, qmatmul_device),
+        q4_1_case!(1, 32, 64),
         q4_1_case!(1, 576, 1536),
         q4_1_case!(1, 576, 3072),
         q4_1_case!(128, 576, 1536),
