@@ -26,11 +26,17 @@
 //   has_residual: 0 none; 1 residual [m, out] added to the output; 2 (swiglu only) addend
 //                 [m, n] added to gate and up before the SwiGLU (an unmerged LoRA update);
 //   has_bias, act – (not with swiglu) y = act(x · Wᵀ + bias) (+ residual), the epilogue of
-//                 gpu::kernels::matmul, which sends Linear-layer products here.
+//                 gpu::kernels::matmul, which sends Linear-layer products here;
+//   finish_rope   – (shaders/qmatmul_rope.wgsl, pasted in) the LLaMA attention glue as the
+//                 epilogue of the fused QKV projection: RoPE on q into y, RoPE on k and v
+//                 into the KV cache, one dispatch fewer per layer than qkv_rope_scatter.
 struct Params {
     m: u32, n: u32, k: u32, nb: u32,
     scale_base: u32, has_residual: u32, swiglu: u32, fuse_norm: u32,
     eps: f32, has_bias: u32, act: u32, _pad2: u32,
+    // finish_rope only: heads, KV heads, head dim, cache rows per sequence, log2(theta).
+    rope_heads: u32, rope_kv: u32, rope_dim: u32, rope_max_len: u32,
+    rope_log2_theta: f32, _pad3: u32, _pad4: u32, _pad5: u32,
 }
 
 const COLS: u32 = {{COLS}}u;
@@ -115,6 +121,8 @@ fn finish(row: u32, c0: u32, acc_in: vec4<f32>, ss: f32) {
         }
     }
 }
+
+{{ROPE_FINISH}}
 
 @compute @workgroup_size(WG, 1, 1)
 fn qmatmul(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>{{EXTRA_BUILTINS}}) {

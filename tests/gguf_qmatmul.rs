@@ -4,7 +4,10 @@
 mod common;
 
 use common::{assert_close, gpu_with, random, VARIANTS};
-use navagent_gpu::gpu::kernels::qmatmul::{interleave_rows, qmatmul, QMatmulOptions};
+use navagent_gpu::gpu::kernels::attention::seq_info;
+use navagent_gpu::gpu::kernels::qmatmul::{
+    fused_rope_fits, interleave_rows, qkv_rope_scatter, qmatmul, QMatmulOptions, QkvRope,
+};
 use navagent_gpu::gpu::{DType, Tensor, Variant};
 use navagent_gpu::rng::SplitMix64;
 
@@ -224,4 +227,95 @@ fn texture_copy_of_a_weight_gives_the_buffer_result_and_refuses_writes() {
     );
     let err = textured.write_f32(&gpu, 0, &[1.0]).unwrap_err();
     assert!(err.to_string().contains("read-only"), "{err}");
+}
+
+/// The QKV projection with RoPE and the cache writes as its epilogue equals the projection
+/// followed by qkv_rope_scatter (interleaved pairs), for packed rows of two sequences.
+#[test]
+fn fused_qkv_rope_matches_projection_then_scatter() {
+    for variant in VARIANTS {
+        let gpu = gpu_with(variant);
+        if !fused_rope_fits(&gpu) {
+            continue;
+        }
+        let (heads, kv, d, k, max_len) = (4, 2, 8, 64, 12);
+        let n = (heads + 2 * kv) * d;
+        let (bytes, _) = random_blocks(DType::Q4_1, n, k, 31);
+        let w = Tensor::from_ggml_blocks(&gpu, &[n, k], DType::Q4_1, &bytes)
+            .unwrap()
+            .into_weight(&gpu);
+        // Sequence 0 had 3 cached rows and gets 2 new ones; sequence 1 had 0 and gets 3.
+        let (old, new) = ([3usize, 0], [2usize, 3]);
+        let rows = new.iter().sum::<usize>();
+        let x = Tensor::from_f32(&gpu, &[rows, k], &random(32, rows * k)).unwrap();
+        let g = Tensor::from_f32(&gpu, &[k], &random(33, k)).unwrap();
+        let lens: Vec<usize> = old.iter().zip(&new).map(|(a, b)| a + b).collect();
+        let seq = seq_info(&gpu, &lens, &old).unwrap();
+        let row_seq: Vec<u32> = (0..2u32)
+            .flat_map(|b| (0..new[b as usize] as u32).flat_map(move |i| [b, i]))
+            .collect();
+        let row_seq = Tensor::from_u32(&gpu, &[rows, 2], &row_seq).unwrap();
+        let cache = |seed| {
+            Tensor::from_f32(
+                &gpu,
+                &[2, max_len, kv, d],
+                &random(seed, 2 * max_len * kv * d),
+            )
+            .unwrap()
+        };
+        let (k1, v1, k2, v2) = (cache(40), cache(41), cache(40), cache(41));
+        let norm = Some((&g, 1e-5));
+        let (q1, q2) = gpu
+            .record(|rec| {
+                let qkv = qmatmul(
+                    rec,
+                    &x,
+                    &w,
+                    QMatmulOptions {
+                        norm,
+                        ..Default::default()
+                    },
+                )?;
+                let q1 = qkv_rope_scatter(rec, &qkv, &seq, &row_seq, &k1, &v1, heads, 1e4, false)?;
+                let rope = QkvRope {
+                    seq: &seq,
+                    row_seq: &row_seq,
+                    k_cache: &k2,
+                    v_cache: &v2,
+                    n_heads: heads,
+                    theta: 1e4,
+                };
+                let q2 = qmatmul(
+                    rec,
+                    &x,
+                    &w,
+                    QMatmulOptions {
+                        norm,
+                        rope: Some(rope),
+                        ..Default::default()
+                    },
+                )?;
+                Ok((q1, q2))
+            })
+            .unwrap();
+        assert_eq!(q2.shape(), [rows, heads, d]);
+        for (what, a, b) in [
+            ("q", &q1, &q2),
+            ("k cache", &k1, &k2),
+            ("v cache", &v1, &v2),
+        ] {
+            let want: Vec<f64> = a
+                .read_f32(&gpu)
+                .unwrap()
+                .iter()
+                .map(|&v| v as f64)
+                .collect();
+            assert_close(
+                &format!("fused {what} {variant:?}"),
+                &b.read_f32(&gpu).unwrap(),
+                &want,
+                1e-6,
+            );
+        }
+    }
 }

@@ -6,7 +6,8 @@
 //! Options that save dispatches: an RMSNorm of x fused in front ([`QMatmulOptions::norm`]), a
 //! residual added behind, and `swiglu`, which reads W as interleaved gate/up rows (`2i` =
 //! gate_i, `2i + 1` = up_i, see [`interleave_rows`]) and returns silu(gate) · up, `[.., n / 2]`.
-//! [`qkv_rope_scatter`] is the attention glue after a fused QKV projection.
+//! [`qkv_rope_scatter`] is the attention glue after a fused QKV projection; for the
+//! interleaved RoPE layout it can instead be that projection's epilogue ([`QkvRope`]).
 use super::{u32_of, Activation, ACTIVATIONS_WGSL};
 use crate::gpu::error::{guard, GpuResult};
 use crate::gpu::tensor::QUANT_BLOCK;
@@ -38,6 +39,71 @@ pub struct QMatmulOptions<'a> {
     pub bias: Option<&'a Tensor>,
     /// Applied after the bias, before the residual (not with `swiglu`).
     pub activation: Activation,
+    /// W is a fused QKV projection: apply RoPE and fill the KV cache in the epilogue (see
+    /// [`QkvRope`]); the output is q `[rows, H, D]`. Excludes every other epilogue option.
+    pub rope: Option<QkvRope<'a>>,
+}
+
+/// The epilogue of [`qkv_rope_scatter`] inside a QKV projection, for the interleaved RoPE
+/// layout (adjacent pairs): one dispatch fewer per layer. Operands as qkv_rope_scatter's.
+#[derive(Clone, Copy, Debug)]
+pub struct QkvRope<'a> {
+    pub seq: &'a Tensor,
+    pub row_seq: &'a Tensor,
+    pub k_cache: &'a Tensor,
+    pub v_cache: &'a Tensor,
+    pub n_heads: usize,
+    pub theta: f32,
+}
+
+const ROPE_SOURCE: &str = include_str!("../../../shaders/qmatmul_rope.wgsl");
+/// Storage buffers the fused QKV + RoPE dispatch binds; adapters allowing fewer per stage get
+/// the separate qkv_rope_scatter dispatch ([`fused_rope_fits`]).
+const ROPE_STORAGE_BUFFERS: u32 = 10;
+
+/// Whether the adapter can bind the fused QKV + RoPE dispatch.
+pub fn fused_rope_fits(gpu: &crate::gpu::Gpu) -> bool {
+    gpu.limits.max_storage_buffers_per_shader_stage >= ROPE_STORAGE_BUFFERS
+}
+
+/// (batch, max_len, n_kv, head_dim) of the caches, after checking `rows` rows of a
+/// `width`-wide QKV output, `seq` and `row_seq` against them.
+fn rope_geometry(
+    kernel: &'static str,
+    rows: usize,
+    width: usize,
+    rope: &QkvRope,
+) -> GpuResult<(usize, usize, usize, usize)> {
+    let (k_cache, v_cache) = (rope.k_cache, rope.v_cache);
+    guard(
+        k_cache.rank() == 4 && k_cache.shape() == v_cache.shape() && k_cache.dtype() == DType::F32,
+        kernel,
+        || {
+            format!("caches must be f32 [batch, max_len, kv, d] of one shape, got {k_cache:?}, {v_cache:?}")
+        },
+    )?;
+    let (batch, max_len, n_kv, d) = (
+        k_cache.dim(0),
+        k_cache.dim(1),
+        k_cache.dim(2),
+        k_cache.dim(3),
+    );
+    let want = (rope.n_heads + 2 * n_kv) * d;
+    guard(width == want && d % 2 == 0, kernel, || {
+        format!("qkv must be [rows, (H + 2 KV) · D = {want}] with D even, got width {width}")
+    })?;
+    let (seq, row_seq) = (rope.seq, rope.row_seq);
+    guard(
+        row_seq.dtype() == DType::U32 && row_seq.shape() == [rows, 2],
+        kernel,
+        || format!("row_seq must be u32 [{rows}, 2] (sequence, index), got {row_seq:?}"),
+    )?;
+    guard(
+        seq.dtype() == DType::U32 && seq.shape() == [batch, 2],
+        kernel,
+        || format!("seq must be u32 [{batch}, 2] (kv_len, q_offset), got {seq:?}"),
+    )?;
+    Ok((batch, max_len, n_kv, d))
 }
 
 #[repr(C)]
@@ -55,6 +121,12 @@ struct QMatmulParams {
     has_bias: u32,
     act: u32,
     _pad: u32,
+    rope_heads: u32,
+    rope_kv: u32,
+    rope_dim: u32,
+    rope_max_len: u32,
+    rope_log2_theta: f32,
+    _pad_rope: [u32; 3],
 }
 
 /// vec4<u32> words of one 32-element block of W.
@@ -119,6 +191,7 @@ fn unrolled(
     fuse_norm: bool,
     scales_vec4: bool,
     shared_x: bool,
+    finish_fn: &str,
 ) -> [(&'static str, String); 7] {
     const C: [&str; 4] = ["x", "y", "z", "w"];
     let qv = block_vec4s(dtype);
@@ -201,7 +274,7 @@ fn unrolled(
                 dots.join(",\n            ")
             );
             finish += &format!(
-                "finish(r0 + {r}u, c0 + {}u, acc{r}_{h}, ss{r});\n    ",
+                "{finish_fn}(r0 + {r}u, c0 + {}u, acc{r}_{h}, ss{r});\n    ",
                 4 * h
             );
         }
@@ -224,7 +297,7 @@ fn unrolled(
         ),
         (
             // Broadcasts need every lane of the subgroup; spare lanes compute clamped rows and
-            // write nothing (finish() checks the column).
+            // write nothing (the finish functions check the column).
             "EARLY_EXIT",
             if shared_x {
                 ""
@@ -297,6 +370,31 @@ pub fn qmatmul(
             format!("norm weight must be f32 [{k}], got {g:?}")
         })?;
     }
+    let rope_geom = match &opts.rope {
+        None => None,
+        Some(r) => {
+            guard(
+                !opts.swiglu
+                    && opts.residual.is_none()
+                    && opts.pre_swiglu.is_none()
+                    && opts.bias.is_none()
+                    && opts.activation == Activation::None,
+                KERNEL,
+                || "rope replaces the epilogue: no swiglu, residual, bias or activation".into(),
+            )?;
+            guard(fused_rope_fits(rec.gpu()), KERNEL, || {
+                format!(
+                    "the fused QKV + RoPE dispatch binds {ROPE_STORAGE_BUFFERS} storage buffers, \
+                     the adapter allows {}: use qkv_rope_scatter",
+                    rec.gpu().limits.max_storage_buffers_per_shader_stage
+                )
+            })?;
+            Some(rope_geometry(KERNEL, m, n, r)?)
+        }
+    };
+    if let (Some(r), Some((_, _, _, d))) = (&opts.rope, rope_geom) {
+        out_shape = vec![m, r.n_heads, d];
+    }
     let nb = k / QUANT_BLOCK;
     u32_of(n * k, KERNEL, "n*k")?;
     u32_of(m * k.max(n), KERNEL, "m*k")?;
@@ -325,6 +423,12 @@ pub fn qmatmul(
         has_bias: opts.bias.is_some() as u32,
         act: opts.activation.code(),
         _pad: 0,
+        rope_heads: opts.rope.map_or(0, |r| r.n_heads as u32),
+        rope_kv: rope_geom.map_or(0, |g| g.2 as u32),
+        rope_dim: rope_geom.map_or(0, |g| g.3 as u32),
+        rope_max_len: rope_geom.map_or(0, |g| g.1 as u32),
+        rope_log2_theta: opts.rope.map_or(0.0, |r| (r.theta as f64).log2() as f32),
+        _pad_rope: [0; 3],
     };
     let cols = COLS;
     let mut defines = vec![
@@ -340,6 +444,19 @@ pub fn qmatmul(
         opts.norm.is_some(),
         n % 4 == 0,
         rec.gpu().registry.subgroup_loads(),
+        if opts.rope.is_some() {
+            "finish_rope"
+        } else {
+            "finish"
+        },
+    ));
+    defines.push((
+        "ROPE_FINISH",
+        if opts.rope.is_some() {
+            ROPE_SOURCE.to_string()
+        } else {
+            String::new()
+        },
     ));
     // Weights with a texture copy are read through it (see gpu::weight_texture).
     let w_texture = w.weight_texture();
@@ -350,23 +467,32 @@ pub fn qmatmul(
             None => wgsl_buffer_load(2, "w"),
         },
     ));
+    let mut bindings = vec![
+        Access::Read,
+        if w_texture.is_some() {
+            Access::TextureU32
+        } else {
+            Access::Read
+        },
+        Access::Read,
+        Access::ReadWrite,
+        Access::Read,
+        Access::Read,
+    ];
+    if opts.rope.is_some() {
+        bindings.extend([
+            Access::Read,
+            Access::Read,
+            Access::ReadWrite,
+            Access::ReadWrite,
+        ]);
+    }
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
         entry: "qmatmul",
         defines: &defines,
-        bindings: &[
-            Access::Read,
-            if w_texture.is_some() {
-                Access::TextureU32
-            } else {
-                Access::Read
-            },
-            Access::Read,
-            Access::ReadWrite,
-            Access::Read,
-            Access::Read,
-        ],
+        bindings: &bindings,
     };
     let out = Tensor::empty(rec.gpu(), &out_shape, DType::F32)?;
     let residual = opts.residual.or(opts.pre_swiglu).unwrap_or(x);
@@ -381,19 +507,23 @@ pub fn qmatmul(
         Some(view) => Binding::Texture(view),
         None => Binding::Tensor(w),
     };
-    rec.dispatch_bindings(
-        &spec,
-        &params,
-        &[
-            Binding::Tensor(x),
-            w_binding,
-            Binding::Tensor(residual),
-            Binding::Tensor(&out),
-            Binding::Tensor(norm_w),
-            Binding::Tensor(bias),
-        ],
-        groups,
-    )?;
+    let mut tensors = vec![
+        Binding::Tensor(x),
+        w_binding,
+        Binding::Tensor(residual),
+        Binding::Tensor(&out),
+        Binding::Tensor(norm_w),
+        Binding::Tensor(bias),
+    ];
+    if let Some(r) = &opts.rope {
+        tensors.extend([
+            Binding::Tensor(r.seq),
+            Binding::Tensor(r.row_seq),
+            Binding::Tensor(r.k_cache),
+            Binding::Tensor(r.v_cache),
+        ]);
+    }
+    rec.dispatch_bindings(&spec, &params, &tensors, groups)?;
     Ok(out)
 }
 
@@ -431,36 +561,19 @@ pub fn qkv_rope_scatter(
     half_split: bool,
 ) -> GpuResult<Tensor> {
     const K: &str = "qkv_rope_scatter";
-    guard(
-        k_cache.rank() == 4 && k_cache.shape() == v_cache.shape() && k_cache.dtype() == DType::F32,
-        K,
-        || {
-            format!("caches must be f32 [batch, max_len, kv, d] of one shape, got {k_cache:?}, {v_cache:?}")
-        },
-    )?;
-    let (batch, max_len, n_kv, d) = (
-        k_cache.dim(0),
-        k_cache.dim(1),
-        k_cache.dim(2),
-        k_cache.dim(3),
-    );
-    let width = (n_heads + 2 * n_kv) * d;
-    guard(
-        qkv.dtype() == DType::F32 && qkv.rank() == 2 && qkv.dim(1) == width && d % 2 == 0,
-        K,
-        || format!("qkv must be f32 [rows, (H + 2 KV) · D = {width}], got {qkv:?}"),
-    )?;
+    guard(qkv.dtype() == DType::F32 && qkv.rank() == 2, K, || {
+        format!("qkv must be f32 [rows, (H + 2 KV) · D], got {qkv:?}")
+    })?;
     let rows = qkv.dim(0);
-    guard(
-        row_seq.dtype() == DType::U32 && row_seq.shape() == [rows, 2],
-        K,
-        || format!("row_seq must be u32 [{rows}, 2] (sequence, index), got {row_seq:?}"),
-    )?;
-    guard(
-        seq.dtype() == DType::U32 && seq.shape() == [batch, 2],
-        K,
-        || format!("seq must be u32 [{batch}, 2] (kv_len, q_offset), got {seq:?}"),
-    )?;
+    let geometry = QkvRope {
+        seq,
+        row_seq,
+        k_cache,
+        v_cache,
+        n_heads,
+        theta,
+    };
+    let (_, max_len, n_kv, d) = rope_geometry(K, rows, qkv.dim(1), &geometry)?;
     let total = u32_of(rows * (n_heads + 2 * n_kv) * d / 2, K, "pairs")?;
     let params = RopeScatterParams {
         total,
@@ -479,7 +592,8 @@ pub fn qkv_rope_scatter(
         ("ROPE_ANGLE", super::ROPE_ANGLE_WGSL.to_string()),
         ("ACTIVATIONS", ACTIVATIONS_WGSL.to_string()),
     ];
-    defines.extend(unrolled(DType::Q4_1, 1, 4, false, false, false));
+    defines.extend(unrolled(DType::Q4_1, 1, 4, false, false, false, "finish"));
+    defines.push(("ROPE_FINISH", String::new()));
     defines.push(("W_DECL", wgsl_buffer_load(2, "w")));
     let spec = KernelSpec {
         family: KERNEL,

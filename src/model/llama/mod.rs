@@ -6,10 +6,12 @@
 //! back only the logits asked for.
 //!
 //! A layer is six dispatches (without LoRA): the fused QKV projection with its RMSNorm folded
-//! in, `qkv_rope_scatter` (RoPE on q and k, k and v written into the cache), attention, the
-//! output projection plus residual, gate/up/SwiGLU with RMSNorm folded in, and the down
-//! projection plus residual. The final norm is folded into the LM head, which only sees the
-//! rows whose logits are read back.
+//! in, `qkv_rope_scatter` (RoPE on q and k, k and v written into the cache), attention (two
+//! passes in its split decode path), the output projection plus residual, gate/up/SwiGLU with
+//! RMSNorm folded in, and the down projection plus residual. With the interleaved RoPE layout
+//! (GGUF models) the scatter is the QKV projection's epilogue ([`QkvRope`]), one dispatch
+//! fewer. The final norm is folded into the LM head, which only sees the rows whose logits
+//! are read back.
 //!
 //! Numerics: weights stay in their file format on the device (GGUF Q8_0/Q4_0/Q4_1 blocks,
 //! f16, f32) and are expanded to f32 inside `qmatmul`; all arithmetic is f32. Activations are
@@ -34,7 +36,9 @@ use crate::gpu::kernels::attention::{attention_packed, seq_info, AttentionOption
 use crate::gpu::kernels::elementwise::add;
 use crate::gpu::kernels::matmul::{matmul, MatmulOptions};
 use crate::gpu::kernels::norm::rms_norm;
-use crate::gpu::kernels::qmatmul::{qkv_rope_scatter, qmatmul, QMatmulOptions};
+use crate::gpu::kernels::qmatmul::{
+    fused_rope_fits, qkv_rope_scatter, qmatmul, QMatmulOptions, QkvRope,
+};
 use crate::gpu::kernels::rope::RopeLayout;
 use crate::gpu::{DType, Gpu, Recorder, Tensor};
 use crate::model::error::{ModelError, ModelResult};
@@ -460,31 +464,57 @@ impl Llama {
         let row_seq = Tensor::from_u32(gpu, &[total, 2], &row_seq)?;
         let mut x = Tensor::from_f32(gpu, &[total, h], &x_host)?;
         let half_split = c.rope_layout == RopeLayout::HalfSplit;
+        // The interleaved layout (GGUF) rotates pairs an invocation of the QKV projection holds
+        // together, so RoPE and the cache writes become that dispatch's epilogue.
+        let fuse_rope = !half_split && fused_rope_fits(gpu);
         let mut rec = Recorder::new(gpu);
-        // Per layer: QKV (RMSNorm fused) → RoPE + KV-cache scatter → attention → O + residual →
-        // gate/up/SwiGLU (RMSNorm fused) → down + residual: six dispatches without LoRA.
+        // Per layer: QKV (RMSNorm fused) → RoPE + KV-cache scatter (fused into the QKV
+        // projection for the interleaved layout) → attention → O + residual → gate/up/SwiGLU
+        // (RMSNorm fused) → down + residual: five or six dispatches and attention's, without LoRA.
         for (l, layer) in self.layers.iter().enumerate() {
             let ll = lora.map(|v| &v[l]);
-            let qkv = normed_linear(
-                &mut rec,
-                &x,
-                &layer.attn_norm,
-                c.rms_eps,
-                &layer.w_qkv,
-                ll.and_then(|a| a.qkv.as_ref()),
-                false,
-            )?;
-            let q = qkv_rope_scatter(
-                &mut rec,
-                &qkv,
-                &seq,
-                &row_seq,
-                &cache.k[l],
-                &cache.v[l],
-                c.n_heads,
-                c.rope_theta,
-                half_split,
-            )?;
+            let qkv_lora = ll.and_then(|a| a.qkv.as_ref());
+            let rope = QkvRope {
+                seq: &seq,
+                row_seq: &row_seq,
+                k_cache: &cache.k[l],
+                v_cache: &cache.v[l],
+                n_heads: c.n_heads,
+                theta: c.rope_theta,
+            };
+            let q = if fuse_rope && qkv_lora.is_none() {
+                qmatmul(
+                    &mut rec,
+                    &x,
+                    &layer.w_qkv,
+                    QMatmulOptions {
+                        norm: Some((&layer.attn_norm, c.rms_eps)),
+                        rope: Some(rope),
+                        ..Default::default()
+                    },
+                )?
+            } else {
+                let qkv = normed_linear(
+                    &mut rec,
+                    &x,
+                    &layer.attn_norm,
+                    c.rms_eps,
+                    &layer.w_qkv,
+                    qkv_lora,
+                    false,
+                )?;
+                qkv_rope_scatter(
+                    &mut rec,
+                    &qkv,
+                    rope.seq,
+                    rope.row_seq,
+                    rope.k_cache,
+                    rope.v_cache,
+                    c.n_heads,
+                    c.rope_theta,
+                    half_split,
+                )?
+            };
             let att = attention_packed(
                 &mut rec,
                 &q,
