@@ -77,15 +77,20 @@ fn block_dot({{BLOCK_DOT_PARAMS}}, s: u32, x0: vec4<f32>, x1: vec4<f32>, x2: vec
     {{BLOCK_DOT}}
 }
 
+// 4 accumulated outputs with the fused RMSNorm's scale applied (ss = Σx² of the row).
+fn norm_scaled(acc: vec4<f32>, ss: f32) -> vec4<f32> {
+    if (p.fuse_norm != 0u) {
+        return acc * inverseSqrt(ss / f32(p.k) + p.eps);
+    }
+    return acc;
+}
+
 // Write 4 outputs (columns c0..c0+3) of row `row` (nothing past m or n), applying norm scale and epilogue.
 fn finish(row: u32, c0: u32, acc_in: vec4<f32>, ss: f32) {
     if (row >= p.m) {
         return;
     }
-    var acc = acc_in;
-    if (p.fuse_norm != 0u) {
-        acc = acc * inverseSqrt(ss / f32(p.k) + p.eps);
-    }
+    let acc = norm_scaled(acc_in, ss);
     if (p.swiglu == 0u) {
         for (var c = 0u; c < 4u; c = c + 1u) {
             let col = c0 + c;

@@ -15,10 +15,7 @@ fn finish_rope(row: u32, c0: u32, acc_in: vec4<f32>, ss: f32) {
     if (row >= p.m) {
         return;
     }
-    var acc = acc_in;
-    if (p.fuse_norm != 0u) {
-        acc = acc * inverseSqrt(ss / f32(p.k) + p.eps);
-    }
+    let acc = norm_scaled(acc_in, ss);
     let d = p.rope_dim;
     let b = rope_row_seq[2u * row];
     let ti = rope_row_seq[2u * row + 1u];
