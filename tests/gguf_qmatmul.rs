@@ -207,115 +207,179 @@ fn texture_copy_of_a_weight_gives_the_buffer_result_and_refuses_writes() {
     if !gpu.registry.texture_weights() {
         return;
     }
-    // 4100 rows of 32 Q8_0 values: 8200 + 1025 texels, so the copy spans a full texture row
-    // and a partial one.
+    // 4100 rows of 32 Q8_0 values: 8200 quant + 1025 scale texels, so the copy spans two full
+    // 4096-texel rows and a partial one.
     let (n, k, m) = (4100, 32, 3);
-    let (bytes, _) = random_blocks(DType::Q8_0, n, k, 21);
+    let (bytes, wv) = random_blocks(DType::Q8_0, n, k, 21);
     let plain = Tensor::from_ggml_blocks(&gpu, &[n, k], DType::Q8_0, &bytes).unwrap();
     let textured = plain.reshape(&[n, k]).unwrap().into_weight(&gpu);
-    let x = Tensor::from_f32(&gpu, &[m, k], &random(22, m * k)).unwrap();
+    let xv = random(22, m * k);
+    let x = Tensor::from_f32(&gpu, &[m, k], &xv).unwrap();
     let run = |w: &Tensor| {
         gpu.record(|rec| qmatmul(rec, &x, w, QMatmulOptions::default()))
             .unwrap()
             .read_f32(&gpu)
             .unwrap()
     };
+    let through_texture = run(&textured);
+    assert_close(
+        "product through the texture copy",
+        &through_texture,
+        &reference(&xv, &wv, m, n, k),
+        1e-5,
+    );
     assert_eq!(
         run(&plain),
-        run(&textured),
+        through_texture,
         "texture and buffer reads differ"
     );
     let err = textured.write_f32(&gpu, 0, &[1.0]).unwrap_err();
     assert!(err.to_string().contains("read-only"), "{err}");
 }
 
-/// The QKV projection with RoPE and the cache writes as its epilogue equals the projection
-/// followed by qkv_rope_scatter (interleaved pairs), for packed rows of two sequences.
+/// The QKV projection with RoPE and the cache writes as its epilogue, and the projection
+/// followed by qkv_rope_scatter, both against an f64 host reference (RMSNorm, product with the
+/// host-dequantized weights, interleaved-pair RoPE at each row's position, cache rows written
+/// at old_len + index), for packed rows of two sequences.
 #[test]
-fn fused_qkv_rope_matches_projection_then_scatter() {
+fn fused_qkv_rope_and_scatter_match_f64_reference() {
+    let (heads, kv, d, k, max_len, theta, eps) = (4, 2, 8, 64, 12, 1e4f64, 1e-5f64);
+    let n = (heads + 2 * kv) * d;
+    let (bytes, wv) = random_blocks(DType::Q4_1, n, k, 31);
+    // Sequence 0 had 3 cached rows and gets 2 new ones; sequence 1 had 0 and gets 3.
+    let (old, new) = ([3usize, 0], [2usize, 3]);
+    let rows = new.iter().sum::<usize>();
+    let x = random(32, rows * k);
+    let g = random(33, k);
+    let cache_len = 2 * max_len * kv * d;
+    let (k0, v0) = (random(40, cache_len), random(41, cache_len));
+    let owners: Vec<(usize, usize)> = (0..2)
+        .flat_map(|b| (0..new[b]).map(move |i| (b, i)))
+        .collect();
+
+    // Host reference.
+    let mut xn = vec![0.0f64; rows * k];
+    for r in 0..rows {
+        let row = &x[r * k..(r + 1) * k];
+        let ms = row.iter().map(|&v| (v as f64).powi(2)).sum::<f64>() / k as f64;
+        let inv = 1.0 / (ms + eps).sqrt();
+        for i in 0..k {
+            xn[r * k + i] = row[i] as f64 * inv * g[i] as f64;
+        }
+    }
+    let mut want_q = vec![0.0f64; rows * heads * d];
+    let mut want_k: Vec<f64> = k0.iter().map(|&v| v as f64).collect();
+    let mut want_v: Vec<f64> = v0.iter().map(|&v| v as f64).collect();
+    for (r, &(b, i)) in owners.iter().enumerate() {
+        let qkv: Vec<f64> = (0..n)
+            .map(|c| (0..k).map(|t| xn[r * k + t] * wv[c * k + t]).sum())
+            .collect();
+        let pos = (old[b] + i) as f64;
+        let cache_row = b * max_len + old[b] + i;
+        for head in 0..heads + 2 * kv {
+            for pair in 0..d / 2 {
+                let (xa, xb) = (qkv[head * d + 2 * pair], qkv[head * d + 2 * pair + 1]);
+                let angle = pos * theta.powf(-((2 * pair) as f64) / d as f64);
+                let (ra, rb) = (
+                    xa * angle.cos() - xb * angle.sin(),
+                    xb * angle.cos() + xa * angle.sin(),
+                );
+                let (dst, a, bv) = if head < heads {
+                    (&mut want_q, (r * heads + head) * d, (ra, rb))
+                } else if head < heads + kv {
+                    (&mut want_k, (cache_row * kv + head - heads) * d, (ra, rb))
+                } else {
+                    (
+                        &mut want_v,
+                        (cache_row * kv + head - heads - kv) * d,
+                        (xa, xb),
+                    )
+                };
+                dst[a + 2 * pair] = bv.0;
+                dst[a + 2 * pair + 1] = bv.1;
+            }
+        }
+    }
+
     for variant in VARIANTS {
         let gpu = gpu_with(variant);
-        if !fused_rope_fits(&gpu) {
-            continue;
-        }
-        let (heads, kv, d, k, max_len) = (4, 2, 8, 64, 12);
-        let n = (heads + 2 * kv) * d;
-        let (bytes, _) = random_blocks(DType::Q4_1, n, k, 31);
         let w = Tensor::from_ggml_blocks(&gpu, &[n, k], DType::Q4_1, &bytes)
             .unwrap()
             .into_weight(&gpu);
-        // Sequence 0 had 3 cached rows and gets 2 new ones; sequence 1 had 0 and gets 3.
-        let (old, new) = ([3usize, 0], [2usize, 3]);
-        let rows = new.iter().sum::<usize>();
-        let x = Tensor::from_f32(&gpu, &[rows, k], &random(32, rows * k)).unwrap();
-        let g = Tensor::from_f32(&gpu, &[k], &random(33, k)).unwrap();
+        let xt = Tensor::from_f32(&gpu, &[rows, k], &x).unwrap();
+        let gt = Tensor::from_f32(&gpu, &[k], &g).unwrap();
         let lens: Vec<usize> = old.iter().zip(&new).map(|(a, b)| a + b).collect();
         let seq = seq_info(&gpu, &lens, &old).unwrap();
-        let row_seq: Vec<u32> = (0..2u32)
-            .flat_map(|b| (0..new[b as usize] as u32).flat_map(move |i| [b, i]))
+        let row_seq: Vec<u32> = owners
+            .iter()
+            .flat_map(|&(b, i)| [b as u32, i as u32])
             .collect();
         let row_seq = Tensor::from_u32(&gpu, &[rows, 2], &row_seq).unwrap();
-        let cache = |seed| {
-            Tensor::from_f32(
-                &gpu,
-                &[2, max_len, kv, d],
-                &random(seed, 2 * max_len * kv * d),
-            )
-            .unwrap()
-        };
-        let (k1, v1, k2, v2) = (cache(40), cache(41), cache(40), cache(41));
-        let norm = Some((&g, 1e-5));
-        let (q1, q2) = gpu
-            .record(|rec| {
-                let qkv = qmatmul(
-                    rec,
-                    &x,
-                    &w,
-                    QMatmulOptions {
-                        norm,
-                        ..Default::default()
-                    },
-                )?;
-                let q1 = qkv_rope_scatter(rec, &qkv, &seq, &row_seq, &k1, &v1, heads, 1e4, false)?;
-                let rope = QkvRope {
-                    seq: &seq,
-                    row_seq: &row_seq,
-                    k_cache: &k2,
-                    v_cache: &v2,
-                    n_heads: heads,
-                    theta: 1e4,
-                };
-                let q2 = qmatmul(
-                    rec,
-                    &x,
-                    &w,
-                    QMatmulOptions {
-                        norm,
-                        rope: Some(rope),
-                        ..Default::default()
-                    },
-                )?;
-                Ok((q1, q2))
-            })
-            .unwrap();
-        assert_eq!(q2.shape(), [rows, heads, d]);
-        for (what, a, b) in [
-            ("q", &q1, &q2),
-            ("k cache", &k1, &k2),
-            ("v cache", &v1, &v2),
-        ] {
-            let want: Vec<f64> = a
-                .read_f32(&gpu)
-                .unwrap()
-                .iter()
-                .map(|&v| v as f64)
-                .collect();
-            assert_close(
-                &format!("fused {what} {variant:?}"),
-                &b.read_f32(&gpu).unwrap(),
-                &want,
-                1e-6,
-            );
+        let norm = Some((&gt, eps as f32));
+        let mut paths = vec![false];
+        if fused_rope_fits(&gpu) {
+            paths.push(true);
+        }
+        for fused in paths {
+            let kc = Tensor::from_f32(&gpu, &[2, max_len, kv, d], &k0).unwrap();
+            let vc = Tensor::from_f32(&gpu, &[2, max_len, kv, d], &v0).unwrap();
+            let q = gpu
+                .record(|rec| {
+                    if !fused {
+                        let qkv = qmatmul(
+                            rec,
+                            &xt,
+                            &w,
+                            QMatmulOptions {
+                                norm,
+                                ..Default::default()
+                            },
+                        )?;
+                        return qkv_rope_scatter(
+                            rec,
+                            &qkv,
+                            &seq,
+                            &row_seq,
+                            &kc,
+                            &vc,
+                            heads,
+                            theta as f32,
+                            false,
+                        );
+                    }
+                    let rope = QkvRope {
+                        seq: &seq,
+                        row_seq: &row_seq,
+                        k_cache: &kc,
+                        v_cache: &vc,
+                        n_heads: heads,
+                        theta: theta as f32,
+                    };
+                    qmatmul(
+                        rec,
+                        &xt,
+                        &w,
+                        QMatmulOptions {
+                            norm,
+                            rope: Some(rope),
+                            ..Default::default()
+                        },
+                    )
+                })
+                .unwrap();
+            assert_eq!(q.shape(), [rows, heads, d]);
+            for (what, got, want) in [
+                ("q", &q, &want_q),
+                ("k cache", &kc, &want_k),
+                ("v cache", &vc, &want_v),
+            ] {
+                assert_close(
+                    &format!("{what} fused={fused} {variant:?}"),
+                    &got.read_f32(&gpu).unwrap(),
+                    want,
+                    1e-5,
+                );
+            }
         }
     }
 }
