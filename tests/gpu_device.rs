@@ -130,3 +130,49 @@ fn pipelines_are_compiled_once_per_kernel_variant() {
     );
     assert_eq!(first.read_f32(&gpu).unwrap(), vec![1.0; 15]);
 }
+
+#[test]
+fn generated_kernel_code_is_built_only_when_its_pipeline_is_missing() {
+    use navagent_gpu::gpu::{Access, Defines, KernelSpec};
+    use std::cell::Cell;
+    const SOURCE: &str = "@group(0) @binding(0) var<uniform> p: vec4<u32>;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read_write> y: array<f32>;
+@compute @workgroup_size(8)
+fn main(@builtin(global_invocation_id) id: vec3<u32>) {
+    if (id.x < p.x) { y[id.x] = {{BODY}}; }
+}";
+    let gpu = Gpu::new(&AdapterChoice::default()).unwrap();
+    let x = Tensor::from_f32(&gpu, &[5], &[1.0, -2.0, 3.0, 0.5, 4.0]).unwrap();
+    let builds = Cell::new(0);
+    let run = |key: &str, factor: f32| {
+        let build = || {
+            builds.set(builds.get() + 1);
+            vec![("BODY", format!("x[id.x] * {factor:?}"))]
+        };
+        let spec = KernelSpec {
+            family: "test",
+            source: SOURCE,
+            entry: "main",
+            defines: Defines::Generated {
+                key: key.to_string(),
+                build: &build,
+            },
+            bindings: &[Access::Read, Access::ReadWrite],
+        };
+        let y = Tensor::empty(&gpu, &[5], DType::F32).unwrap();
+        gpu.record(|rec| rec.dispatch(&spec, &[5u32, 0, 0, 0], &[&x, &y], [1, 1, 1]))
+            .unwrap();
+        y.read_f32(&gpu).unwrap()
+    };
+    assert_eq!(run("times 2", 2.0), vec![2.0, -4.0, 6.0, 1.0, 8.0]);
+    assert_eq!(run("times 2", 2.0), vec![2.0, -4.0, 6.0, 1.0, 8.0]);
+    assert_eq!(
+        builds.get(),
+        1,
+        "a cache hit must not generate the code again"
+    );
+    // Another key is another pipeline, with its own code.
+    assert_eq!(run("times 3", 3.0), vec![3.0, -6.0, 9.0, 1.5, 12.0]);
+    assert_eq!(builds.get(), 2);
+}

@@ -10,7 +10,7 @@ pub mod weight_texture;
 
 pub use device::{list_adapters, AdapterChoice, AdapterSummary, Gpu};
 pub use error::{GpuError, GpuResult};
-pub use pipelines::{Access, KernelSpec};
+pub use pipelines::{Access, Defines, KernelSpec};
 pub use recorder::{grid_1d, Binding, Recorder};
 pub use registry::{AdapterProfile, KernelRegistry, Variant};
 pub use tensor::{DType, Tensor};

@@ -22,15 +22,51 @@ pub struct KernelSpec<'a> {
     pub family: &'static str,
     pub source: &'static str,
     pub entry: &'static str,
-    pub defines: &'a [(&'static str, String)],
+    pub defines: Defines<'a>,
     pub bindings: &'a [Access],
+}
+
+/// A launcher's `{{NAME}}` substitutions.
+pub enum Defines<'a> {
+    /// Short values given up front; they are the cache key themselves.
+    Given(&'a [(&'static str, String)]),
+    /// Long generated code (unrolled loops), built only when the pipeline is not compiled yet,
+    /// so a dispatch that hits the cache neither generates nor hashes it: on a GPU, host time
+    /// per dispatch bounds a small model's decode. `key` must determine all that `build`
+    /// returns.
+    Generated {
+        key: String,
+        build: &'a dyn Fn() -> Vec<(&'static str, String)>,
+    },
+}
+
+impl<'a> Defines<'a> {
+    fn key(&self) -> DefinesKey {
+        match self {
+            Defines::Given(d) => DefinesKey::Given(d.to_vec()),
+            Defines::Generated { key, .. } => DefinesKey::Generated(key.clone()),
+        }
+    }
+
+    fn values(&self) -> Vec<(&'static str, String)> {
+        match self {
+            Defines::Given(d) => d.to_vec(),
+            Defines::Generated { build, .. } => build(),
+        }
+    }
+}
+
+#[derive(Clone, PartialEq, Eq, Hash)]
+enum DefinesKey {
+    Given(Vec<(&'static str, String)>),
+    Generated(String),
 }
 
 #[derive(Clone, PartialEq, Eq, Hash)]
 struct PipelineKey {
     family: &'static str,
     entry: &'static str,
-    defines: Vec<(&'static str, String)>,
+    defines: DefinesKey,
     bindings: Vec<Access>,
 }
 
@@ -65,7 +101,7 @@ impl PipelineCache {
         let key = PipelineKey {
             family: spec.family,
             entry: spec.entry,
-            defines: spec.defines.to_vec(),
+            defines: spec.defines.key(),
             bindings: spec.bindings.to_vec(),
         };
         if let Some(hit) = self.map.lock().unwrap().get(&key) {
@@ -81,7 +117,7 @@ impl PipelineCache {
     }
 
     fn compile(device: &wgpu::Device, spec: &KernelSpec) -> CompiledKernel {
-        let source = expand_template(spec.source, spec.defines);
+        let source = expand_template(spec.source, &spec.defines.values());
         let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some(spec.family),
             source: wgpu::ShaderSource::Wgsl(source.into()),

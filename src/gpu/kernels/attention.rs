@@ -19,7 +19,7 @@
 use super::attention_wgsl::{load_fns, split_entry, subgroup_entry};
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, Gpu, KernelSpec, Recorder, Tensor, Variant};
+use crate::gpu::{grid_1d, Access, DType, Defines, Gpu, KernelSpec, Recorder, Tensor, Variant};
 
 const SOURCE: &str = include_str!("../../../shaders/attention.wgsl");
 const KERNEL: &str = "attention";
@@ -220,28 +220,26 @@ fn record(
         && head_dim.is_multiple_of(32)
         && batch * q_len >= 8 * kv_batch;
     let split = variant == Variant::Register && !subgroup && batch * q_len <= SPLIT_MAX_ROWS;
-    let mut defines = vec![
-        ("HEAD_DIM", head_dim.to_string()),
-        ("HEAD_DIM4", head_dim.div_ceil(4).to_string()),
-        ("HEAD_CHUNKS", head_dim.div_ceil(64).to_string()),
-        ("LOAD_FNS", load_fns(head_dim)),
-    ];
-    defines.push((
-        "SUBGROUP_ENTRY",
-        if subgroup {
-            subgroup_entry(head_dim / 32)
-        } else {
-            String::new()
-        },
-    ));
-    defines.push((
-        "SPLIT_ENTRY",
-        if split {
-            split_entry(n_heads / n_kv_heads, head_dim.div_ceil(4))
-        } else {
-            String::new()
-        },
-    ));
+    let group = n_heads / n_kv_heads;
+    let build = || {
+        let entry_if =
+            |on: bool, code: &dyn Fn() -> String| if on { code() } else { String::new() };
+        vec![
+            ("HEAD_DIM", head_dim.to_string()),
+            ("HEAD_DIM4", head_dim.div_ceil(4).to_string()),
+            ("HEAD_CHUNKS", head_dim.div_ceil(64).to_string()),
+            ("LOAD_FNS", load_fns(head_dim)),
+            (
+                "SUBGROUP_ENTRY",
+                entry_if(subgroup, &|| subgroup_entry(head_dim / 32)),
+            ),
+            (
+                "SPLIT_ENTRY",
+                entry_if(split, &|| split_entry(group, head_dim.div_ceil(4))),
+            ),
+        ]
+    };
+    let key = format!("head_dim {head_dim} subgroup {subgroup} split {split} group {group}");
     // Without seq or row_seq, q stands in for the unused (read-only) bindings.
     let seq_t = seq.unwrap_or(q);
     let row_seq_t = row_seq.unwrap_or(q);
@@ -281,7 +279,10 @@ fn record(
             family: KERNEL,
             source: SOURCE,
             entry,
-            defines: &defines,
+            defines: Defines::Generated {
+                key: key.clone(),
+                build: &build,
+            },
             bindings: &bindings,
         };
         rec.dispatch(&spec, &params, &tensors, grid_1d(gpu, groups))?;

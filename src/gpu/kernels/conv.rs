@@ -13,7 +13,7 @@
 use super::matmul::{matmul, MatmulOptions};
 use super::{u32_of, Activation, ACTIVATIONS_WGSL};
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, KernelSpec, Recorder, Tensor};
+use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/conv.wgsl");
 const KERNEL: &str = "conv";
@@ -230,7 +230,7 @@ fn record(
         family: KERNEL,
         source: SOURCE,
         entry,
-        defines: &defines,
+        defines: Defines::Given(&defines),
         bindings: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
     };
     // Without a bias, the weight stands in for the unused binding (both are read-only).

@@ -2,7 +2,7 @@
 //! activations and SwiGLU. All f32; each picks the vec4 entry when the sizes allow.
 use super::{u32_of, Activation, ACTIVATIONS_WGSL};
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, KernelSpec, Recorder, Tensor};
+use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/elementwise.wgsl");
 const KERNEL: &str = "elementwise";
@@ -123,7 +123,7 @@ fn spec<'a>(entry: &'static str, defines: &'a [(&'static str, String)]) -> Kerne
         family: KERNEL,
         source: SOURCE,
         entry,
-        defines,
+        defines: Defines::Given(defines),
         bindings: &[Access::Read, Access::Read, Access::ReadWrite],
     }
 }

@@ -1,7 +1,7 @@
 //! Launcher for shaders/embedding.wgsl: gather rows of an f32 or f16 table by token id.
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, KernelSpec, Recorder, Tensor};
+use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/embedding.wgsl");
 const KERNEL: &str = "embedding";
@@ -67,7 +67,7 @@ pub fn embedding(rec: &mut Recorder, table: &Tensor, ids: &[u32]) -> GpuResult<T
         family: KERNEL,
         source: SOURCE,
         entry,
-        defines: &defines,
+        defines: Defines::Given(&defines),
         bindings: &[Access::Read, Access::Read, Access::ReadWrite],
     };
     let groups = grid_1d(gpu, params.total.div_ceil(64));

@@ -15,7 +15,7 @@
 use super::matmul::{matmul, MatmulOptions};
 use super::{u32_of, Activation, ACTIVATIONS_WGSL};
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, KernelSpec, Recorder, Tensor};
+use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/gcn.wgsl");
 const KERNEL: &str = "gcn";
@@ -226,7 +226,7 @@ fn launch(
         family: KERNEL,
         source: SOURCE,
         entry,
-        defines: &defines,
+        defines: Defines::Given(&defines),
         bindings: &bindings,
     };
     let groups = grid_1d(rec.gpu(), invocations.div_ceil(64) as u32);

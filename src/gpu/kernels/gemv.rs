@@ -2,7 +2,7 @@
 use super::matmul::{b_defines, check_operands, MatmulOptions, MatmulParams};
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, KernelSpec, Recorder, Tensor, Variant};
+use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor, Variant};
 
 const SOURCE: &str = include_str!("../../../shaders/gemv.wgsl");
 const KERNEL: &str = "gemv";
@@ -58,7 +58,7 @@ pub fn gemv(
         family: KERNEL,
         source: SOURCE,
         entry,
-        defines: &defines,
+        defines: Defines::Given(&defines),
         bindings: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
     };
     let bias = bias.unwrap_or(x);

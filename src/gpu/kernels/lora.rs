@@ -10,7 +10,7 @@
 use super::matmul::{matmul, MatmulOptions};
 use super::{u32_of, Activation, ACTIVATIONS_WGSL};
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, KernelSpec, Recorder, Tensor};
+use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/lora.wgsl");
 const KERNEL: &str = "lora";
@@ -113,7 +113,7 @@ fn spec<'a>(entry: &'static str, defines: &'a [(&'static str, String)]) -> Kerne
         family: KERNEL,
         source: SOURCE,
         entry,
-        defines,
+        defines: Defines::Given(defines),
         bindings: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
     }
 }

@@ -2,7 +2,7 @@
 //! [n,k], f32 or f16 B. One-row products go to the GEMV launcher.
 use super::{u32_of, Activation, ACTIVATIONS_WGSL};
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{Access, Binding, DType, KernelSpec, Recorder, Tensor, Variant};
+use crate::gpu::{Access, Binding, DType, Defines, KernelSpec, Recorder, Tensor, Variant};
 
 const SOURCE: &str = include_str!("../../../shaders/matmul.wgsl");
 const KERNEL: &str = "matmul";
@@ -184,7 +184,7 @@ pub fn matmul(
         family: KERNEL,
         source: SOURCE,
         entry,
-        defines: &defines,
+        defines: Defines::Given(&defines),
         bindings: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
     };
     // Without a bias, A stands in for the unused binding (both are read-only).
@@ -232,7 +232,7 @@ fn pack_texture(
         family: KERNEL,
         source: SOURCE,
         entry: "pack_rows_rgba",
-        defines: &defines,
+        defines: Defines::Given(&defines),
         bindings: &[Access::Read, Access::TextureWrite],
     };
     let groups = [width.div_ceil(8), (rows as u32).div_ceil(8), 1];
@@ -261,7 +261,7 @@ fn matmul_texture(
         family: KERNEL,
         source: SOURCE,
         entry: "matmul_texture",
-        defines: &defines,
+        defines: Defines::Given(&defines),
         bindings: &[
             Access::Texture,
             Access::Texture,

@@ -1,7 +1,7 @@
 //! Launcher for shaders/norm.wgsl: RMSNorm (LLaMA) and LayerNorm (BERT) over the last dim.
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, KernelSpec, Recorder, Tensor, Variant};
+use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor, Variant};
 
 const SOURCE: &str = include_str!("../../../shaders/norm.wgsl");
 const KERNEL: &str = "norm";
@@ -79,7 +79,7 @@ fn record(
         family: KERNEL,
         source: SOURCE,
         entry,
-        defines: &[],
+        defines: Defines::Given(&[]),
         bindings: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
     };
     let groups = grid_1d(gpu, rows.div_ceil(rows_per_group) as u32);

@@ -3,7 +3,7 @@
 //! directly a batch for the image encoder.
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, KernelSpec, Recorder, Tensor};
+use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/panorama.wgsl");
 const KERNEL: &str = "panorama";
@@ -109,7 +109,7 @@ pub fn gnomonic_views(
         family: KERNEL,
         source: SOURCE,
         entry: "gnomonic",
-        defines: &[],
+        defines: Defines::Given(&[]),
         bindings: &[Access::Read, Access::Read, Access::ReadWrite],
     };
     let groups = grid_1d(gpu, (views * opts.out_h * opts.out_w).div_ceil(64) as u32);

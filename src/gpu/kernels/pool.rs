@@ -7,7 +7,7 @@
 //! infinity). Without a mask every row is kept.
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, KernelSpec, Recorder, Tensor};
+use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/pool.wgsl");
 const KERNEL: &str = "pool";
@@ -80,7 +80,7 @@ fn record(rec: &mut Recorder, x: &Tensor, mask: Option<&Tensor>, mode: u32) -> G
         family: KERNEL,
         source: SOURCE,
         entry,
-        defines: &[],
+        defines: Defines::Given(&[]),
         bindings: &[Access::Read, Access::Read, Access::ReadWrite],
     };
     let mask = mask.unwrap_or(x);

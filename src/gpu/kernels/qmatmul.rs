@@ -12,7 +12,7 @@ use super::{u32_of, Activation, ACTIVATIONS_WGSL};
 use crate::gpu::error::{guard, GpuResult};
 use crate::gpu::tensor::QUANT_BLOCK;
 use crate::gpu::weight_texture::{wgsl_buffer_load, wgsl_texture_load};
-use crate::gpu::{grid_1d, Access, Binding, DType, KernelSpec, Recorder, Tensor};
+use crate::gpu::{grid_1d, Access, Binding, DType, Defines, KernelSpec, Recorder, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/qmatmul.wgsl");
 const KERNEL: &str = "qmatmul";
@@ -430,43 +430,41 @@ pub fn qmatmul(
         rope_log2_theta: opts.rope.map_or(0.0, |r| (r.theta as f64).log2() as f32),
         _pad_rope: [0; 3],
     };
-    let cols = COLS;
-    let mut defines = vec![
-        ("ROWS", rows.to_string()),
-        ("COLS", cols.to_string()),
-        ("ROPE_ANGLE", super::ROPE_ANGLE_WGSL.to_string()),
-        ("ACTIVATIONS", ACTIVATIONS_WGSL.to_string()),
-    ];
-    defines.extend(unrolled(
-        w.dtype(),
-        rows,
-        cols,
-        opts.norm.is_some(),
-        n % 4 == 0,
-        rec.gpu().registry.subgroup_loads(),
-        if opts.rope.is_some() {
-            "finish_rope"
-        } else {
-            "finish"
-        },
-    ));
-    defines.push((
-        "ROPE_FINISH",
-        if opts.rope.is_some() {
-            ROPE_SOURCE.to_string()
-        } else {
-            String::new()
-        },
-    ));
     // Weights with a texture copy are read through it (see gpu::weight_texture).
     let w_texture = w.weight_texture();
-    defines.push((
-        "W_DECL",
-        match w_texture {
+    let (dtype, fuse_norm, scales_vec4) = (w.dtype(), opts.norm.is_some(), n % 4 == 0);
+    let (subgroup, rope) = (rec.gpu().registry.subgroup_loads(), opts.rope.is_some());
+    let build = || {
+        let mut defines = vec![
+            ("ROWS", rows.to_string()),
+            ("COLS", COLS.to_string()),
+            ("ROPE_ANGLE", super::ROPE_ANGLE_WGSL.to_string()),
+            ("ACTIVATIONS", ACTIVATIONS_WGSL.to_string()),
+        ];
+        let finish_fn = if rope { "finish_rope" } else { "finish" };
+        defines.extend(unrolled(
+            dtype,
+            rows,
+            COLS,
+            fuse_norm,
+            scales_vec4,
+            subgroup,
+            finish_fn,
+        ));
+        let rope_source = if rope { ROPE_SOURCE } else { "" };
+        defines.push(("ROPE_FINISH", rope_source.to_string()));
+        let w_decl = match w_texture {
             Some(_) => wgsl_texture_load(2, "w"),
             None => wgsl_buffer_load(2, "w"),
-        },
-    ));
+        };
+        defines.push(("W_DECL", w_decl));
+        defines
+    };
+    let key = format!(
+        "{dtype:?} rows {rows} norm {fuse_norm} scales_vec4 {scales_vec4} subgroup {subgroup} \
+         rope {rope} texture {}",
+        w_texture.is_some()
+    );
     let mut bindings = vec![
         Access::Read,
         if w_texture.is_some() {
@@ -491,7 +489,7 @@ pub fn qmatmul(
         family: KERNEL,
         source: SOURCE,
         entry: "qmatmul",
-        defines: &defines,
+        defines: Defines::Generated { key, build: &build },
         bindings: &bindings,
     };
     let out = Tensor::empty(rec.gpu(), &out_shape, DType::F32)?;
@@ -499,7 +497,7 @@ pub fn qmatmul(
     let norm_w = opts.norm.map_or(x, |(g, _)| g);
     let bias = opts.bias.unwrap_or(x);
     let groups = [
-        u32_of(n.div_ceil(WG * cols), KERNEL, "column groups")?,
+        u32_of(n.div_ceil(WG * COLS), KERNEL, "column groups")?,
         u32_of(m.div_ceil(rows), KERNEL, "row groups")?,
         1,
     ];
@@ -586,20 +584,26 @@ pub fn qkv_rope_scatter(
         log2_theta: (theta as f64).log2() as f32,
     };
     // The qmatmul placeholders are never used by this entry point; any text compiles.
-    let mut defines = vec![
-        ("ROWS", "1".to_string()),
-        ("COLS", "4".to_string()),
-        ("ROPE_ANGLE", super::ROPE_ANGLE_WGSL.to_string()),
-        ("ACTIVATIONS", ACTIVATIONS_WGSL.to_string()),
-    ];
-    defines.extend(unrolled(DType::Q4_1, 1, 4, false, false, false, "finish"));
-    defines.push(("ROPE_FINISH", String::new()));
-    defines.push(("W_DECL", wgsl_buffer_load(2, "w")));
+    let build = || {
+        let mut defines = vec![
+            ("ROWS", "1".to_string()),
+            ("COLS", "4".to_string()),
+            ("ROPE_ANGLE", super::ROPE_ANGLE_WGSL.to_string()),
+            ("ACTIVATIONS", ACTIVATIONS_WGSL.to_string()),
+        ];
+        defines.extend(unrolled(DType::Q4_1, 1, 4, false, false, false, "finish"));
+        defines.push(("ROPE_FINISH", String::new()));
+        defines.push(("W_DECL", wgsl_buffer_load(2, "w")));
+        defines
+    };
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
         entry: "qkv_rope_scatter",
-        defines: &defines,
+        defines: Defines::Generated {
+            key: String::new(),
+            build: &build,
+        },
         bindings: &[
             Access::Read,
             Access::Read,

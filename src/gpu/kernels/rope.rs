@@ -2,7 +2,7 @@
 //! batched sequences at different KV-cache offsets share one dispatch.
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, KernelSpec, Recorder, Tensor};
+use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/rope.wgsl");
 const KERNEL: &str = "rope";
@@ -103,7 +103,7 @@ pub fn rope(
         family: KERNEL,
         source: SOURCE,
         entry: "rope",
-        defines: &[("ROPE_ANGLE", super::ROPE_ANGLE_WGSL.to_string())],
+        defines: Defines::Given(&[("ROPE_ANGLE", super::ROPE_ANGLE_WGSL.to_string())]),
         bindings: &[Access::Read, Access::Read, Access::ReadWrite],
     };
     let groups = grid_1d(gpu, total_pairs.div_ceil(64));

@@ -14,7 +14,7 @@
 //! masked comes out as zeros, never NaN.
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, KernelSpec, Recorder, Tensor, Variant};
+use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor, Variant};
 
 const SOURCE: &str = include_str!("../../../shaders/softmax.wgsl");
 const KERNEL: &str = "softmax";
@@ -115,7 +115,7 @@ pub fn softmax(rec: &mut Recorder, x: &Tensor, opts: SoftmaxOptions) -> GpuResul
         family: KERNEL,
         source: SOURCE,
         entry,
-        defines: &[],
+        defines: Defines::Given(&[]),
         bindings: &[Access::Read, Access::Read, Access::ReadWrite],
     };
     // Without a mask, x stands in for the unused binding (both are read-only).
