@@ -101,8 +101,14 @@ fn qmatmul_device(
 }
 
 /// qmatmul with Q4_1 weights W `[n, k]` (SmolLM2's projections): random GGUF blocks, uploaded
-/// as the model loader does.
-fn qmatmul_q4_1_device(gpu: &Gpu, m: usize, k: usize, n: usize) -> GpuResult<DeviceWork> {
+/// as the model loader does. `fused`: with the RMSNorm and SwiGLU the LLM's MLP folds in.
+fn qmatmul_q4_1_device(
+    gpu: &Gpu,
+    m: usize,
+    k: usize,
+    n: usize,
+    fused: bool,
+) -> GpuResult<DeviceWork> {
     let mut rng = SplitMix64::new(3);
     let blocks = n * k / 32;
     let mut bytes = Vec::with_capacity(blocks * 20);
@@ -116,19 +122,34 @@ fn qmatmul_q4_1_device(gpu: &Gpu, m: usize, k: usize, n: usize) -> GpuResult<Dev
     let x = Tensor::from_f32(gpu, &[m, k], &data(1, m * k))?;
     let w =
         Tensor::from_ggml_blocks(gpu, &[n, k], crate::gpu::DType::Q4_1, &bytes)?.into_weight(gpu);
+    let norm = Tensor::from_f32(gpu, &[k], &data(4, k))?;
     Ok(Box::new(move |rec| {
-        qmatmul(rec, &x, &w, QMatmulOptions::default()).map(drop)
+        let opts = QMatmulOptions {
+            norm: fused.then_some((&norm, 1e-5)),
+            swiglu: fused,
+            ..Default::default()
+        };
+        qmatmul(rec, &x, &w, opts).map(drop)
     }))
 }
 
 macro_rules! q4_1_case {
     ($m:expr, $k:expr, $n:expr) => {
+        q4_1_case!($m, $k, $n, false)
+    };
+    ($m:expr, $k:expr, $n:expr, $fused:expr) => {
         BenchCase {
             kernel: "qmatmul",
-            shape: format!("{}x{}x{} Bt q4_1", $m, $k, $n),
+            shape: format!(
+                "{}x{}x{} Bt q4_1{}",
+                $m,
+                $k,
+                $n,
+                if $fused { " norm+swiglu" } else { "" }
+            ),
             flops: 2.0 * ($m * $k * $n) as f64,
             bytes: 4.0 * ($m * $k + $m * $n) as f64 + 20.0 / 32.0 * ($k * $n) as f64,
-            device: |gpu| qmatmul_q4_1_device(gpu, $m, $k, $n),
+            device: |gpu| qmatmul_q4_1_device(gpu, $m, $k, $n, $fused),
             baseline_name: "matrixmultiply-sgemm",
             baseline: || sgemm_work($m, $k, $n, true),
         }
@@ -570,6 +591,7 @@ pub fn all_cases() -> Vec<BenchCase> {
         q4_1_case!(1, 32, 64),
         q4_1_case!(1, 576, 1536),
         q4_1_case!(1, 576, 3072),
+        q4_1_case!(1, 576, 3072, true),
         q4_1_case!(128, 576, 1536),
         product_case!("gemv", 1, 576, 1536, true, false),
         product_case!("gemv", 1, 576, 1536, true, true),

@@ -225,8 +225,18 @@ fn unrolled(
         body += &format!("let s{c} = {s};\n        ");
     }
     if fuse_norm {
+        // The norm weights are the same for every lane: shared like x when subgroups allow
+        // (8 per-lane load loops per block become 1 on lavapipe: ~25 % of a fused GEMV).
+        if shared_x {
+            body += "let gl = norm_w[j * 8u + lane8];\n        ";
+        }
         for t in 0..8 {
-            body += &format!("let g{t} = norm_w[j * 8u + {t}u];\n        ");
+            let load = if shared_x {
+                format!("subgroupBroadcast(gl, {t}u)")
+            } else {
+                format!("norm_w[j * 8u + {t}u]")
+            };
+            body += &format!("let g{t} = {load};\n        ");
         }
     }
     for r in 0..rows {
