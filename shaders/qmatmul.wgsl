@@ -8,7 +8,8 @@
 //
 // W's vec4 words are read through wload(i): from its storage buffer, or on CPU
 // adapters from the weight's rgba32uint texture copy (gpu::weight_texture), which lavapipe
-// fetches with one vector gather instead of a loop over the lanes.
+// fetches with one vector gather instead of a loop over the lanes. x is read through xload(i)
+// the same way: on CPU adapters from a texture copy made just before the dispatch.
 //
 // One invocation owns COLS (8) consecutive rows of W (output columns)
 // and ROWS rows of x. Per block it issues COLS·(QV + 1) weight loads and ROWS·8 vec4 loads of
@@ -44,7 +45,7 @@ const ROWS: u32 = {{ROWS}}u;
 const WG: u32 = 16u;
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;
+{{X_DECL}}
 {{W_DECL}}
 @group(0) @binding(3) var<storage, read> residual: array<f32>;
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;

@@ -163,6 +163,20 @@ impl<'g> Recorder<'g> {
             .copy_buffer_to_buffer(&src.buffer, src_offset, &dst.buffer, dst_offset, bytes);
     }
 
+    /// A texture copy of `t` (see gpu::weight_texture), recorded before the dispatches that
+    /// follow: lavapipe fetches a texel with one gather where a storage load loops over the
+    /// lanes. None when `t` does not fit the layout; the caller reads the buffer then.
+    pub fn texture_copy(&mut self, t: &Tensor) -> Option<wgpu::TextureView> {
+        let bytes = t.dtype().storage_bytes(t.numel());
+        super::weight_texture::record_texture_copy(
+            self.gpu,
+            &mut self.encoder,
+            &t.buffer,
+            bytes,
+            "activation texture",
+        )
+    }
+
     pub fn submit(self) -> wgpu::SubmissionIndex {
         self.gpu.queue.submit([self.encoder.finish()])
     }

@@ -17,19 +17,29 @@ const TEXEL_BYTES: u64 = 16;
 
 /// WGSL for a kernel whose weights are bound at `binding` as a texture: `wload(i)`.
 pub fn wgsl_texture_load(binding: u32, name: &str) -> String {
+    wgsl_texture_fn(binding, name, "wload")
+}
+
+/// The same `wload(i)` over a storage buffer of vec4<u32>.
+pub fn wgsl_buffer_load(binding: u32, name: &str) -> String {
+    wgsl_buffer_fn(binding, name, "wload")
+}
+
+/// `func(i: u32) -> vec4<u32>`: vec4 `i` of the texture copy bound at `binding`.
+pub fn wgsl_texture_fn(binding: u32, name: &str, func: &str) -> String {
     format!(
         "@group(0) @binding({binding}) var {name}_tex: texture_2d<u32>;\n\
-         fn wload(i: u32) -> vec4<u32> {{\n    \
+         fn {func}(i: u32) -> vec4<u32> {{\n    \
          return textureLoad({name}_tex, vec2<u32>(i & {}u, i >> {WIDTH_SHIFT}u), 0);\n}}",
         WIDTH - 1
     )
 }
 
-/// The same `wload(i)` over a storage buffer of vec4<u32>.
-pub fn wgsl_buffer_load(binding: u32, name: &str) -> String {
+/// `func(i: u32) -> vec4<u32>` over the storage buffer bound at `binding`.
+pub fn wgsl_buffer_fn(binding: u32, name: &str, func: &str) -> String {
     format!(
         "@group(0) @binding({binding}) var<storage, read> {name}: array<vec4<u32>>;\n\
-         fn wload(i: u32) -> vec4<u32> {{\n    return {name}[i];\n}}"
+         fn {func}(i: u32) -> vec4<u32> {{\n    return {name}[i];\n}}"
     )
 }
 
@@ -42,68 +52,82 @@ impl WeightTexture {
     /// Copy `buffer` (`bytes` long) into a new texture; None when its size is not whole
     /// texels or the adapter's texture limit cannot hold it (the caller keeps reading the buffer).
     pub(crate) fn copy_of(gpu: &Gpu, buffer: &wgpu::Buffer, bytes: u64) -> Option<Arc<Self>> {
-        let max_dim = gpu.limits.max_texture_dimension_2d;
-        let texels = bytes / TEXEL_BYTES;
-        if bytes == 0 || !bytes.is_multiple_of(TEXEL_BYTES) || max_dim < WIDTH {
-            return None;
-        }
-        let full_rows = texels / WIDTH as u64;
-        let rest = (texels % WIDTH as u64) as u32;
-        let height = full_rows + (rest > 0) as u64;
-        if height > max_dim as u64 {
-            return None;
-        }
-        let texture = gpu.device.create_texture(&wgpu::TextureDescriptor {
-            label: Some("weight texture"),
-            size: wgpu::Extent3d {
-                width: WIDTH,
-                height: height as u32,
+        let mut encoder = gpu.device.create_command_encoder(&Default::default());
+        let view = record_texture_copy(gpu, &mut encoder, buffer, bytes, "weight texture")?;
+        gpu.queue.submit([encoder.finish()]);
+        Some(Arc::new(Self { view }))
+    }
+}
+
+/// Record into `encoder` a copy of `buffer`'s first `bytes` into a new rgba32uint texture in
+/// the `wload` layout. None when `bytes` is not whole texels or the adapter's texture limit
+/// cannot hold it: the caller then reads the buffer.
+pub(crate) fn record_texture_copy(
+    gpu: &Gpu,
+    encoder: &mut wgpu::CommandEncoder,
+    buffer: &wgpu::Buffer,
+    bytes: u64,
+    label: &str,
+) -> Option<wgpu::TextureView> {
+    let max_dim = gpu.limits.max_texture_dimension_2d;
+    let texels = bytes / TEXEL_BYTES;
+    if bytes == 0 || !bytes.is_multiple_of(TEXEL_BYTES) || max_dim < WIDTH {
+        return None;
+    }
+    let full_rows = texels / WIDTH as u64;
+    let rest = (texels % WIDTH as u64) as u32;
+    let height = full_rows + (rest > 0) as u64;
+    if height > max_dim as u64 {
+        return None;
+    }
+    // A copy within one row is as wide as the data, so small tensors make small textures.
+    let width = if full_rows == 0 { rest } else { WIDTH };
+    let texture = gpu.device.create_texture(&wgpu::TextureDescriptor {
+        label: Some(label),
+        size: wgpu::Extent3d {
+            width,
+            height: height as u32,
+            depth_or_array_layers: 1,
+        },
+        mip_level_count: 1,
+        sample_count: 1,
+        dimension: wgpu::TextureDimension::D2,
+        format: wgpu::TextureFormat::Rgba32Uint,
+        usage: wgpu::TextureUsages::COPY_DST | wgpu::TextureUsages::TEXTURE_BINDING,
+        view_formats: &[],
+    });
+    let mut copy = |first_row: u32, width: u32, rows: u32| {
+        encoder.copy_buffer_to_texture(
+            wgpu::TexelCopyBufferInfo {
+                buffer,
+                layout: wgpu::TexelCopyBufferLayout {
+                    offset: first_row as u64 * WIDTH as u64 * TEXEL_BYTES,
+                    bytes_per_row: Some(WIDTH * TEXEL_BYTES as u32),
+                    rows_per_image: None,
+                },
+            },
+            wgpu::TexelCopyTextureInfo {
+                texture: &texture,
+                mip_level: 0,
+                origin: wgpu::Origin3d {
+                    x: 0,
+                    y: first_row,
+                    z: 0,
+                },
+                aspect: wgpu::TextureAspect::All,
+            },
+            wgpu::Extent3d {
+                width,
+                height: rows,
                 depth_or_array_layers: 1,
             },
-            mip_level_count: 1,
-            sample_count: 1,
-            dimension: wgpu::TextureDimension::D2,
-            format: wgpu::TextureFormat::Rgba32Uint,
-            usage: wgpu::TextureUsages::COPY_DST | wgpu::TextureUsages::TEXTURE_BINDING,
-            view_formats: &[],
-        });
-        let mut encoder = gpu.device.create_command_encoder(&Default::default());
-        let mut copy = |first_row: u32, width: u32, rows: u32| {
-            encoder.copy_buffer_to_texture(
-                wgpu::TexelCopyBufferInfo {
-                    buffer,
-                    layout: wgpu::TexelCopyBufferLayout {
-                        offset: first_row as u64 * WIDTH as u64 * TEXEL_BYTES,
-                        bytes_per_row: Some(WIDTH * TEXEL_BYTES as u32),
-                        rows_per_image: None,
-                    },
-                },
-                wgpu::TexelCopyTextureInfo {
-                    texture: &texture,
-                    mip_level: 0,
-                    origin: wgpu::Origin3d {
-                        x: 0,
-                        y: first_row,
-                        z: 0,
-                    },
-                    aspect: wgpu::TextureAspect::All,
-                },
-                wgpu::Extent3d {
-                    width,
-                    height: rows,
-                    depth_or_array_layers: 1,
-                },
-            );
-        };
-        if full_rows > 0 {
-            copy(0, WIDTH, full_rows as u32);
-        }
-        if rest > 0 {
-            copy(full_rows as u32, rest, 1);
-        }
-        gpu.queue.submit([encoder.finish()]);
-        Some(Arc::new(Self {
-            view: texture.create_view(&Default::default()),
-        }))
+        );
+    };
+    if full_rows > 0 {
+        copy(0, WIDTH, full_rows as u32);
     }
+    if rest > 0 {
+        copy(full_rows as u32, rest, 1);
+    }
+    Some(texture.create_view(&Default::default()))
 }

@@ -11,7 +11,9 @@
 use super::{u32_of, Activation, ACTIVATIONS_WGSL};
 use crate::gpu::error::{guard, GpuResult};
 use crate::gpu::tensor::QUANT_BLOCK;
-use crate::gpu::weight_texture::{wgsl_buffer_load, wgsl_texture_load};
+use crate::gpu::weight_texture::{
+    wgsl_buffer_fn, wgsl_buffer_load, wgsl_texture_fn, wgsl_texture_load,
+};
 use crate::gpu::{grid_1d, Access, Binding, DType, Defines, KernelSpec, Recorder, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/qmatmul.wgsl");
@@ -23,6 +25,8 @@ const COLS: usize = 8;
 /// Invocations per workgroup (the shader's WG): small, so even a 576-wide decode GEMV spreads
 /// over several workgroups and both cores of a small CPU adapter.
 const WG: usize = 16;
+/// Rows of x from which qmatmul reads x through a texture copy on CPU adapters.
+const X_TEXTURE_MIN_ROWS: usize = 8;
 
 #[derive(Clone, Copy, Debug, Default)]
 pub struct QMatmulOptions<'a> {
@@ -247,13 +251,13 @@ fn unrolled(
         }
         body += &format!("let xb{r} = xrow{r} + j * 8u;\n        ");
         if shared_x {
-            body += &format!("let xl{r} = x[xb{r} + lane8];\n        ");
+            body += &format!("let xl{r} = xload(xb{r} + lane8);\n        ");
         }
         for t in 0..8 {
             let load = if shared_x {
                 format!("subgroupBroadcast(xl{r}, {t}u)")
             } else {
-                format!("x[xb{r} + {t}u]")
+                format!("xload(xb{r} + {t}u)")
             };
             if fuse_norm {
                 body += &format!(
@@ -440,8 +444,17 @@ pub fn qmatmul(
         rope_log2_theta: opts.rope.map_or(0.0, |r| (r.theta as f64).log2() as f32),
         _pad_rope: [0; 3],
     };
-    // Weights with a texture copy are read through it (see gpu::weight_texture).
+    // Weights with a texture copy are read through it (see gpu::weight_texture), and so is x
+    // of 8 rows or more where the registry wants texture reads: the copy costs ~30 us on
+    // lavapipe and saves a loop over the lanes per load (128x576x1536: 5-12 % faster; a
+    // one-row GEMV: slower by the copy).
     let w_texture = w.weight_texture();
+    let x_texture = if rec.gpu().registry.texture_weights() && m >= X_TEXTURE_MIN_ROWS {
+        rec.texture_copy(x)
+    } else {
+        None
+    };
+    let x_tex = x_texture.is_some();
     let (dtype, fuse_norm, scales_vec4) = (w.dtype(), opts.norm.is_some(), n % 4 == 0);
     let (subgroup, rope) = (rec.gpu().registry.subgroup_loads(), opts.rope.is_some());
     let build = || {
@@ -468,15 +481,20 @@ pub fn qmatmul(
             None => wgsl_buffer_load(2, "w"),
         };
         defines.push(("W_DECL", w_decl));
+        defines.push(("X_DECL", x_decl(x_tex)));
         defines
     };
     let key = format!(
         "{dtype:?} rows {rows} norm {fuse_norm} scales_vec4 {scales_vec4} subgroup {subgroup} \
-         rope {rope} texture {}",
+         rope {rope} texture {} x_texture {x_tex}",
         w_texture.is_some()
     );
     let mut bindings = vec![
-        Access::Read,
+        if x_tex {
+            Access::TextureU32
+        } else {
+            Access::Read
+        },
         if w_texture.is_some() {
             Access::TextureU32
         } else {
@@ -515,8 +533,12 @@ pub fn qmatmul(
         Some(view) => Binding::Texture(view),
         None => Binding::Tensor(w),
     };
+    let x_binding = match &x_texture {
+        Some(view) => Binding::Texture(view),
+        None => Binding::Tensor(x),
+    };
     let mut tensors = vec![
-        Binding::Tensor(x),
+        x_binding,
         w_binding,
         Binding::Tensor(residual),
         Binding::Tensor(&out),
@@ -533,6 +555,16 @@ pub fn qmatmul(
     }
     rec.dispatch_bindings(&spec, &params, &tensors, groups)?;
     Ok(out)
+}
+
+/// `xload(i)`: vec4 `i` of x, from its texture copy or its buffer.
+fn x_decl(texture: bool) -> String {
+    let words = if texture {
+        wgsl_texture_fn(1, "x", "xload_words")
+    } else {
+        wgsl_buffer_fn(1, "x", "xload_words")
+    };
+    format!("{words}\nfn xload(i: u32) -> vec4<f32> {{\n    return bitcast<vec4<f32>>(xload_words(i));\n}}")
 }
 
 #[repr(C)]
@@ -604,6 +636,7 @@ pub fn qkv_rope_scatter(
         defines.extend(unrolled(DType::Q4_1, 1, 4, false, false, false, "finish"));
         defines.push(("ROPE_FINISH", String::new()));
         defines.push(("W_DECL", wgsl_buffer_load(2, "w")));
+        defines.push(("X_DECL", x_decl(false)));
         defines
     };
     let spec = KernelSpec {
