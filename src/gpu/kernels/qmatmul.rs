@@ -179,7 +179,21 @@ fn block_dot(dtype: DType) -> String {
         DType::Q8_0 => "return bitcast<f32>(s) * a;",
         _ => "return a;",
     };
-    format!("let a = {};\n    {ret}", terms.join("\n        + "))
+    // The dot(w, x) terms as one chain of vec4 fma, summed once: lavapipe keeps a separate
+    // multiply and add for each dot but emits a fused instruction for fma (5-10 % faster
+    // GEMVs, `navagent-gpu bench qmatmul`).
+    let pairs: Vec<(&str, &str)> = terms
+        .iter()
+        .map(|t| {
+            let args = &t["dot(".len()..t.len() - 1];
+            args.rsplit_once(", ").expect("dot(w, x) term")
+        })
+        .collect();
+    let mut body = format!("var v = {} * {};\n    ", pairs[0].0, pairs[0].1);
+    for (w, x) in &pairs[1..] {
+        body += &format!("v = fma({w}, {x}, v);\n    ");
+    }
+    format!("{body}let a = dot(v, vec4<f32>(1.0));\n    {ret}")
 }
 
 /// The unrolled per-block code and its setup/finish for `rows` rows of x.
