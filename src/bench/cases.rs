@@ -592,6 +592,7 @@ pub fn all_cases() -> Vec<BenchCase> {
         q4_1_case!(1, 576, 1536),
         q4_1_case!(1, 576, 3072),
         q4_1_case!(1, 576, 3072, true),
+        q4_1_case!(8, 576, 1536),
         q4_1_case!(128, 576, 1536),
         product_case!("gemv", 1, 576, 1536, true, false),
         product_case!("gemv", 1, 576, 1536, true, true),
