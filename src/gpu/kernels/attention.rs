@@ -222,21 +222,22 @@ fn record(
     let split = variant == Variant::Register && !subgroup && batch * q_len <= SPLIT_MAX_ROWS;
     let group = n_heads / n_kv_heads;
     let build = || {
-        let entry_if =
-            |on: bool, code: &dyn Fn() -> String| if on { code() } else { String::new() };
+        // Only the entry point this dispatch uses is generated; the others stay empty.
+        let subgroup_code = match subgroup {
+            true => subgroup_entry(head_dim / 32),
+            false => String::new(),
+        };
+        let split_code = match split {
+            true => split_entry(group, head_dim.div_ceil(4)),
+            false => String::new(),
+        };
         vec![
             ("HEAD_DIM", head_dim.to_string()),
             ("HEAD_DIM4", head_dim.div_ceil(4).to_string()),
             ("HEAD_CHUNKS", head_dim.div_ceil(64).to_string()),
             ("LOAD_FNS", load_fns(head_dim)),
-            (
-                "SUBGROUP_ENTRY",
-                entry_if(subgroup, &|| subgroup_entry(head_dim / 32)),
-            ),
-            (
-                "SPLIT_ENTRY",
-                entry_if(split, &|| split_entry(group, head_dim.div_ceil(4))),
-            ),
+            ("SUBGROUP_ENTRY", subgroup_code),
+            ("SPLIT_ENTRY", split_code),
         ]
     };
     let key = format!("head_dim {head_dim} subgroup {subgroup} split {split} group {group}");
