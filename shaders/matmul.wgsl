@@ -245,8 +245,8 @@ fn matmul_workgroup(
 // ---- Texture variant (CPU adapters). Mesa's lavapipe turns each storage-buffer load into a
 // bounds-checked per-lane loop; texel fetches of rgba32float are cheaper per four floats.
 // Operands are first packed into textures: texel (x, y) holds row y, columns 4x..4x+3.
-@group(0) @binding(1) var a_tex: texture_2d<f32>;
-@group(0) @binding(2) var b_tex: texture_2d<f32>;
+@group(0) @binding(1) var a_tex: texture_storage_2d<rgba32float, read>;
+@group(0) @binding(2) var b_tex: texture_storage_2d<rgba32float, read>;
 @group(0) @binding(2) var packed_out: texture_storage_2d<rgba32float, write>;
 
 // Pack a row-major [rows, cols] f32 buffer (bound as `a`) into a texture; p.m = rows,
@@ -293,37 +293,37 @@ fn matmul_texture(@builtin(global_invocation_id) gid: vec3<u32>) {
     for (var kb = 0u; kb < k4; kb = kb + 1u) {
         let ky = kb * 4u;
         let kl = p.k - 1u;
-        let b00 = textureLoad(b_tex, vec2<u32>(nb0, ky), 0);
-        let b01 = textureLoad(b_tex, vec2<u32>(nb1, ky), 0);
-        let b10 = textureLoad(b_tex, vec2<u32>(nb0, min(ky + 1u, kl)), 0);
-        let b11 = textureLoad(b_tex, vec2<u32>(nb1, min(ky + 1u, kl)), 0);
-        let b20 = textureLoad(b_tex, vec2<u32>(nb0, min(ky + 2u, kl)), 0);
-        let b21 = textureLoad(b_tex, vec2<u32>(nb1, min(ky + 2u, kl)), 0);
-        let b30 = textureLoad(b_tex, vec2<u32>(nb0, min(ky + 3u, kl)), 0);
-        let b31 = textureLoad(b_tex, vec2<u32>(nb1, min(ky + 3u, kl)), 0);
+        let b00 = textureLoad(b_tex, vec2<u32>(nb0, ky));
+        let b01 = textureLoad(b_tex, vec2<u32>(nb1, ky));
+        let b10 = textureLoad(b_tex, vec2<u32>(nb0, min(ky + 1u, kl)));
+        let b11 = textureLoad(b_tex, vec2<u32>(nb1, min(ky + 1u, kl)));
+        let b20 = textureLoad(b_tex, vec2<u32>(nb0, min(ky + 2u, kl)));
+        let b21 = textureLoad(b_tex, vec2<u32>(nb1, min(ky + 2u, kl)));
+        let b30 = textureLoad(b_tex, vec2<u32>(nb0, min(ky + 3u, kl)));
+        let b31 = textureLoad(b_tex, vec2<u32>(nb1, min(ky + 3u, kl)));
         // Padded A columns are zero, so clamped B rows past k contribute nothing.
-        let x0 = textureLoad(a_tex, vec2<u32>(kb, min(row0 + 0u, last_row)), 0);
+        let x0 = textureLoad(a_tex, vec2<u32>(kb, min(row0 + 0u, last_row)));
         c00 = fma(vec4<f32>(x0.x), b00, fma(vec4<f32>(x0.y), b10, fma(vec4<f32>(x0.z), b20, fma(vec4<f32>(x0.w), b30, c00))));
         c01 = fma(vec4<f32>(x0.x), b01, fma(vec4<f32>(x0.y), b11, fma(vec4<f32>(x0.z), b21, fma(vec4<f32>(x0.w), b31, c01))));
-        let x1 = textureLoad(a_tex, vec2<u32>(kb, min(row0 + 1u, last_row)), 0);
+        let x1 = textureLoad(a_tex, vec2<u32>(kb, min(row0 + 1u, last_row)));
         c10 = fma(vec4<f32>(x1.x), b00, fma(vec4<f32>(x1.y), b10, fma(vec4<f32>(x1.z), b20, fma(vec4<f32>(x1.w), b30, c10))));
         c11 = fma(vec4<f32>(x1.x), b01, fma(vec4<f32>(x1.y), b11, fma(vec4<f32>(x1.z), b21, fma(vec4<f32>(x1.w), b31, c11))));
-        let x2 = textureLoad(a_tex, vec2<u32>(kb, min(row0 + 2u, last_row)), 0);
+        let x2 = textureLoad(a_tex, vec2<u32>(kb, min(row0 + 2u, last_row)));
         c20 = fma(vec4<f32>(x2.x), b00, fma(vec4<f32>(x2.y), b10, fma(vec4<f32>(x2.z), b20, fma(vec4<f32>(x2.w), b30, c20))));
         c21 = fma(vec4<f32>(x2.x), b01, fma(vec4<f32>(x2.y), b11, fma(vec4<f32>(x2.z), b21, fma(vec4<f32>(x2.w), b31, c21))));
-        let x3 = textureLoad(a_tex, vec2<u32>(kb, min(row0 + 3u, last_row)), 0);
+        let x3 = textureLoad(a_tex, vec2<u32>(kb, min(row0 + 3u, last_row)));
         c30 = fma(vec4<f32>(x3.x), b00, fma(vec4<f32>(x3.y), b10, fma(vec4<f32>(x3.z), b20, fma(vec4<f32>(x3.w), b30, c30))));
         c31 = fma(vec4<f32>(x3.x), b01, fma(vec4<f32>(x3.y), b11, fma(vec4<f32>(x3.z), b21, fma(vec4<f32>(x3.w), b31, c31))));
-        let x4 = textureLoad(a_tex, vec2<u32>(kb, min(row0 + 4u, last_row)), 0);
+        let x4 = textureLoad(a_tex, vec2<u32>(kb, min(row0 + 4u, last_row)));
         c40 = fma(vec4<f32>(x4.x), b00, fma(vec4<f32>(x4.y), b10, fma(vec4<f32>(x4.z), b20, fma(vec4<f32>(x4.w), b30, c40))));
         c41 = fma(vec4<f32>(x4.x), b01, fma(vec4<f32>(x4.y), b11, fma(vec4<f32>(x4.z), b21, fma(vec4<f32>(x4.w), b31, c41))));
-        let x5 = textureLoad(a_tex, vec2<u32>(kb, min(row0 + 5u, last_row)), 0);
+        let x5 = textureLoad(a_tex, vec2<u32>(kb, min(row0 + 5u, last_row)));
         c50 = fma(vec4<f32>(x5.x), b00, fma(vec4<f32>(x5.y), b10, fma(vec4<f32>(x5.z), b20, fma(vec4<f32>(x5.w), b30, c50))));
         c51 = fma(vec4<f32>(x5.x), b01, fma(vec4<f32>(x5.y), b11, fma(vec4<f32>(x5.z), b21, fma(vec4<f32>(x5.w), b31, c51))));
-        let x6 = textureLoad(a_tex, vec2<u32>(kb, min(row0 + 6u, last_row)), 0);
+        let x6 = textureLoad(a_tex, vec2<u32>(kb, min(row0 + 6u, last_row)));
         c60 = fma(vec4<f32>(x6.x), b00, fma(vec4<f32>(x6.y), b10, fma(vec4<f32>(x6.z), b20, fma(vec4<f32>(x6.w), b30, c60))));
         c61 = fma(vec4<f32>(x6.x), b01, fma(vec4<f32>(x6.y), b11, fma(vec4<f32>(x6.z), b21, fma(vec4<f32>(x6.w), b31, c61))));
-        let x7 = textureLoad(a_tex, vec2<u32>(kb, min(row0 + 7u, last_row)), 0);
+        let x7 = textureLoad(a_tex, vec2<u32>(kb, min(row0 + 7u, last_row)));
         c70 = fma(vec4<f32>(x7.x), b00, fma(vec4<f32>(x7.y), b10, fma(vec4<f32>(x7.z), b20, fma(vec4<f32>(x7.w), b30, c70))));
         c71 = fma(vec4<f32>(x7.x), b01, fma(vec4<f32>(x7.y), b11, fma(vec4<f32>(x7.z), b21, fma(vec4<f32>(x7.w), b31, c71))));
     }

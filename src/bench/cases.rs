@@ -100,28 +100,39 @@ fn qmatmul_device(
     }))
 }
 
-/// qmatmul with Q4_1 weights W `[n, k]` (SmolLM2's projections): random GGUF blocks, uploaded
-/// as the model loader does. `fused`: with the RMSNorm and SwiGLU the LLM's MLP folds in.
-fn qmatmul_q4_1_device(
+/// Random GGUF blocks of `dtype` (Q4_1 or Q8_0) for `blocks` blocks of 32 weights.
+fn random_ggml_blocks(dtype: crate::gpu::DType, blocks: usize) -> Vec<u8> {
+    let mut rng = SplitMix64::new(3);
+    let mut bytes = Vec::with_capacity(blocks * 34);
+    for _ in 0..blocks {
+        let d = half::f16::from_f32(rng.uniform(0.001, 0.05) as f32);
+        bytes.extend_from_slice(&d.to_le_bytes());
+        let quants = if dtype == crate::gpu::DType::Q4_1 {
+            let min = half::f16::from_f32(rng.uniform(-0.2, 0.2) as f32);
+            bytes.extend_from_slice(&min.to_le_bytes());
+            16
+        } else {
+            32
+        };
+        bytes.extend((0..quants).map(|_| (rng.next_u64() & 0xff) as u8));
+    }
+    bytes
+}
+
+/// qmatmul with quantized weights W `[n, k]` (SmolLM2's projections in Q4_1, its tied LM head
+/// in Q8_0): random GGUF blocks, uploaded as the model loader does. `fused`: with the RMSNorm
+/// and SwiGLU the LLM's MLP folds in.
+fn qmatmul_quant_device(
     gpu: &Gpu,
+    dtype: crate::gpu::DType,
     m: usize,
     k: usize,
     n: usize,
     fused: bool,
 ) -> GpuResult<DeviceWork> {
-    let mut rng = SplitMix64::new(3);
-    let blocks = n * k / 32;
-    let mut bytes = Vec::with_capacity(blocks * 20);
-    for _ in 0..blocks {
-        let d = half::f16::from_f32(rng.uniform(0.001, 0.05) as f32);
-        let min = half::f16::from_f32(rng.uniform(-0.2, 0.2) as f32);
-        bytes.extend_from_slice(&d.to_le_bytes());
-        bytes.extend_from_slice(&min.to_le_bytes());
-        bytes.extend((0..16).map(|_| (rng.next_u64() & 0xff) as u8));
-    }
+    let bytes = random_ggml_blocks(dtype, n * k / 32);
     let x = Tensor::from_f32(gpu, &[m, k], &data(1, m * k))?;
-    let w =
-        Tensor::from_ggml_blocks(gpu, &[n, k], crate::gpu::DType::Q4_1, &bytes)?.into_weight(gpu);
+    let w = Tensor::from_ggml_blocks(gpu, &[n, k], dtype, &bytes)?.into_weight(gpu);
     let norm = Tensor::from_f32(gpu, &[k], &data(4, k))?;
     Ok(Box::new(move |rec| {
         let opts = QMatmulOptions {
@@ -133,23 +144,25 @@ fn qmatmul_q4_1_device(
     }))
 }
 
-macro_rules! q4_1_case {
-    ($m:expr, $k:expr, $n:expr) => {
-        q4_1_case!($m, $k, $n, false)
+macro_rules! quant_case {
+    ($dtype:ident, $m:expr, $k:expr, $n:expr) => {
+        quant_case!($dtype, $m, $k, $n, false)
     };
-    ($m:expr, $k:expr, $n:expr, $fused:expr) => {
+    ($dtype:ident, $m:expr, $k:expr, $n:expr, $fused:expr) => {
         BenchCase {
             kernel: "qmatmul",
             shape: format!(
-                "{}x{}x{} Bt q4_1{}",
+                "{}x{}x{} Bt {}{}",
                 $m,
                 $k,
                 $n,
+                stringify!($dtype).to_lowercase(),
                 if $fused { " norm+swiglu" } else { "" }
             ),
             flops: 2.0 * ($m * $k * $n) as f64,
-            bytes: 4.0 * ($m * $k + $m * $n) as f64 + 20.0 / 32.0 * ($k * $n) as f64,
-            device: |gpu| qmatmul_q4_1_device(gpu, $m, $k, $n, $fused),
+            bytes: 4.0 * ($m * $k + $m * $n) as f64
+                + crate::gpu::DType::$dtype.ggml_block_bytes() as f64 / 32.0 * ($k * $n) as f64,
+            device: |gpu| qmatmul_quant_device(gpu, crate::gpu::DType::$dtype, $m, $k, $n, $fused),
             baseline_name: "matrixmultiply-sgemm",
             baseline: || sgemm_work($m, $k, $n, true),
         }
@@ -588,12 +601,13 @@ pub fn all_cases() -> Vec<BenchCase> {
         product_case!("qmatmul", 128, 576, 1536, true, false, qmatmul_device),
         product_case!("qmatmul", 128, 576, 1536, true, true, qmatmul_device),
         product_case!("qmatmul", 1, 576, 1536, true, false, qmatmul_device),
-        q4_1_case!(1, 32, 64),
-        q4_1_case!(1, 576, 1536),
-        q4_1_case!(1, 576, 3072),
-        q4_1_case!(1, 576, 3072, true),
-        q4_1_case!(8, 576, 1536),
-        q4_1_case!(128, 576, 1536),
+        quant_case!(Q4_1, 1, 32, 64),
+        quant_case!(Q4_1, 1, 576, 1536),
+        quant_case!(Q4_1, 1, 576, 3072),
+        quant_case!(Q4_1, 1, 576, 3072, true),
+        quant_case!(Q4_1, 8, 576, 1536),
+        quant_case!(Q4_1, 128, 576, 1536),
+        quant_case!(Q8_0, 1, 576, 49152),
         product_case!("gemv", 1, 576, 1536, true, false),
         product_case!("gemv", 1, 576, 1536, true, true),
         product_case!("gemv", 1, 1536, 576, false, false),

@@ -8,9 +8,10 @@ use std::sync::{Arc, Mutex};
 pub enum Access {
     Read,
     ReadWrite,
-    /// A 2-D float texture read with textureLoad (lavapipe loads these cheaper than buffers).
+    /// A read-only rgba32float storage texture (`texture_storage_2d<rgba32float, read>`):
+    /// lavapipe loads these cheaper than buffers, and cheaper than sampled textures.
     Texture,
-    /// A 2-D rgba32uint texture read with textureLoad (quantized weights, see qmatmul).
+    /// A read-only rgba32uint storage texture (quantized weights, see gpu::weight_texture).
     TextureU32,
     /// A write-only rgba32float storage texture (packs a tensor into a texture).
     TextureWrite,
@@ -141,15 +142,15 @@ impl PipelineCache {
                     has_dynamic_offset: false,
                     min_binding_size: None,
                 },
-                Access::Texture => wgpu::BindingType::Texture {
-                    sample_type: wgpu::TextureSampleType::Float { filterable: false },
+                Access::Texture => wgpu::BindingType::StorageTexture {
+                    access: wgpu::StorageTextureAccess::ReadOnly,
+                    format: wgpu::TextureFormat::Rgba32Float,
                     view_dimension: wgpu::TextureViewDimension::D2,
-                    multisampled: false,
                 },
-                Access::TextureU32 => wgpu::BindingType::Texture {
-                    sample_type: wgpu::TextureSampleType::Uint,
+                Access::TextureU32 => wgpu::BindingType::StorageTexture {
+                    access: wgpu::StorageTextureAccess::ReadOnly,
+                    format: wgpu::TextureFormat::Rgba32Uint,
                     view_dimension: wgpu::TextureViewDimension::D2,
-                    multisampled: false,
                 },
                 Access::TextureWrite => wgpu::BindingType::StorageTexture {
                     access: wgpu::StorageTextureAccess::WriteOnly,

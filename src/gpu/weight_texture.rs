@@ -1,6 +1,10 @@
 //! Read-only texture copies of weight tensors. lavapipe runs a storage-buffer load as a loop
 //! over the 8 SIMD lanes (one scalar load and a bounds check each) but a texel fetch as one
 //! vector gather, so kernels that stream weights (qmatmul) read them from a texture there.
+//! The copy is bound as a read-only *storage* texture (`texture_storage_2d<rgba32uint, read>`,
+//! core WebGPU for this format), not a sampled one: lavapipe's sampled fetch is an out-of-line
+//! call that also looks up the mip level per lane, and the image load costs 1.2x less CPU in a
+//! 576x3072 Q4_1 GEMV and half the time in the 576x49152 Q8_0 LM head.
 //!
 //! The buffer's bytes are laid out unchanged, 16 per rgba32uint texel, in rows of
 //! `1 << WIDTH_SHIFT` texels: the vec4<u32> at index `i` of the buffer is texel
@@ -28,9 +32,9 @@ pub fn wgsl_buffer_load(binding: u32, name: &str) -> String {
 /// `func(i: u32) -> vec4<u32>`: vec4 `i` of the texture copy bound at `binding`.
 pub fn wgsl_texture_fn(binding: u32, name: &str, func: &str) -> String {
     format!(
-        "@group(0) @binding({binding}) var {name}_tex: texture_2d<u32>;\n\
+        "@group(0) @binding({binding}) var {name}_tex: texture_storage_2d<rgba32uint, read>;\n\
          fn {func}(i: u32) -> vec4<u32> {{\n    \
-         return textureLoad({name}_tex, vec2<u32>(i & {}u, i >> {WIDTH_SHIFT}u), 0);\n}}",
+         return textureLoad({name}_tex, vec2<u32>(i & {}u, i >> {WIDTH_SHIFT}u));\n}}",
         WIDTH - 1
     )
 }
@@ -93,7 +97,7 @@ pub(crate) fn record_texture_copy(
         sample_count: 1,
         dimension: wgpu::TextureDimension::D2,
         format: wgpu::TextureFormat::Rgba32Uint,
-        usage: wgpu::TextureUsages::COPY_DST | wgpu::TextureUsages::TEXTURE_BINDING,
+        usage: wgpu::TextureUsages::COPY_DST | wgpu::TextureUsages::STORAGE_BINDING,
         view_formats: &[],
     });
     let mut copy = |first_row: u32, width: u32, rows: u32| {
