@@ -6,23 +6,36 @@
 use std::path::Path;
 use std::time::Instant;
 
-use navagent_gpu::gpu::{AdapterChoice, Gpu};
+use navagent_gpu::gpu::{core_keeper, AdapterChoice, Gpu};
 use navagent_gpu::model::llama::{GenerateOptions, Llama, LoadOptions, LogitRows, SeqInput};
 
 const PROMPT_TOKENS: usize = 344;
 const DECODE_STEPS: usize = 32;
 
 /// User + system CPU seconds of this process (all of lavapipe's threads).
+/// CPU seconds of this process's threads so far, leaving out gpu::core_keeper's spinning
+/// threads (they only use cores the device's workers leave idle).
 fn cpu_secs() -> f64 {
-    let s = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
-    let f: Vec<&str> = s
-        .rsplit(')')
-        .next()
-        .unwrap_or("")
-        .split_whitespace()
-        .collect();
-    let tick = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
-    (tick(11) + tick(12)) / 100.0
+    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
+        return 0.0;
+    };
+    let mut ticks = 0.0;
+    for task in tasks.flatten() {
+        let comm = std::fs::read_to_string(task.path().join("comm")).unwrap_or_default();
+        if comm.starts_with(core_keeper::THREAD_PREFIX) {
+            continue;
+        }
+        let s = std::fs::read_to_string(task.path().join("stat")).unwrap_or_default();
+        let f: Vec<&str> = s
+            .rsplit(')')
+            .next()
+            .unwrap_or("")
+            .split_whitespace()
+            .collect();
+        let tick = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+        ticks += tick(11) + tick(12);
+    }
+    ticks / 100.0
 }
 
 fn main() {

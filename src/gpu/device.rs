@@ -3,6 +3,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 use super::error::{GpuError, GpuResult};
+use super::core_keeper::{self, CoreKeeper};
 use super::pipelines::PipelineCache;
 use super::registry::{AdapterProfile, KernelRegistry};
 
@@ -112,6 +113,8 @@ pub struct Gpu {
     pub registry: KernelRegistry,
     pub(crate) pipelines: PipelineCache,
     poison_new_tensors: AtomicBool,
+    /// CPU adapters: keeps the cores from halting while work is in flight (see core_keeper).
+    keeper: Option<&'static CoreKeeper>,
 }
 
 impl std::fmt::Debug for Gpu {
@@ -190,6 +193,8 @@ impl Gpu {
             features,
             pipelines: PipelineCache::default(),
             poison_new_tensors: AtomicBool::new(false),
+            keeper: (profile == AdapterProfile::Cpu && core_keeper::wanted())
+                .then(core_keeper::global),
         }))
     }
 
@@ -217,8 +222,21 @@ impl Gpu {
         self.registry.profile
     }
 
+    /// Work was just submitted (a CPU adapter's cores stay awake a while).
+    pub(crate) fn submitted(&self) {
+        if let Some(k) = self.keeper {
+            k.linger();
+        }
+    }
+
+    /// Whether this device keeps a CPU adapter's cores awake while it works.
+    pub fn keeps_cores_awake(&self) -> bool {
+        self.keeper.is_some()
+    }
+
     /// Block until all submitted work is done; surfaces device loss as an error.
     pub fn wait_idle(&self) -> GpuResult<()> {
+        let _awake = self.keeper.map(|k| k.hold());
         self.device
             .poll(wgpu::PollType::wait_indefinitely())
             .map(|_| ())

@@ -1,4 +1,5 @@
 //! The only layer that talks to wgpu: device, tensors, pipelines, kernel launchers.
+pub mod core_keeper;
 pub mod device;
 pub mod error;
 pub mod kernels;

@@ -178,7 +178,9 @@ impl<'g> Recorder<'g> {
     }
 
     pub fn submit(self) -> wgpu::SubmissionIndex {
-        self.gpu.queue.submit([self.encoder.finish()])
+        let index = self.gpu.queue.submit([self.encoder.finish()]);
+        self.gpu.submitted();
+        index
     }
 }
 

@@ -1,0 +1,157 @@
+//! Keeps the cores of a CPU adapter awake while it has work in flight.
+//!
+//! lavapipe runs each dispatch on a pool of worker threads that sleep between dispatches.
+//! In a virtual machine an idle vCPU halts, and waking it again for the next dispatch takes
+//! longer than many of our dispatches run: on the 2-vCPU development VM one worker often did
+//! a whole dispatch alone before the other woke (a 1x576x3072 GEMV took 0.5-0.75 ms instead
+//! of 0.27-0.3, and the CPUs were idle half the time). llama.cpp avoids the same cost by
+//! spin-waiting in its own thread pool between ops.
+//!
+//! While work is in flight (a submit, a wait, and a short linger after either), one thread
+//! per core spins at the lowest scheduling class (`SCHED_IDLE` on Linux): it only ever runs
+//! on a core nothing else wants, and any woken worker preempts it at once, but the core never
+//! halts. Off for GPUs; off where the process has a CPU quota (a cgroup `cpu.max`), where
+//! spinning would spend the quota; `NAVAGENT_KEEP_CORES_AWAKE=0` turns it off, `=1` on.
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Condvar, Mutex, OnceLock};
+use std::time::{Duration, Instant};
+
+/// How long the cores stay awake after the last submit or wait: longer than the host-side
+/// recording between two decode steps (2-4 ms), so the cores do not halt in that gap.
+const LINGER: Duration = Duration::from_millis(20);
+/// Name prefix of the spinning threads (benchmarks leave them out of CPU-time figures).
+pub const THREAD_PREFIX: &str = "core-keeper";
+
+/// Whether keeping cores awake is wanted for a CPU adapter in this process.
+pub fn wanted() -> bool {
+    match std::env::var("NAVAGENT_KEEP_CORES_AWAKE").as_deref() {
+        Ok("0") => false,
+        Ok("1") => true,
+        _ => cfg!(target_os = "linux") && !has_cpu_quota(),
+    }
+}
+
+/// A cgroup v2 CPU quota ("200000 100000"), as opposed to "max": spinning would count against it.
+fn has_cpu_quota() -> bool {
+    std::fs::read_to_string("/sys/fs/cgroup/cpu.max")
+        .map(|s| !s.trim_start().starts_with("max"))
+        .unwrap_or(false)
+}
+
+/// The process-wide keeper (one set of threads however many devices are open).
+pub fn global() -> &'static CoreKeeper {
+    static KEEPER: OnceLock<CoreKeeper> = OnceLock::new();
+    KEEPER.get_or_init(CoreKeeper::new)
+}
+
+pub struct CoreKeeper {
+    epoch: Instant,
+    /// Waits in progress: the cores stay awake throughout.
+    holds: AtomicUsize,
+    /// Nanoseconds after `epoch` until which the cores stay awake.
+    awake_until: AtomicU64,
+    started: OnceLock<()>,
+    lock: Mutex<()>,
+    wake: Condvar,
+}
+
+/// Keeps the cores awake until dropped (and [`LINGER`] after).
+pub struct Hold<'a>(&'a CoreKeeper);
+
+impl Drop for Hold<'_> {
+    fn drop(&mut self) {
+        self.0.linger();
+        self.0.holds.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+impl CoreKeeper {
+    fn new() -> Self {
+        Self {
+            epoch: Instant::now(),
+            holds: AtomicUsize::new(0),
+            awake_until: AtomicU64::new(0),
+            started: OnceLock::new(),
+            lock: Mutex::new(()),
+            wake: Condvar::new(),
+        }
+    }
+
+    fn now_ns(&self) -> u64 {
+        self.epoch.elapsed().as_nanos() as u64
+    }
+
+    fn awake(&self) -> bool {
+        self.holds.load(Ordering::SeqCst) > 0
+            || self.now_ns() < self.awake_until.load(Ordering::SeqCst)
+    }
+
+    /// Work was just submitted: stay awake for a while.
+    pub fn linger(&self) {
+        self.start_threads();
+        let until = self.now_ns() + LINGER.as_nanos() as u64;
+        self.awake_until.fetch_max(until, Ordering::SeqCst);
+        self.notify();
+    }
+
+    /// Stay awake until the returned guard drops (around a blocking wait on the device).
+    pub fn hold(&self) -> Hold<'_> {
+        self.start_threads();
+        self.holds.fetch_add(1, Ordering::SeqCst);
+        self.notify();
+        Hold(self)
+    }
+
+    fn notify(&self) {
+        let _guard = self.lock.lock().unwrap_or_else(|e| e.into_inner());
+        self.wake.notify_all();
+    }
+
+    fn start_threads(&self) {
+        self.started.get_or_init(|| {
+            let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+            for i in 0..cores {
+                let spawned = std::thread::Builder::new()
+                    .name(format!("{THREAD_PREFIX}-{i}"))
+                    .spawn(|| global().spin_forever());
+                if spawned.is_err() {
+                    break;
+                }
+            }
+        });
+    }
+
+    fn spin_forever(&self) {
+        if !lowest_priority() {
+            return;
+        }
+        loop {
+            while self.awake() {
+                for _ in 0..256 {
+                    std::hint::spin_loop();
+                }
+            }
+            let mut guard = self.lock.lock().unwrap_or_else(|e| e.into_inner());
+            while !self.awake() {
+                guard = self
+                    .wake
+                    .wait_timeout(guard, Duration::from_secs(1))
+                    .unwrap_or_else(|e| e.into_inner())
+                    .0;
+            }
+        }
+    }
+}
+
+/// Move the calling thread to `SCHED_IDLE`; false (the thread should not spin) if that fails.
+#[cfg(target_os = "linux")]
+fn lowest_priority() -> bool {
+    let param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: pid 0 is the calling thread; `param` is a valid sched_param.
+    unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) == 0 }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn lowest_priority() -> bool {
+    false
+}
