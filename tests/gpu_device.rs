@@ -176,3 +176,36 @@ fn main(@builtin(global_invocation_id) id: vec3<u32>) {
     assert_eq!(run("times 3", 3.0), vec![3.0, -6.0, 9.0, 1.5, 12.0]);
     assert_eq!(builds.get(), 2);
 }
+
+#[test]
+fn a_flushed_recorder_keeps_the_order_of_dependent_dispatches() {
+    use navagent_gpu::gpu::kernels::elementwise::add;
+    use navagent_gpu::gpu::Recorder;
+    let gpu = common::gpu_with(Variant::Register);
+    let a = common::random(11, 1000);
+    let b = common::random(12, 1000);
+    let ta = Tensor::from_f32(&gpu, &[1000], &a).unwrap();
+    let tb = Tensor::from_f32(&gpu, &[1000], &b).unwrap();
+    let mut rec = Recorder::new(&gpu);
+    // Each sum reads the one before it; flushes fall between them.
+    let mut acc = add(&mut rec, &ta, &tb).unwrap();
+    for i in 0..6 {
+        if i % 2 == 0 {
+            rec.flush();
+        }
+        acc = add(&mut rec, &acc, &tb).unwrap();
+    }
+    assert_eq!(rec.dispatch_count(), 7);
+    rec.submit();
+    let want: Vec<f64> = a
+        .iter()
+        .zip(&b)
+        .map(|(&x, &y)| x as f64 + 7.0 * y as f64)
+        .collect();
+    common::assert_close(
+        "a + 7 b over flushes",
+        &acc.read_f32(&gpu).unwrap(),
+        &want,
+        1e-6,
+    );
+}

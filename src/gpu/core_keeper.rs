@@ -56,9 +56,9 @@ pub struct CoreKeeper {
 }
 
 /// Keeps the cores awake until dropped (and [`LINGER`] after).
-pub struct Hold<'a>(&'a CoreKeeper);
+pub struct Hold(&'static CoreKeeper);
 
-impl Drop for Hold<'_> {
+impl Drop for Hold {
     fn drop(&mut self) {
         self.0.linger();
         self.0.holds.fetch_sub(1, Ordering::SeqCst);
@@ -87,7 +87,7 @@ impl CoreKeeper {
     }
 
     /// Work was just submitted: stay awake for a while.
-    pub fn linger(&self) {
+    pub fn linger(&'static self) {
         self.start_threads();
         let until = self.now_ns() + LINGER.as_nanos() as u64;
         self.awake_until.fetch_max(until, Ordering::SeqCst);
@@ -95,7 +95,7 @@ impl CoreKeeper {
     }
 
     /// Stay awake until the returned guard drops (around a blocking wait on the device).
-    pub fn hold(&self) -> Hold<'_> {
+    pub fn hold(&'static self) -> Hold {
         self.start_threads();
         self.holds.fetch_add(1, Ordering::SeqCst);
         self.notify();
@@ -107,13 +107,13 @@ impl CoreKeeper {
         self.wake.notify_all();
     }
 
-    fn start_threads(&self) {
+    fn start_threads(&'static self) {
         self.started.get_or_init(|| {
             let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
             for i in 0..cores {
                 let spawned = std::thread::Builder::new()
                     .name(format!("{THREAD_PREFIX}-{i}"))
-                    .spawn(|| global().spin_forever());
+                    .spawn(move || self.spin_forever());
                 if spawned.is_err() {
                     break;
                 }
@@ -154,4 +154,52 @@ fn lowest_priority() -> bool {
 #[cfg(not(target_os = "linux"))]
 fn lowest_priority() -> bool {
     false
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn awake_while_held_and_for_the_linger_after() {
+        let k: &'static CoreKeeper = Box::leak(Box::new(CoreKeeper::new()));
+        assert!(!k.awake());
+        {
+            let _h = k.hold();
+            std::thread::sleep(LINGER + Duration::from_millis(5));
+            assert!(k.awake(), "a hold outlasts the linger");
+        }
+        assert!(k.awake(), "the linger starts when the hold drops");
+        std::thread::sleep(LINGER + Duration::from_millis(5));
+        assert!(!k.awake());
+    }
+
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn spinning_threads_run_at_idle_priority() {
+        global().linger();
+        std::thread::sleep(Duration::from_millis(50));
+        let mut policies = Vec::new();
+        for task in std::fs::read_dir("/proc/self/task").unwrap().flatten() {
+            let comm = std::fs::read_to_string(task.path().join("comm")).unwrap_or_default();
+            if comm.starts_with(THREAD_PREFIX) {
+                let stat = std::fs::read_to_string(task.path().join("stat")).unwrap();
+                // Field 41 (policy), counted after the parenthesised command name.
+                let after = stat.rsplit(')').next().unwrap();
+                let policy: i32 = after.split_whitespace().nth(38).unwrap().parse().unwrap();
+                policies.push(policy);
+            }
+        }
+        // The global keeper's threads, and those of any other test's keeper.
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        assert!(
+            policies.len() >= cores,
+            "{} spinning threads for {cores} cores",
+            policies.len()
+        );
+        assert!(
+            policies.iter().all(|&p| p == libc::SCHED_IDLE),
+            "policies {policies:?}"
+        );
+    }
 }

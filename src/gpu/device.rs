@@ -2,8 +2,8 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
-use super::error::{GpuError, GpuResult};
 use super::core_keeper::{self, CoreKeeper};
+use super::error::{GpuError, GpuResult};
 use super::pipelines::PipelineCache;
 use super::registry::{AdapterProfile, KernelRegistry};
 

@@ -177,6 +177,15 @@ impl<'g> Recorder<'g> {
         )
     }
 
+    /// Submit what is recorded so far and go on recording into a fresh encoder: the device
+    /// starts on the first part of a step while the host records the rest.
+    pub fn flush(&mut self) {
+        let fresh = Recorder::new(self.gpu);
+        let dispatches = self.dispatches;
+        std::mem::replace(self, fresh).submit();
+        self.dispatches = dispatches;
+    }
+
     pub fn submit(self) -> wgpu::SubmissionIndex {
         let index = self.gpu.queue.submit([self.encoder.finish()]);
         self.gpu.submitted();

@@ -46,6 +46,11 @@ use crate::model::loaders::gguf::{dequantize_ggml, GgmlType, GgufFile};
 use crate::model::loaders::safetensors::SafetensorsFiles;
 use crate::model::tokenizer::TextTokenizer;
 
+/// Layers recorded per submission in `forward`: the device runs the first layers while the
+/// host records the rest (recording a SmolLM2 decode step takes 2-3 ms of host time). Every 5
+/// of 30 layers gave 3-25 % more decode tokens/s on lavapipe than one submission per step.
+const LAYERS_PER_SUBMIT: usize = 5;
+
 /// How to load: LoRA adapters by name (directories in PEFT's layout), merged or not.
 #[derive(Clone, Debug, Default)]
 pub struct LoadOptions {
@@ -551,6 +556,9 @@ impl Llama {
                 ll.and_then(|a| a.down.as_ref()),
                 Some(&x),
             )?;
+            if (l + 1) % LAYERS_PER_SUBMIT == 0 {
+                rec.flush();
+            }
         }
         cache.lens = new_lens;
         // Only the rows whose logits are wanted go through the final norm and LM head.
