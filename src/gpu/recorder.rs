@@ -1,6 +1,9 @@
 //! Records many dispatches into one command encoder and submits them together: a model step
-//! is one submission, not a submit-and-wait per op.
-use wgpu::util::DeviceExt;
+//! is one submission, not a submit-and-wait per op. Consecutive dispatches share one compute
+//! pass, and their parameters one uniform buffer (at aligned offsets): a pass and a buffer per
+//! dispatch cost wgpu more host time than the recording itself (usage scopes sized by every
+//! buffer the device holds, an allocation per buffer).
+use std::num::NonZeroU64;
 
 use super::device::Gpu;
 use super::error::{shape_error, GpuResult};
@@ -15,8 +18,66 @@ pub enum Binding<'a> {
 
 pub struct Recorder<'g> {
     gpu: &'g Gpu,
+    /// The open compute pass; ended before any copy and before submitting.
+    pass: Option<wgpu::ComputePass<'static>>,
     encoder: wgpu::CommandEncoder,
+    params: ParamArena,
     dispatches: usize,
+}
+
+/// Bytes of each uniform buffer the parameters of a recorder's dispatches are packed into.
+const PARAM_ARENA_BYTES: u64 = 64 << 10;
+
+/// Dispatch parameters packed into shared uniform buffers; the bytes are written by the queue
+/// just before the recorder's commands are submitted (each buffer serves one submission).
+struct ParamArena {
+    align: u64,
+    filled: Vec<(wgpu::Buffer, Vec<u8>)>,
+    current: Option<(wgpu::Buffer, Vec<u8>)>,
+}
+
+impl ParamArena {
+    fn new(gpu: &Gpu) -> Self {
+        Self {
+            align: (gpu.limits.min_uniform_buffer_offset_alignment as u64).max(16),
+            filled: Vec::new(),
+            current: None,
+        }
+    }
+
+    /// Place `bytes` (a multiple of 16 long); returns the buffer and offset it will be at.
+    fn push(&mut self, gpu: &Gpu, bytes: &[u8]) -> (wgpu::Buffer, u64) {
+        let len = bytes.len() as u64;
+        let capacity = PARAM_ARENA_BYTES.max(len);
+        let fits = |c: &(wgpu::Buffer, Vec<u8>)| {
+            (c.1.len() as u64).next_multiple_of(self.align) + len <= c.0.size()
+        };
+        if !self.current.as_ref().is_some_and(fits) {
+            let buffer = gpu.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("params"),
+                size: capacity,
+                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            });
+            if let Some(full) = self.current.replace((buffer, Vec::new())) {
+                self.filled.push(full);
+            }
+        }
+        let (buffer, data) = self.current.as_mut().expect("arena buffer just ensured");
+        let offset = (data.len() as u64).next_multiple_of(self.align);
+        data.resize(offset as usize, 0);
+        data.extend_from_slice(bytes);
+        (buffer.clone(), offset)
+    }
+
+    /// Queue the writes of every buffer's bytes (they land before the next submission).
+    fn write(self, queue: &wgpu::Queue) {
+        for (buffer, data) in self.filled.iter().chain(&self.current) {
+            if !data.is_empty() {
+                queue.write_buffer(buffer, 0, data);
+            }
+        }
+    }
 }
 
 impl<'g> Recorder<'g> {
@@ -28,9 +89,17 @@ impl<'g> Recorder<'g> {
             });
         Self {
             gpu,
+            pass: None,
             encoder,
+            params: ParamArena::new(gpu),
             dispatches: 0,
         }
+    }
+
+    /// The encoder for a copy: the open compute pass (if any) ends first.
+    fn encoder(&mut self) -> &mut wgpu::CommandEncoder {
+        self.pass = None;
+        &mut self.encoder
     }
 
     pub fn gpu(&self) -> &'g Gpu {
@@ -103,17 +172,14 @@ impl<'g> Recorder<'g> {
         // Uniform bindings are read in 16-byte rows; pad so a short struct is still valid.
         let mut bytes = bytemuck::bytes_of(params).to_vec();
         bytes.resize(bytes.len().div_ceil(16).max(1) * 16, 0);
-        let uniform = self
-            .gpu
-            .device
-            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some("params"),
-                contents: &bytes,
-                usage: wgpu::BufferUsages::UNIFORM,
-            });
+        let (uniform, offset) = self.params.push(self.gpu, &bytes);
         let mut entries = vec![wgpu::BindGroupEntry {
             binding: 0,
-            resource: uniform.as_entire_binding(),
+            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                buffer: &uniform,
+                offset,
+                size: NonZeroU64::new(bytes.len() as u64),
+            }),
         }];
         for (i, t) in tensors.iter().enumerate() {
             entries.push(wgpu::BindGroupEntry {
@@ -132,16 +198,18 @@ impl<'g> Recorder<'g> {
                 layout: &compiled.layout,
                 entries: &entries,
             });
-        let mut pass = self
-            .encoder
-            .begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some(spec.entry),
-                timestamp_writes: None,
-            });
+        let encoder = &mut self.encoder;
+        let pass = self.pass.get_or_insert_with(|| {
+            encoder
+                .begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some("dispatches"),
+                    timestamp_writes: None,
+                })
+                .forget_lifetime()
+        });
         pass.set_pipeline(&compiled.pipeline);
         pass.set_bind_group(0, &bind_group, &[]);
         pass.dispatch_workgroups(workgroups[0], workgroups[1], workgroups[2]);
-        drop(pass);
         self.dispatches += 1;
         Ok(())
     }
@@ -159,8 +227,13 @@ impl<'g> Recorder<'g> {
             dst.weight_texture().is_none(),
             "copy into {dst:?}, a read-only weight with a texture copy"
         );
-        self.encoder
-            .copy_buffer_to_buffer(&src.buffer, src_offset, &dst.buffer, dst_offset, bytes);
+        self.encoder().copy_buffer_to_buffer(
+            &src.buffer,
+            src_offset,
+            &dst.buffer,
+            dst_offset,
+            bytes,
+        );
     }
 
     /// A texture copy of `t` (see gpu::weight_texture), recorded before the dispatches that
@@ -170,7 +243,7 @@ impl<'g> Recorder<'g> {
         let bytes = t.dtype().storage_bytes(t.numel());
         super::weight_texture::record_texture_copy(
             self.gpu,
-            &mut self.encoder,
+            self.encoder(),
             &t.buffer,
             bytes,
             "activation texture",
@@ -186,7 +259,9 @@ impl<'g> Recorder<'g> {
         self.dispatches = dispatches;
     }
 
-    pub fn submit(self) -> wgpu::SubmissionIndex {
+    pub fn submit(mut self) -> wgpu::SubmissionIndex {
+        self.pass = None;
+        self.params.write(&self.gpu.queue);
         let index = self.gpu.queue.submit([self.encoder.finish()]);
         self.gpu.submitted();
         index
