@@ -18,10 +18,14 @@ use crate::gpu::{grid_1d, Access, Binding, DType, Defines, KernelSpec, Recorder,
 
 const SOURCE: &str = include_str!("../../../shaders/qmatmul.wgsl");
 const KERNEL: &str = "qmatmul";
-/// Output columns (rows of W) per invocation: 8 shares each x load among 8 weight rows. On
-/// lavapipe 8 beat 4 for one row (decode) and for 8 rows by 25-40% of CPU time, despite the
-/// register spills of 8 · ROWS accumulators (measured with 8 rows of x in the batch-8 step).
+/// Output columns (rows of W) per invocation for one row of x (decode): 8 shares each x load
+/// among 8 weight rows, which beat 4 on lavapipe.
 const COLS: usize = 8;
+/// Output columns per invocation for 8 rows of x (prefill, batched decode). With 8 columns the
+/// 8 x 8 block dot products spill most of their operands; 4 columns made 128x576x1536 Q4_1
+/// 1.5x faster on lavapipe (6.2-7.4 vs 9.4-12.8 ms), 8 rows of x about the same. (Before
+/// storage-texture weight reads, 8 had won here too.)
+const COLS_MULTI_ROW: usize = 4;
 /// Invocations per workgroup (the shader's WG): small, so even a 576-wide decode GEMV spreads
 /// over several workgroups and both cores of a small CPU adapter.
 const WG: usize = 16;
@@ -434,6 +438,7 @@ pub fn qmatmul(
         2..=4 => 4,
         _ => 8,
     };
+    let cols = if rows == 8 { COLS_MULTI_ROW } else { COLS };
     let params = QMatmulParams {
         m: m as u32,
         n: n as u32,
@@ -474,7 +479,7 @@ pub fn qmatmul(
     let build = || {
         let mut defines = vec![
             ("ROWS", rows.to_string()),
-            ("COLS", COLS.to_string()),
+            ("COLS", cols.to_string()),
             ("ROPE_ANGLE", super::ROPE_ANGLE_WGSL.to_string()),
             ("ACTIVATIONS", ACTIVATIONS_WGSL.to_string()),
         ];
@@ -482,7 +487,7 @@ pub fn qmatmul(
         defines.extend(unrolled(
             dtype,
             rows,
-            COLS,
+            cols,
             fuse_norm,
             scales_vec4,
             subgroup,
@@ -539,7 +544,7 @@ pub fn qmatmul(
     let norm_w = opts.norm.map_or(x, |(g, _)| g);
     let bias = opts.bias.unwrap_or(x);
     let groups = [
-        u32_of(n.div_ceil(WG * COLS), KERNEL, "column groups")?,
+        u32_of(n.div_ceil(WG * cols), KERNEL, "column groups")?,
         u32_of(m.div_ceil(rows), KERNEL, "row groups")?,
         1,
     ];
