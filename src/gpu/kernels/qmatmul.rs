@@ -23,8 +23,8 @@ const KERNEL: &str = "qmatmul";
 const COLS: usize = 8;
 /// Output columns per invocation for 8 rows of x (prefill, batched decode). With 8 columns the
 /// 8 x 8 block dot products spill most of their operands; 4 columns made 128x576x1536 Q4_1
-/// 1.5x faster on lavapipe (6.2-7.4 vs 9.4-12.8 ms), 8 rows of x about the same. (Before
-/// storage-texture weight reads, 8 had won here too.)
+/// 1.15-1.5x faster on lavapipe (depending on the host's phase) and the batch-8 decode step
+/// 1.35-1.7x. (Before storage-texture weight reads, 8 had won here too.)
 const COLS_MULTI_ROW: usize = 4;
 /// Invocations per workgroup (the shader's WG): small, so even a 576-wide decode GEMV spreads
 /// over several workgroups and both cores of a small CPU adapter.
