@@ -62,6 +62,8 @@ fn reference(x: &[f32], w: &[f64], m: usize, n: usize, k: usize) -> Vec<f64> {
 fn quantized_products_match_host_dequantization() {
     // n not a multiple of the 8 columns an invocation owns and m not a multiple of the row tile
     // exercise the edges; n = 302 (not a multiple of 4) takes the one-scale-per-load path.
+    // One-row products of n = 300 take 4 columns per invocation, of n = 1100 eight: on one
+    // device, so their pipelines must not be mistaken for each other.
     let k = 160;
     for variant in VARIANTS {
         let gpu = gpu_with(variant);
@@ -69,7 +71,11 @@ fn quantized_products_match_host_dequantization() {
             .into_iter()
             .enumerate()
         {
-            for (n, ms) in [(300, &[1, 3, 8, 13, 37][..]), (302, &[1, 5, 48][..])] {
+            for (n, ms) in [
+                (300, &[1, 3, 8, 13, 37][..]),
+                (302, &[1, 5, 48][..]),
+                (1100, &[1, 9][..]),
+            ] {
                 let (bytes, w) = random_blocks(ty, n, k, 10 + ti as u64 + n as u64);
                 let wt = Tensor::from_ggml_blocks(&gpu, &[n, k], ty, &bytes)
                     .unwrap()

@@ -26,6 +26,11 @@ const COLS: usize = 8;
 /// 1.15-1.5x faster on lavapipe (depending on the host's phase) and the batch-8 decode step
 /// 1.35-1.7x. (Before storage-texture weight reads, 8 had won here too.)
 const COLS_MULTI_ROW: usize = 4;
+/// A one-row GEMV that 8 columns per invocation would spread over fewer workgroups than this
+/// takes 4 columns instead, so its workgroups share out more evenly over the cores: SmolLM2's
+/// down projection (1x1536x576, 5 workgroups with 8 columns) ran 1.25x faster on lavapipe;
+/// the 576-wide O projection, with a short k, did not change.
+const FEW_WORKGROUPS: usize = 8;
 /// Invocations per workgroup (the shader's WG): small, so even a 576-wide decode GEMV spreads
 /// over several workgroups and both cores of a small CPU adapter.
 const WG: usize = 16;
@@ -438,7 +443,11 @@ pub fn qmatmul(
         2..=4 => 4,
         _ => 8,
     };
-    let cols = if rows == 8 { COLS_MULTI_ROW } else { COLS };
+    let cols = if rows == 8 || (rows == 1 && n.div_ceil(WG * COLS) < FEW_WORKGROUPS) {
+        COLS_MULTI_ROW
+    } else {
+        COLS
+    };
     let params = QMatmulParams {
         m: m as u32,
         n: n as u32,
@@ -504,8 +513,8 @@ pub fn qmatmul(
         defines
     };
     let key = format!(
-        "{dtype:?} rows {rows} norm {fuse_norm} scales_vec4 {scales_vec4} subgroup {subgroup} \
-         rope {rope} texture {} x_texture {x_tex}",
+        "{dtype:?} rows {rows} cols {cols} norm {fuse_norm} scales_vec4 {scales_vec4} \
+         subgroup {subgroup} rope {rope} texture {} x_texture {x_tex}",
         w_texture.is_some()
     );
     let mut bindings = vec![
