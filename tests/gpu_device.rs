@@ -182,30 +182,53 @@ fn a_flushed_recorder_keeps_the_order_of_dependent_dispatches() {
     use navagent_gpu::gpu::kernels::elementwise::add;
     use navagent_gpu::gpu::Recorder;
     let gpu = common::gpu_with(Variant::Register);
-    let a = common::random(11, 1000);
-    let b = common::random(12, 1000);
-    let ta = Tensor::from_f32(&gpu, &[1000], &a).unwrap();
-    let tb = Tensor::from_f32(&gpu, &[1000], &b).unwrap();
+    // Two chains of sums, 1000 and 600 long, interleaved: each sum reads the one before it,
+    // flushes fall between them, neighbouring dispatches have different parameters, and the
+    // 1500 dispatches fill more than one of the recorder's parameter buffers.
+    let chains: Vec<(Vec<f32>, Vec<f32>)> = [1000, 600]
+        .iter()
+        .enumerate()
+        .map(|(i, &n)| {
+            (
+                common::random(11 + i as u64, n),
+                common::random(21 + i as u64, n),
+            )
+        })
+        .collect();
+    let tensors: Vec<(Tensor, Tensor)> = chains
+        .iter()
+        .map(|(a, b)| {
+            let n = a.len();
+            (
+                Tensor::from_f32(&gpu, &[n], a).unwrap(),
+                Tensor::from_f32(&gpu, &[n], b).unwrap(),
+            )
+        })
+        .collect();
     let mut rec = Recorder::new(&gpu);
-    // Each sum reads the one before it; flushes fall between them.
-    let mut acc = add(&mut rec, &ta, &tb).unwrap();
-    for i in 0..6 {
-        if i % 2 == 0 {
+    let mut sums: Vec<Tensor> = tensors
+        .iter()
+        .map(|(a, b)| add(&mut rec, a, b).unwrap())
+        .collect();
+    let steps = 749;
+    for i in 0..steps {
+        if i % 200 == 0 {
             rec.flush();
         }
-        acc = add(&mut rec, &acc, &tb).unwrap();
+        for (sum, (_, b)) in sums.iter_mut().zip(&tensors) {
+            *sum = add(&mut rec, sum, b).unwrap();
+        }
     }
-    assert_eq!(rec.dispatch_count(), 7);
+    assert_eq!(rec.dispatch_count(), 2 * (steps + 1));
     rec.submit();
-    let want: Vec<f64> = a
-        .iter()
-        .zip(&b)
-        .map(|(&x, &y)| x as f64 + 7.0 * y as f64)
-        .collect();
-    common::assert_close(
-        "a + 7 b over flushes",
-        &acc.read_f32(&gpu).unwrap(),
-        &want,
-        1e-6,
-    );
+    for ((a, b), sum) in chains.iter().zip(&sums) {
+        // The same f32 additions in order on the host (each correctly rounded, as on the device).
+        let want: Vec<f64> = a
+            .iter()
+            .zip(b)
+            .map(|(&x, &y)| (0..=steps).fold(x, |acc, _| acc + y) as f64)
+            .collect();
+        let what = format!("{} sums of {} values over flushes", steps + 1, a.len());
+        common::assert_close(&what, &sum.read_f32(&gpu).unwrap(), &want, 1e-7);
+    }
 }

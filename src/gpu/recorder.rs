@@ -32,39 +32,36 @@ const PARAM_ARENA_BYTES: u64 = 64 << 10;
 /// just before the recorder's commands are submitted (each buffer serves one submission).
 struct ParamArena {
     align: u64,
-    filled: Vec<(wgpu::Buffer, Vec<u8>)>,
-    current: Option<(wgpu::Buffer, Vec<u8>)>,
+    /// Each buffer with the bytes it will hold; the last one is being filled.
+    buffers: Vec<(wgpu::Buffer, Vec<u8>)>,
 }
 
 impl ParamArena {
     fn new(gpu: &Gpu) -> Self {
         Self {
             align: (gpu.limits.min_uniform_buffer_offset_alignment as u64).max(16),
-            filled: Vec::new(),
-            current: None,
+            buffers: Vec::new(),
         }
     }
 
     /// Place `bytes` (a multiple of 16 long); returns the buffer and offset it will be at.
     fn push(&mut self, gpu: &Gpu, bytes: &[u8]) -> (wgpu::Buffer, u64) {
         let len = bytes.len() as u64;
-        let capacity = PARAM_ARENA_BYTES.max(len);
-        let fits = |c: &(wgpu::Buffer, Vec<u8>)| {
-            (c.1.len() as u64).next_multiple_of(self.align) + len <= c.0.size()
+        let align = self.align;
+        let fits = |(buffer, data): &(wgpu::Buffer, Vec<u8>)| {
+            (data.len() as u64).next_multiple_of(align) + len <= buffer.size()
         };
-        if !self.current.as_ref().is_some_and(fits) {
+        if !self.buffers.last().is_some_and(fits) {
             let buffer = gpu.device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some("params"),
-                size: capacity,
+                size: PARAM_ARENA_BYTES.max(len),
                 usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
                 mapped_at_creation: false,
             });
-            if let Some(full) = self.current.replace((buffer, Vec::new())) {
-                self.filled.push(full);
-            }
+            self.buffers.push((buffer, Vec::new()));
         }
-        let (buffer, data) = self.current.as_mut().expect("arena buffer just ensured");
-        let offset = (data.len() as u64).next_multiple_of(self.align);
+        let (buffer, data) = self.buffers.last_mut().expect("arena buffer just ensured");
+        let offset = (data.len() as u64).next_multiple_of(align);
         data.resize(offset as usize, 0);
         data.extend_from_slice(bytes);
         (buffer.clone(), offset)
@@ -72,10 +69,8 @@ impl ParamArena {
 
     /// Queue the writes of every buffer's bytes (they land before the next submission).
     fn write(self, queue: &wgpu::Queue) {
-        for (buffer, data) in self.filled.iter().chain(&self.current) {
-            if !data.is_empty() {
-                queue.write_buffer(buffer, 0, data);
-            }
+        for (buffer, data) in &self.buffers {
+            queue.write_buffer(buffer, 0, data);
         }
     }
 }
