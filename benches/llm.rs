@@ -12,7 +12,6 @@ use navagent_gpu::model::llama::{GenerateOptions, Llama, LoadOptions, LogitRows,
 const PROMPT_TOKENS: usize = 344;
 const DECODE_STEPS: usize = 32;
 
-/// User + system CPU seconds of this process (all of lavapipe's threads).
 /// CPU seconds of this process's threads so far, leaving out gpu::core_keeper's spinning
 /// threads (they only use cores the device's workers leave idle).
 fn cpu_secs() -> f64 {

@@ -11,7 +11,8 @@
 // fetches with one vector gather instead of a loop over the lanes. x is read through xload(i)
 // the same way: on CPU adapters from a texture copy made just before the dispatch.
 //
-// One invocation owns COLS (8) consecutive rows of W (output columns)
+// One invocation owns COLS (8, or 4 for 8 rows of x and for narrow one-row products; see the
+// launcher) consecutive rows of W (output columns)
 // and ROWS rows of x. Per block it issues COLS·(QV + 1) weight loads and ROWS·8 vec4 loads of
 // x, all 16 bytes wide; on
 // lavapipe the cost follows load instructions, so a block is read once per invocation and
