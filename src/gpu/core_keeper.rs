@@ -169,7 +169,12 @@ mod tests {
             std::thread::sleep(LINGER + Duration::from_millis(5));
             assert!(k.awake(), "a hold outlasts the linger");
         }
-        assert!(k.awake(), "the linger starts when the hold drops");
+        let dropped = Instant::now();
+        let awake = k.awake();
+        // Only checkable if this thread was not descheduled for the whole linger.
+        if dropped.elapsed() < LINGER {
+            assert!(awake, "the linger starts when the hold drops");
+        }
         std::thread::sleep(LINGER + Duration::from_millis(5));
         assert!(!k.awake());
     }
@@ -177,29 +182,39 @@ mod tests {
     #[cfg(target_os = "linux")]
     #[test]
     fn spinning_threads_run_at_idle_priority() {
-        global().linger();
-        std::thread::sleep(Duration::from_millis(50));
-        let mut policies = Vec::new();
-        for task in std::fs::read_dir("/proc/self/task").unwrap().flatten() {
-            let comm = std::fs::read_to_string(task.path().join("comm")).unwrap_or_default();
-            if comm.starts_with(THREAD_PREFIX) {
-                let stat = std::fs::read_to_string(task.path().join("stat")).unwrap();
-                // Field 41 (policy), counted after the parenthesised command name.
-                let after = stat.rsplit(')').next().unwrap();
-                let policy: i32 = after.split_whitespace().nth(38).unwrap().parse().unwrap();
-                policies.push(policy);
+        let policies = || {
+            let mut policies = Vec::new();
+            for task in std::fs::read_dir("/proc/self/task").unwrap().flatten() {
+                let comm = std::fs::read_to_string(task.path().join("comm")).unwrap_or_default();
+                if comm.starts_with(THREAD_PREFIX) {
+                    let stat = std::fs::read_to_string(task.path().join("stat")).unwrap();
+                    // Field 41 (policy), counted after the parenthesised command name.
+                    let after = stat.rsplit(')').next().unwrap();
+                    policies.push(after.split_whitespace().nth(38).unwrap().parse().unwrap());
+                }
             }
-        }
-        // The global keeper's threads, and those of any other test's keeper.
+            policies
+        };
+        global().linger();
+        // The global keeper's threads, and those of any other test's keeper; a thread sets its
+        // policy when it starts, so give a loaded machine time.
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let started = Instant::now();
+        let mut seen: Vec<i32> = policies();
+        while (seen.len() < cores || seen.iter().any(|&p| p != libc::SCHED_IDLE))
+            && started.elapsed() < Duration::from_secs(5)
+        {
+            std::thread::sleep(Duration::from_millis(20));
+            seen = policies();
+        }
         assert!(
-            policies.len() >= cores,
+            seen.len() >= cores,
             "{} spinning threads for {cores} cores",
-            policies.len()
+            seen.len()
         );
         assert!(
-            policies.iter().all(|&p| p == libc::SCHED_IDLE),
-            "policies {policies:?}"
+            seen.iter().all(|&p| p == libc::SCHED_IDLE),
+            "policies {seen:?}"
         );
     }
 }
