@@ -1,13 +1,15 @@
-// Scaled dot-product attention with an online (flash-style) softmax: no score matrix is ever
-// stored, each query row keeps a running max m, a running sum l and a rescaled accumulator.
+// Scaled dot-product attention. Most entry points use an online (flash-style) softmax: no
+// score matrix is stored, each query row keeps a running max m, a running sum l and a
+// rescaled accumulator; the few-rows pair (attention_scores, attention_weigh) stores one row
+// of scores per (query row, head), which is small when query rows are few.
 //   attention_register  – CPU adapters: one invocation per (sequence, query row, head) loops
 //                         over its keys with vec4 loads of head_dim, no workgroup memory.
 //   attention_subgroup  – CPU adapters with 8-lane subgroups, prefill (8+ query rows per
 //                         sequence): lanes of one head share k/v loads (shaders/attention_subgroup.wgsl,
 //                         pasted in at the end).
-//   attention_split     – CPU adapters, few query rows (decode): keys split into chunks over
-//                         the cores, each KV head's keys read once for all its query heads,
-//                         then combined (shaders/attention_split.wgsl, pasted in at the end).
+//   attention_scores,   – CPU adapters, few query rows (decode): scores of every key, each
+//   attention_weigh       KV head's keys read once for all its query heads, then their
+//                         softmax-weighted sum of v (shaders/attention_scores.wgsl, pasted in).
 //   attention_workgroup – GPUs: one 64-thread workgroup per (sequence, query row, head); each
 //                         tile of 64 keys is scored one key per thread, then every thread
 //                         accumulates its own output dims over the tile.
@@ -22,21 +24,19 @@
 struct Params {
     batch: u32, q_len: u32, n_heads: u32, n_kv_heads: u32,
     kv_cap: u32, causal: u32, has_seq: u32, write_lse: u32,
-    scale: f32, group: u32, packed: u32, chunk: u32,
+    scale: f32, group: u32, packed: u32, score_stride: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> q: array<f32>;
-@group(0) @binding(2) var<storage, read> k: array<f32>;
-@group(0) @binding(3) var<storage, read> v: array<f32>;
 @group(0) @binding(4) var<storage, read> seq: array<u32>;
 @group(0) @binding(5) var<storage, read_write> out: array<f32>;
 @group(0) @binding(6) var<storage, read_write> lse: array<f32>;
 @group(0) @binding(7) var<storage, read> row_seq: array<u32>;
-// The vec4 loads of the register variant read the same buffers (head_dim a multiple of 4).
+// The vec4 loads of the register variants read the same buffer (head_dim a multiple of 4).
 @group(0) @binding(1) var<storage, read> q4: array<vec4<f32>>;
-@group(0) @binding(2) var<storage, read> k4: array<vec4<f32>>;
-@group(0) @binding(3) var<storage, read> v4: array<vec4<f32>>;
+// k and v (bindings 2 and 3: storage buffers, or texel tensors on CPU adapters) come with the
+// load helpers below.
 
 // Head dim, and the number of vec4 (register) or 64-wide (workgroup) chunks it takes.
 const D: u32 = {{HEAD_DIM}}u;
@@ -78,7 +78,8 @@ fn finish_lse(row: u32, m: f32, l: f32) {
 }
 
 // load_q4 / load_k4 / load_v4(base, c): dims 4c..4c+3 of the row starting at element `base`,
-// zero past D (vec4 loads when D % 4 == 0, else guarded scalar loads).
+// zero past D (vec4 loads when D % 4 == 0, else guarded scalar loads); load_k1 / load_v1(e):
+// element e.
 {{LOAD_FNS}}
 
 // One key of the online softmax: fold score s into the running max m and sum l, rescaling
@@ -189,7 +190,7 @@ fn attention_workgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workg
             let kb = kv_base + j * kv_stride;
             var dot_qk = 0.0;
             for (var d = 0u; d < D; d = d + 1u) {
-                dot_qk = fma(q_sh[d], k[kb + d], dot_qk);
+                dot_qk = fma(q_sh[d], load_k1(kb + d), dot_qk);
             }
             s = dot_qk;
         }
@@ -219,7 +220,7 @@ fn attention_workgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workg
             if (d < D) {
                 var sum = 0.0;
                 for (var jj = 0u; jj < count; jj = jj + 1u) {
-                    sum = fma(p_sh[jj], v[kv_base + (t0 + jj) * kv_stride + d], sum);
+                    sum = fma(p_sh[jj], load_v1(kv_base + (t0 + jj) * kv_stride + d), sum);
                 }
                 acc[c] = acc[c] * corr + sum;
             }
@@ -246,4 +247,4 @@ fn attention_workgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workg
 }
 
 {{SUBGROUP_ENTRY}}
-{{SPLIT_ENTRY}}
+{{SCORES_ENTRY}}

@@ -129,6 +129,8 @@ fn finish(row: u32, c0: u32, acc_in: vec4<f32>, ss: f32) {
     }
 }
 
+{{ROPE_ANGLE}}
+
 {{ROPE_FINISH}}
 
 @compute @workgroup_size(WG, 1, 1)
@@ -142,74 +144,4 @@ fn qmatmul(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) 
         {{BLOCK_BODY}}
     }
     {{FINISH}}
-}
-
-// ---------------------------------------------------------------------------------------
-// qkv_rope_scatter: the LLaMA attention glue after one fused QKV projection. qkv is
-// [rows, (H + 2 KV) · D] (q heads, then k heads, then v heads per row), the new rows of all
-// sequences back to back; row_seq[r] = (sequence b, index i among b's new rows). Writes q with
-// RoPE to q_out [rows, H, D], and k with RoPE and v into the KV cache [batch, max_len, KV, D]
-// at row old_len + i (seq[b] = (kv_len, old_len), the tensor attention reads next).
-// Angles as shaders/rope.wgsl: pos · theta^(-2i / D), range-reduced before sin/cos.
-// One invocation per (row, head, pair).
-struct RopeParams {
-    total: u32, _pad: u32, n_heads: u32, n_kv: u32,
-    head_dim: u32, max_len: u32, half_split: u32, log2_theta: f32,
-}
-
-@group(0) @binding(0) var<uniform> rp: RopeParams;
-@group(0) @binding(1) var<storage, read> qkv: array<f32>;
-@group(0) @binding(2) var<storage, read> seq: array<u32>;
-@group(0) @binding(3) var<storage, read_write> q_out: array<f32>;
-@group(0) @binding(4) var<storage, read_write> k_cache: array<f32>;
-@group(0) @binding(5) var<storage, read_write> v_cache: array<f32>;
-@group(0) @binding(6) var<storage, read> row_seq: array<u32>;
-
-{{ROPE_ANGLE}}
-
-@compute @workgroup_size(64, 1, 1)
-fn qkv_rope_scatter(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
-                    @builtin(local_invocation_id) lid: vec3<u32>) {
-    let id = (wid.x + wid.y * nwg.x) * 64u + lid.x;
-    if (id >= rp.total) {
-        return;
-    }
-    let d = rp.head_dim;
-    let pairs = d / 2u;
-    let heads = rp.n_heads + 2u * rp.n_kv;
-    let i = id % pairs;
-    let head = (id / pairs) % heads;
-    let row = id / (pairs * heads);
-    let b = row_seq[2u * row];
-    let ti = row_seq[2u * row + 1u];
-    let old_len = seq[2u * b + 1u];
-    var ia = 2u * i;
-    var ib = ia + 1u;
-    if (rp.half_split != 0u) {
-        ia = i;
-        ib = i + pairs;
-    }
-    let src = row * heads * d + head * d;
-    let xa = qkv[src + ia];
-    let xb = qkv[src + ib];
-    let inv_freq = exp2(-f32(2u * i) / f32(d) * rp.log2_theta);
-    let angle = reduce_angle(f32(old_len + ti) * inv_freq);
-    let c = cos(angle);
-    let s = sin(angle);
-    if (head < rp.n_heads) {
-        let dst = (row * rp.n_heads + head) * d;
-        q_out[dst + ia] = xa * c - xb * s;
-        q_out[dst + ib] = xb * c + xa * s;
-        return;
-    }
-    let cache_row = b * rp.max_len + old_len + ti;
-    if (head < rp.n_heads + rp.n_kv) {
-        let dst = (cache_row * rp.n_kv + head - rp.n_heads) * d;
-        k_cache[dst + ia] = xa * c - xb * s;
-        k_cache[dst + ib] = xb * c + xa * s;
-    } else {
-        let dst = (cache_row * rp.n_kv + head - rp.n_heads - rp.n_kv) * d;
-        v_cache[dst + ia] = xa;
-        v_cache[dst + ib] = xb;
-    }
 }

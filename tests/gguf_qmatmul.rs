@@ -4,11 +4,11 @@
 mod common;
 
 use common::{assert_close, gpu_with, random, VARIANTS};
-use navagent_gpu::gpu::kernels::attention::seq_info;
+use navagent_gpu::gpu::kernels::attention::{seq_info, KvRef};
 use navagent_gpu::gpu::kernels::qmatmul::{
     fused_rope_fits, interleave_rows, qkv_rope_scatter, qmatmul, QMatmulOptions, QkvRope,
 };
-use navagent_gpu::gpu::{DType, Tensor, Variant};
+use navagent_gpu::gpu::{DType, Tensor, TexelTensor, Variant};
 use navagent_gpu::rng::SplitMix64;
 
 /// Random ggml blocks of `ty` for an [n, k] weight, and their values in f64.
@@ -326,9 +326,20 @@ fn fused_qkv_rope_and_scatter_match_f64_reference() {
         if fused_rope_fits(&gpu) {
             paths.push(true);
         }
-        for fused in paths {
-            let kc = Tensor::from_f32(&gpu, &[2, max_len, kv, d], &k0).unwrap();
-            let vc = Tensor::from_f32(&gpu, &[2, max_len, kv, d], &v0).unwrap();
+        // Caches in storage buffers and in texel tensors (CPU adapters), fused and not.
+        let combos = paths.iter().flat_map(|&f| [(f, false), (f, true)]);
+        for (fused, textures) in combos {
+            let shape = [2, max_len, kv, d];
+            let (kb, vb, kt, vt);
+            let (kc, vc): (KvRef, KvRef) = if textures {
+                kt = TexelTensor::from_f32(&gpu, &shape, &k0).unwrap();
+                vt = TexelTensor::from_f32(&gpu, &shape, &v0).unwrap();
+                ((&kt).into(), (&vt).into())
+            } else {
+                kb = Tensor::from_f32(&gpu, &shape, &k0).unwrap();
+                vb = Tensor::from_f32(&gpu, &shape, &v0).unwrap();
+                ((&kb).into(), (&vb).into())
+            };
             let q = gpu
                 .record(|rec| {
                     if !fused {
@@ -346,8 +357,8 @@ fn fused_qkv_rope_and_scatter_match_f64_reference() {
                             &qkv,
                             &seq,
                             &row_seq,
-                            &kc,
-                            &vc,
+                            kc,
+                            vc,
                             heads,
                             theta as f32,
                             false,
@@ -356,8 +367,8 @@ fn fused_qkv_rope_and_scatter_match_f64_reference() {
                     let rope = QkvRope {
                         seq: &seq,
                         row_seq: &row_seq,
-                        k_cache: &kc,
-                        v_cache: &vc,
+                        k_cache: kc,
+                        v_cache: vc,
                         n_heads: heads,
                         theta: theta as f32,
                     };
@@ -375,13 +386,13 @@ fn fused_qkv_rope_and_scatter_match_f64_reference() {
                 .unwrap();
             assert_eq!(q.shape(), [rows, heads, d]);
             for (what, got, want) in [
-                ("q", &q, &want_q),
-                ("k cache", &kc, &want_k),
-                ("v cache", &vc, &want_v),
+                ("q", q.read_f32(&gpu).unwrap(), &want_q),
+                ("k cache", kc.read_f32(&gpu).unwrap(), &want_k),
+                ("v cache", vc.read_f32(&gpu).unwrap(), &want_v),
             ] {
                 assert_close(
-                    &format!("{what} fused={fused} {variant:?}"),
-                    &got.read_f32(&gpu).unwrap(),
+                    &format!("{what} fused={fused} textures={textures} {variant:?}"),
+                    &got,
                     want,
                     1e-5,
                 );

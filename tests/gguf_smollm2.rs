@@ -11,7 +11,7 @@ use std::sync::OnceLock;
 use common::{assert_close, gpu_with, random};
 use navagent_gpu::gpu::kernels::qmatmul::{qmatmul, QMatmulOptions};
 use navagent_gpu::gpu::{Tensor, Variant};
-use navagent_gpu::model::llama::{GenerateOptions, Llama, LoadOptions};
+use navagent_gpu::model::llama::{GenerateOptions, Llama, LoadOptions, LogitRows, SeqInput};
 use navagent_gpu::model::loaders::gguf::GgufFile;
 
 fn weights() -> PathBuf {
@@ -188,6 +188,44 @@ fn greedy_continuations_match_the_f64_reference() {
             ids(&g["continuation"]),
             "batched continuation of {:?}",
             g["name"]
+        );
+    }
+}
+
+/// The first greedy case token by token through `forward`, with the cache in texel tensors
+/// (what CPU adapters get: the fused QKV epilogue writes texels, attention gathers them) and in
+/// storage buffers (what GPUs get): both give the reference continuation.
+#[test]
+fn greedy_decode_matches_the_reference_with_either_cache_placement() {
+    let m = model();
+    let fx = fixture();
+    let case = &fx["greedy"][0];
+    let (prompt, want) = (ids(&case["prompt_ids"]), ids(&case["continuation"]));
+    for textures in [true, false] {
+        let mut cache = m
+            .new_cache_with_textures(1, prompt.len() + want.len(), textures)
+            .unwrap();
+        assert_eq!(cache.in_textures(), textures);
+        let mut next = prompt.clone();
+        let mut got = Vec::new();
+        for _ in 0..want.len() {
+            let logits = m
+                .forward(
+                    &mut cache,
+                    &[SeqInput::tokens(&next)],
+                    LogitRows::Last,
+                    None,
+                )
+                .unwrap();
+            let best = (0..logits[0].len())
+                .max_by(|&a, &b| logits[0][a].total_cmp(&logits[0][b]))
+                .unwrap() as u32;
+            got.push(best);
+            next = vec![best];
+        }
+        assert_eq!(
+            got, want,
+            "greedy continuation, cache in textures: {textures}"
         );
     }
 }

@@ -1,8 +1,11 @@
 //! Device layer: adapter choice, limits, errors for missing adapters and oversized tensors,
-//! NaN poisoning, f16 packing, and the `info` command.
+//! NaN poisoning, f16 packing, texel tensors (upload, read-back, copies that wrap texture
+//! rows), and the `info` command.
 mod common;
 
-use navagent_gpu::gpu::{AdapterChoice, DType, Gpu, GpuError, Tensor, Variant};
+use navagent_gpu::gpu::{
+    AdapterChoice, DType, Gpu, GpuError, Recorder, Tensor, TexelTensor, Variant,
+};
 
 #[test]
 fn unknown_adapter_name_is_a_clear_error_naming_the_fix() {
@@ -231,4 +234,41 @@ fn a_flushed_recorder_keeps_the_order_of_dependent_dispatches() {
         let what = format!("{} sums of {} values over flushes", steps + 1, a.len());
         common::assert_close(&what, &sum.read_f32(&gpu).unwrap(), &want, 1e-7);
     }
+}
+
+/// Texel tensors hold elements in buffer order; copies of vec4 ranges that start mid-row and
+/// wrap texture rows (4096 texels a row), between textures of different widths, land where a
+/// copy of the same elements between host arrays puts them.
+#[test]
+fn texel_tensor_copies_match_host_copies() {
+    let gpu = common::gpu_with(Variant::Register);
+    let big_shape = [3, 4000, 2, 4]; // 24000 texels: 6 rows of 4096, the last partial
+    let small_shape = [1, 100, 2, 4]; // 200 texels: one row of 208 (16-texel aligned)
+    let big_data = common::random(501, big_shape.iter().product());
+    let big = TexelTensor::from_f32(&gpu, &big_shape, &big_data).unwrap();
+    assert_eq!(
+        big.read_f32(&gpu).unwrap(),
+        big_data,
+        "upload and read-back"
+    );
+    let mut want_big = vec![0f32; big_data.len()];
+    let mut want_small = vec![0f32; small_shape.iter().product()];
+    let dst_big = TexelTensor::zeros(&gpu, &big_shape).unwrap();
+    let small = TexelTensor::zeros(&gpu, &small_shape).unwrap();
+    let mut rec = Recorder::new(&gpu);
+    // (src vec4, dst vec4, count): mid-row to mid-row across two row ends, whole aligned rows,
+    // and a wide source row into the narrow texture.
+    for (s, d, n) in [(4000usize, 100usize, 9000usize), (8192, 12288, 8192)] {
+        TexelTensor::record_copy(&mut rec, &big, s, &dst_big, d, n).unwrap();
+        want_big[4 * d..4 * (d + n)].copy_from_slice(&big_data[4 * s..4 * (s + n)]);
+    }
+    TexelTensor::record_copy(&mut rec, &big, 4090, &small, 3, 150).unwrap();
+    want_small[12..612].copy_from_slice(&big_data[4 * 4090..4 * 4240]);
+    rec.submit();
+    assert_eq!(dst_big.read_f32(&gpu).unwrap(), want_big);
+    assert_eq!(small.read_f32(&gpu).unwrap(), want_small);
+    // Out of range: an error naming both tensors, nothing recorded.
+    let mut rec = Recorder::new(&gpu);
+    let err = TexelTensor::record_copy(&mut rec, &big, 0, &small, 100, 150).unwrap_err();
+    assert!(err.to_string().contains("do not fit"), "{err}");
 }

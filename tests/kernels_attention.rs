@@ -1,14 +1,15 @@
 //! attention and KvCache against an f64 CPU reference on seeded random inputs: head_dim 1, 5,
 //! 64 (and other non-multiples of 4), key lengths 1, 7 and past one 64-key tile, GQA ratios 1
 //! and 3, causal and padded, cross-attention, batches of different lengths, packed rows of
-//! sequences of different lengths, both variants.
+//! sequences of different lengths, both variants, keys and values in buffers and in texel
+//! tensors (the LLM's cache on CPU adapters).
 mod common;
 
 use common::*;
 use navagent_gpu::gpu::kernels::attention::{
     attention, attention_packed, attention_with_lse, seq_info, AttentionOptions, KvCache,
 };
-use navagent_gpu::gpu::{Tensor, Variant};
+use navagent_gpu::gpu::{Gpu, Tensor, TexelTensor, Variant};
 
 /// f32 dot products over head_dim <= 64 and a softmax over <= 300 keys of values in [-1, 1):
 /// rounding stays near 1e-6 relative; the online rescaling adds no more than a few ulps.
@@ -109,6 +110,7 @@ fn run_case(variant: Variant, c: &Case, seed: u64) {
     let opts = AttentionOptions {
         causal: c.causal,
         scale: None,
+        max_keys: None,
     };
     let (out, lse) = gpu
         .record(|rec| attention_with_lse(rec, &tq, &tk, &tv, tseq.as_ref(), opts))
@@ -126,17 +128,44 @@ fn run_case(variant: Variant, c: &Case, seed: u64) {
         c.seq,
         c.causal
     );
-    assert_close(&label, &out.read_f32(&gpu).unwrap(), &want, TOL_F32);
+    check_output(&gpu, &label, &out, &lse, &want, &want_lse);
+    // The same keys and values in texel tensors, as the LLM's cache on CPU adapters.
+    if s.head_dim % 4 == 0 {
+        let tk = TexelTensor::from_f32(&gpu, &kv_shape, &k).unwrap();
+        let tv = TexelTensor::from_f32(&gpu, &kv_shape, &v).unwrap();
+        let (out, lse) = gpu
+            .record(|rec| attention_with_lse(rec, &tq, &tk, &tv, tseq.as_ref(), opts))
+            .unwrap();
+        check_output(
+            &gpu,
+            &format!("{label}, k/v in textures"),
+            &out,
+            &lse,
+            &want,
+            &want_lse,
+        );
+    }
+}
+
+fn check_output(
+    gpu: &Gpu,
+    label: &str,
+    out: &Tensor,
+    lse: &Tensor,
+    want: &[f64],
+    want_lse: &[f64],
+) {
+    assert_close(label, &out.read_f32(gpu).unwrap(), want, TOL_F32);
     // Rows that see no key have lse = -inf by contract; compare the others.
-    let got_lse = lse.read_f32(&gpu).unwrap();
+    let got_lse = lse.read_f32(gpu).unwrap();
     let (g, w): (Vec<f32>, Vec<f64>) = got_lse
         .iter()
-        .zip(&want_lse)
+        .zip(want_lse)
         .filter(|(_, w)| w.is_finite())
         .map(|(&g, &w)| (g, w))
         .unzip();
     assert_close(&format!("{label} lse"), &g, &w, TOL_F32);
-    for (i, (g, w)) in got_lse.iter().zip(&want_lse).enumerate() {
+    for (i, (g, w)) in got_lse.iter().zip(want_lse).enumerate() {
         if !w.is_finite() {
             assert!(
                 *g == f32::NEG_INFINITY,
@@ -300,6 +329,7 @@ fn kv_cache_appended_over_steps_equals_full_attention() {
                     let opts = AttentionOptions {
                         causal: true,
                         scale: None,
+                        max_keys: None,
                     };
                     attention(rec, &tq, &cache.k, &cache.v, Some(&seq), opts)
                 })
@@ -388,6 +418,7 @@ fn attention_matches_numpy_fixture() {
             let opts = AttentionOptions {
                 causal,
                 scale: None,
+                max_keys: None,
             };
             let out = gpu
                 .record(|rec| attention(rec, &tq, &tk, &tv, Some(&seq), opts))
@@ -454,6 +485,7 @@ fn packed_case(new_rows: [usize; 4], old_lens: [usize; 4]) {
         let opts = AttentionOptions {
             causal: true,
             scale: None,
+            max_keys: None,
         };
         let out = gpu
             .record(|rec| attention_packed(rec, &tq, &tk, &tv, &tseq, &trows, opts))
@@ -467,5 +499,58 @@ fn packed_case(new_rows: [usize; 4], old_lens: [usize; 4]) {
             .unwrap_err()
             .to_string();
         assert!(err.contains("row_seq"), "{err}");
+    }
+}
+
+/// `max_keys` sizes the few-rows path's score rows; a row that sees more keys than the bound
+/// comes out NaN (never a plausible wrong answer), the others exact.
+#[test]
+fn a_max_keys_bound_below_a_rows_keys_gives_nan_not_a_wrong_answer() {
+    let gpu = gpu_with(Variant::Register);
+    let (heads, kv_heads, d, cap) = (6, 2, 16, 24);
+    let kv_shape = [2, cap, kv_heads, d];
+    let q = random(91, 2 * heads * d);
+    let k = random(92, kv_shape.iter().product());
+    let v = random(93, kv_shape.iter().product());
+    let seq = [(5, 4), (20, 19)];
+    let shape = shape(2, 1, heads, kv_heads, d, cap);
+    let (want, _) = attention_f64(&shape, &q, &k, &v, &seq, true, 1.0 / (d as f64).sqrt());
+    let tq = Tensor::from_f32(&gpu, &[2, 1, heads, d], &q).unwrap();
+    let tk = Tensor::from_f32(&gpu, &kv_shape, &k).unwrap();
+    let tv = Tensor::from_f32(&gpu, &kv_shape, &v).unwrap();
+    let tseq = seq_info(&gpu, &[5, 20], &[4, 19]).unwrap();
+    for (max_keys, long_row_ok) in [(20, true), (8, false)] {
+        let opts = AttentionOptions {
+            causal: true,
+            scale: None,
+            max_keys: Some(max_keys),
+        };
+        let out = gpu
+            .record(|rec| attention(rec, &tq, &tk, &tv, Some(&tseq), opts))
+            .unwrap()
+            .read_f32(&gpu)
+            .unwrap();
+        let row = heads * d;
+        let label = format!("max_keys {max_keys}");
+        assert_close(
+            &format!("{label}: 5-key row"),
+            &out[..row],
+            &want[..row],
+            TOL_F32,
+        );
+        if long_row_ok {
+            assert_close(
+                &format!("{label}: 20-key row"),
+                &out[row..],
+                &want[row..],
+                TOL_F32,
+            );
+        } else {
+            assert!(
+                out[row..].iter().all(|x| x.is_nan()),
+                "{label}: the 20-key row must be NaN, got {:?}",
+                &out[row..row + 4]
+            );
+        }
     }
 }

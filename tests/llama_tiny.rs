@@ -60,14 +60,24 @@ fn prefill_matches_reference_every_logit() {
     }
 }
 
+/// Both cache placements: texel tensors (what CPU adapters get) and storage buffers.
+const PLACEMENTS: [bool; 2] = [true, false];
+
 #[test]
 fn decode_token_by_token_matches_reference() {
-    let e = expected();
     let m = load(&LoadOptions::default());
+    for textures in PLACEMENTS {
+        decode_token_by_token(&m, textures);
+    }
+}
+
+fn decode_token_by_token(m: &Llama, textures: bool) {
+    let e = expected();
     let toks = tokens(&e, "tokens_a");
     let want = json_f64(&e, "logits_a");
     let v = m.config.vocab;
-    let mut cache = m.new_cache(1, toks.len()).unwrap();
+    let mut cache = m.new_cache_with_textures(1, toks.len(), textures).unwrap();
+    assert_eq!(cache.in_textures(), textures);
     // A prefill of 5, then one token per step.
     let first = m
         .forward(
@@ -88,7 +98,7 @@ fn decode_token_by_token_matches_reference() {
             )
             .unwrap();
         assert_close(
-            &format!("decode {i}"),
+            &format!("decode {i} (cache in textures: {textures})"),
             &got[0],
             &want[i * v..(i + 1) * v],
             TOL,
@@ -98,12 +108,19 @@ fn decode_token_by_token_matches_reference() {
 
 #[test]
 fn batch_of_different_lengths_in_one_forward() {
-    let e = expected();
     let m = load(&LoadOptions::default());
+    for textures in PLACEMENTS {
+        batch_of_different_lengths(&m, textures);
+    }
+}
+
+fn batch_of_different_lengths(m: &Llama, textures: bool) {
+    let e = expected();
     let (a, b) = (tokens(&e, "tokens_a"), tokens(&e, "tokens_b"));
     let (wa, wb) = (json_f64(&e, "logits_a"), json_f64(&e, "logits_b"));
     let v = m.config.vocab;
-    let mut cache = m.new_cache(3, 16).unwrap();
+    let mut cache = m.new_cache_with_textures(3, 16, textures).unwrap();
+    assert_eq!(cache.in_textures(), textures);
     // Sequence 1 sits the prefill out, then joins: three independent streams.
     let got = m
         .forward(
@@ -117,9 +134,19 @@ fn batch_of_different_lengths_in_one_forward() {
             None,
         )
         .unwrap();
-    assert_close("batched prefill a", &got[0], &wa[..7 * v], TOL);
+    assert_close(
+        &format!("batched prefill a (cache in textures: {textures})"),
+        &got[0],
+        &wa[..7 * v],
+        TOL,
+    );
     assert!(got[1].is_empty());
-    assert_close("batched prefill b", &got[2], &wb[..3 * v], TOL);
+    assert_close(
+        &format!("batched prefill b (cache in textures: {textures})"),
+        &got[2],
+        &wb[..3 * v],
+        TOL,
+    );
     for step in 0..3 {
         let (ia, ib) = (7 + step, 3 + step);
         let inputs = [
@@ -130,14 +157,24 @@ fn batch_of_different_lengths_in_one_forward() {
         let got = m
             .forward(&mut cache, &inputs, LogitRows::Last, None)
             .unwrap();
-        assert_close("batched decode a", &got[0], &wa[ia * v..(ia + 1) * v], TOL);
         assert_close(
-            "batched decode late b",
+            &format!("batched decode a (cache in textures: {textures})"),
+            &got[0],
+            &wa[ia * v..(ia + 1) * v],
+            TOL,
+        );
+        assert_close(
+            &format!("batched decode late b (cache in textures: {textures})"),
             &got[1],
             &wb[step * v..(step + 1) * v],
             TOL,
         );
-        assert_close("batched decode b", &got[2], &wb[ib * v..(ib + 1) * v], TOL);
+        assert_close(
+            &format!("batched decode b (cache in textures: {textures})"),
+            &got[2],
+            &wb[ib * v..(ib + 1) * v],
+            TOL,
+        );
     }
     assert_eq!(cache.lens(), &[10, 3, 6]);
 }

@@ -10,7 +10,7 @@ use crate::gpu::kernels::qmatmul::{qmatmul, QMatmulOptions};
 use crate::gpu::kernels::rope::{rope, RopeOptions};
 use crate::gpu::kernels::softmax::{softmax, SoftmaxOptions};
 use crate::gpu::kernels::Activation;
-use crate::gpu::{Gpu, GpuResult, Tensor};
+use crate::gpu::{Gpu, GpuResult, Tensor, TexelTensor};
 use crate::rng::SplitMix64;
 
 fn data(seed: u64, n: usize) -> Vec<f32> {
@@ -433,13 +433,27 @@ fn attention_case(q_len: usize, kv_len: usize) -> BenchCase {
 fn attention_device(gpu: &Gpu, q_len: usize, kv_len: usize) -> GpuResult<DeviceWork> {
     let (h, kvh, d) = (9, 3, HEAD_DIM);
     let q = Tensor::from_f32(gpu, &[1, q_len, h, d], &data(8, q_len * h * d))?;
-    let k = Tensor::from_f32(gpu, &[1, kv_len, kvh, d], &data(9, kv_len * kvh * d))?;
-    let v = Tensor::from_f32(gpu, &[1, kv_len, kvh, d], &data(10, kv_len * kvh * d))?;
+    let shape = [1, kv_len, kvh, d];
+    let (k, v) = (data(9, kv_len * kvh * d), data(10, kv_len * kvh * d));
     let seq = seq_info(gpu, &[kv_len], &[kv_len - q_len])?;
     let opts = AttentionOptions {
         causal: true,
         scale: None,
+        max_keys: None,
     };
+    // The cache where the LLM keeps it: texel tensors on CPU adapters (model::llama).
+    let textures = gpu.registry.texture_weights();
+    if let (true, Some(k), Some(v)) = (
+        textures,
+        TexelTensor::from_f32(gpu, &shape, &k),
+        TexelTensor::from_f32(gpu, &shape, &v),
+    ) {
+        return Ok(Box::new(move |rec| {
+            attention(rec, &q, &k, &v, Some(&seq), opts).map(drop)
+        }));
+    }
+    let k = Tensor::from_f32(gpu, &shape, &k)?;
+    let v = Tensor::from_f32(gpu, &shape, &v)?;
     Ok(Box::new(move |rec| {
         attention(rec, &q, &k, &v, Some(&seq), opts).map(drop)
     }))

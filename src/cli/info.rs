@@ -70,6 +70,10 @@ pub fn info(args: &InfoArgs) -> anyhow::Result<()> {
         "  max_storage_buffer_binding_size: {}",
         l.max_storage_buffer_binding_size
     );
+    println!(
+        "  max_uniform_buffer_binding_size: {}",
+        l.max_uniform_buffer_binding_size
+    );
     println!("  max_buffer_size: {}", l.max_buffer_size);
     println!("  max_texture_dimension_2d: {}", l.max_texture_dimension_2d);
     println!(

@@ -7,6 +7,7 @@ pub mod pipelines;
 pub mod recorder;
 pub mod registry;
 pub mod tensor;
+pub mod texel_tensor;
 pub mod weight_texture;
 
 pub use device::{list_adapters, AdapterChoice, AdapterSummary, Gpu};
@@ -15,3 +16,4 @@ pub use pipelines::{Access, Defines, KernelSpec};
 pub use recorder::{grid_1d, Binding, Recorder};
 pub use registry::{AdapterProfile, KernelRegistry, Variant};
 pub use tensor::{DType, Tensor};
+pub use texel_tensor::TexelTensor;

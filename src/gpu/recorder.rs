@@ -92,7 +92,7 @@ impl<'g> Recorder<'g> {
     }
 
     /// The encoder for a copy: the open compute pass (if any) ends first.
-    fn encoder(&mut self) -> &mut wgpu::CommandEncoder {
+    pub(crate) fn encoder(&mut self) -> &mut wgpu::CommandEncoder {
         self.pass = None;
         &mut self.encoder
     }

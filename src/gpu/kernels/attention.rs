@@ -16,13 +16,147 @@
 //! - log-sum-exp (optional, for a later backward pass): f32 `[batch, q_len, n_heads]`,
 //!   `ln Σ_j exp(scale · q·k_j)` over the visible keys. A row that sees no key gets output 0
 //!   and log-sum-exp -inf.
-use super::attention_wgsl::{load_fns, split_entry, subgroup_entry};
+use super::attention_wgsl::{load_fns, scores_entry, subgroup_entry};
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, Defines, Gpu, KernelSpec, Recorder, Tensor, Variant};
+use crate::gpu::{
+    grid_1d, Access, Binding, DType, Defines, Gpu, KernelSpec, Recorder, Tensor, TexelTensor,
+    Variant,
+};
 
 const SOURCE: &str = include_str!("../../../shaders/attention.wgsl");
 const KERNEL: &str = "attention";
+
+/// Where one layer's keys (or values) live: a storage buffer, or on CPU adapters a texel
+/// tensor (gpu::texel_tensor), which lavapipe reads with vector gathers instead of a loop over
+/// the lanes. Both hold f32 `[batch, kv_cap, n_kv_heads, head_dim]` in the same element order.
+#[derive(Clone, Copy, Debug)]
+pub enum KvRef<'a> {
+    Buffer(&'a Tensor),
+    Texture(&'a TexelTensor),
+}
+
+impl<'a> KvRef<'a> {
+    pub fn shape(&self) -> &'a [usize] {
+        match *self {
+            KvRef::Buffer(t) => t.shape(),
+            KvRef::Texture(t) => t.shape(),
+        }
+    }
+
+    pub fn is_f32(&self) -> bool {
+        match self {
+            KvRef::Buffer(t) => t.dtype() == DType::F32,
+            KvRef::Texture(_) => true,
+        }
+    }
+
+    pub fn is_texture(&self) -> bool {
+        matches!(self, KvRef::Texture(_))
+    }
+
+    /// The elements in row-major order (tests and debugging).
+    pub fn read_f32(&self, gpu: &Gpu) -> GpuResult<Vec<f32>> {
+        match self {
+            KvRef::Buffer(t) => t.read_f32(gpu),
+            KvRef::Texture(t) => t.read_f32(gpu),
+        }
+    }
+
+    /// The binding of a kernel that writes it.
+    pub(crate) fn write_binding(&self) -> Binding<'a> {
+        match *self {
+            KvRef::Buffer(t) => Binding::Tensor(t),
+            KvRef::Texture(t) => Binding::Texture(t.view()),
+        }
+    }
+
+    /// The binding and how a kernel that reads it declares it.
+    pub(crate) fn read_binding(&self) -> (Binding<'a>, Access) {
+        match *self {
+            KvRef::Buffer(t) => (Binding::Tensor(t), Access::Read),
+            KvRef::Texture(t) => (Binding::Texture(t.view()), Access::Texture),
+        }
+    }
+}
+
+/// An owned layer of keys (or values): what a [`KvRef`] points at.
+#[derive(Debug)]
+pub enum KvStore {
+    Buffer(Tensor),
+    Texture(TexelTensor),
+}
+
+impl KvStore {
+    /// f32 `[batch, kv_cap, n_kv_heads, head_dim]`: a texel tensor when `textures` asks for one
+    /// and the adapter's texture limit holds it (head_dim a multiple of 4), else a buffer.
+    pub fn new(gpu: &Gpu, shape: [usize; 4], textures: bool) -> GpuResult<KvStore> {
+        if textures && shape[3].is_multiple_of(4) {
+            if let Some(t) = TexelTensor::zeros(gpu, &shape) {
+                return Ok(KvStore::Texture(t));
+            }
+        }
+        Ok(KvStore::Buffer(Tensor::empty(gpu, &shape, DType::F32)?))
+    }
+
+    pub fn as_kv(&self) -> KvRef<'_> {
+        match self {
+            KvStore::Buffer(t) => KvRef::Buffer(t),
+            KvStore::Texture(t) => KvRef::Texture(t),
+        }
+    }
+
+    /// Record a copy of `count` elements from element `src_at` of `src` to `dst_at` of `dst`
+    /// (whole rows of a cache: multiples of 4 for texel tensors). Both must be of one kind.
+    pub fn record_copy(
+        rec: &mut Recorder,
+        src: &KvStore,
+        src_at: usize,
+        dst: &KvStore,
+        dst_at: usize,
+        count: usize,
+    ) -> GpuResult<()> {
+        match (src, dst) {
+            (KvStore::Buffer(s), KvStore::Buffer(d)) => {
+                guard(
+                    (src_at + count) <= s.numel() && (dst_at + count) <= d.numel(),
+                    KERNEL,
+                    || {
+                        format!("copy of {count} elements from {src_at} of {s:?} to {dst_at} of {d:?} does not fit")
+                    },
+                )?;
+                rec.copy(s, src_at as u64 * 4, d, dst_at as u64 * 4, count as u64 * 4);
+                Ok(())
+            }
+            (KvStore::Texture(s), KvStore::Texture(d)) => {
+                guard(
+                    src_at % 4 == 0 && dst_at % 4 == 0 && count % 4 == 0,
+                    KERNEL,
+                    || {
+                        format!("texel copies move whole vec4s: {count} elements from {src_at} to {dst_at}")
+                    },
+                )?;
+                TexelTensor::record_copy(rec, s, src_at / 4, d, dst_at / 4, count / 4)
+            }
+            _ => Err(crate::gpu::error::shape_error(
+                KERNEL,
+                format!("cannot copy between a buffer and a texture cache ({src:?} → {dst:?})"),
+            )),
+        }
+    }
+}
+
+impl<'a> From<&'a Tensor> for KvRef<'a> {
+    fn from(t: &'a Tensor) -> Self {
+        KvRef::Buffer(t)
+    }
+}
+
+impl<'a> From<&'a TexelTensor> for KvRef<'a> {
+    fn from(t: &'a TexelTensor) -> Self {
+        KvRef::Texture(t)
+    }
+}
 
 #[derive(Clone, Copy, Debug, Default)]
 pub struct AttentionOptions {
@@ -30,6 +164,11 @@ pub struct AttentionOptions {
     pub causal: bool,
     /// Score scale; `None` is 1/sqrt(head_dim).
     pub scale: Option<f32>,
+    /// An upper bound on any query row's visible keys (the longest `kv_len`), when the caller
+    /// knows one: it sizes the score buffer and grid of the few-rows path on CPU adapters,
+    /// which otherwise cover the whole cache (`kv_cap`). A bound below a row's real count is
+    /// refused with an error.
+    pub max_keys: Option<usize>,
 }
 
 #[repr(C)]
@@ -46,19 +185,20 @@ struct AttentionParams {
     scale: f32,
     group: u32,
     packed: u32,
-    /// Keys per chunk of the split (decode) path.
-    chunk: u32,
+    /// Row stride of the few-rows path's score buffer (keys it can hold per row and head).
+    score_stride: u32,
 }
 
-/// Query rows (all sequences) up to which CPU adapters split keys into chunks instead of
-/// giving each (row, head) one invocation: decode and short steps. A one-token decode step of
-/// SmolLM2 at 512 keys took 1.96 ms per layer the old way, 9 lanes on one core.
-const SPLIT_MAX_ROWS: usize = 64;
-
-/// Keys per chunk of the split path: about 32 chunks over the cache, at least 8 keys each.
-fn split_chunk(kv_cap: usize) -> usize {
-    kv_cap.div_ceil(32).max(8)
-}
+/// Query rows (all sequences) up to which CPU adapters take the two-pass scores path
+/// (attention_scores + attention_weigh) instead of giving each (row, head) one invocation:
+/// decode and short steps. A one-token decode step of SmolLM2 at 512 keys took 1.96 ms per
+/// layer the old way, 9 lanes on one core.
+const FEW_ROWS_MAX: usize = 64;
+/// As in shaders/attention_scores.wgsl: keys per invocation of attention_scores (the score
+/// stride is a multiple of it) and the workgroup sizes of both passes.
+const SCORE_KEYS: usize = 8;
+const SCORE_WG: usize = 8;
+const WEIGH_WG: usize = 8;
 
 /// Per-sequence `(kv_len, q_offset)` as the u32 `[batch, 2]` tensor `attention` reads.
 pub fn seq_info(gpu: &Gpu, kv_lens: &[usize], q_offsets: &[usize]) -> GpuResult<Tensor> {
@@ -79,26 +219,26 @@ pub fn seq_info(gpu: &Gpu, kv_lens: &[usize], q_offsets: &[usize]) -> GpuResult<
 
 /// softmax(scale · q kᵀ + mask) v, per sequence and head. See the module docs for layouts.
 #[track_caller]
-pub fn attention(
+pub fn attention<'a>(
     rec: &mut Recorder,
     q: &Tensor,
-    k: &Tensor,
-    v: &Tensor,
+    k: impl Into<KvRef<'a>>,
+    v: impl Into<KvRef<'a>>,
     seq: Option<&Tensor>,
     opts: AttentionOptions,
 ) -> GpuResult<Tensor> {
-    Ok(record(rec, q, k, v, seq, None, opts, false)?.0)
+    Ok(record(rec, q, k.into(), v.into(), seq, None, opts, false)?.0)
 }
 
 /// [`attention`] over packed query rows: q `[rows, n_heads, head_dim]` holds the new rows of
 /// all sequences back to back and `row_seq` u32 `[rows, 2]` names each row's (sequence, index
 /// among its new rows); row `i` of sequence `b` sits at position `q_offset[b] + i`.
 #[track_caller]
-pub fn attention_packed(
+pub fn attention_packed<'a>(
     rec: &mut Recorder,
     q: &Tensor,
-    k: &Tensor,
-    v: &Tensor,
+    k: impl Into<KvRef<'a>>,
+    v: impl Into<KvRef<'a>>,
     seq: &Tensor,
     row_seq: &Tensor,
     opts: AttentionOptions,
@@ -117,21 +257,22 @@ pub fn attention_packed(
         },
     )?;
     let q4 = q.reshape(&[1, q.dim(0), q.dim(1), q.dim(2)])?;
+    let (k, v) = (k.into(), v.into());
     let out = record(rec, &q4, k, v, Some(seq), Some(row_seq), opts, false)?.0;
     out.reshape(q.shape())
 }
 
 /// [`attention`] that also returns the per-row log-sum-exp `[batch, q_len, n_heads]`.
 #[track_caller]
-pub fn attention_with_lse(
+pub fn attention_with_lse<'a>(
     rec: &mut Recorder,
     q: &Tensor,
-    k: &Tensor,
-    v: &Tensor,
+    k: impl Into<KvRef<'a>>,
+    v: impl Into<KvRef<'a>>,
     seq: Option<&Tensor>,
     opts: AttentionOptions,
 ) -> GpuResult<(Tensor, Tensor)> {
-    let (out, lse) = record(rec, q, k, v, seq, None, opts, true)?;
+    let (out, lse) = record(rec, q, k.into(), v.into(), seq, None, opts, true)?;
     Ok((out, lse.expect("lse requested")))
 }
 
@@ -141,35 +282,43 @@ pub fn attention_with_lse(
 fn record(
     rec: &mut Recorder,
     q: &Tensor,
-    k: &Tensor,
-    v: &Tensor,
+    k: KvRef,
+    v: KvRef,
     seq: Option<&Tensor>,
     row_seq: Option<&Tensor>,
     opts: AttentionOptions,
     want_lse: bool,
 ) -> GpuResult<(Tensor, Option<Tensor>)> {
-    for (name, t) in [("q", q), ("k", k), ("v", v)] {
-        guard(t.dtype() == DType::F32 && t.rank() == 4, KERNEL, || {
+    guard(q.dtype() == DType::F32 && q.rank() == 4, KERNEL, || {
+        format!("q must be f32 [batch, len, heads, head_dim], got {q:?}")
+    })?;
+    for (name, t) in [("k", k), ("v", v)] {
+        guard(t.is_f32() && t.shape().len() == 4, KERNEL, || {
             format!("{name} must be f32 [batch, len, heads, head_dim], got {t:?}")
         })?;
     }
     let (batch, q_len, n_heads, head_dim) = (q.dim(0), q.dim(1), q.dim(2), q.dim(3));
-    let (kv_cap, n_kv_heads) = (k.dim(1), k.dim(2));
-    guard(k.shape() == v.shape(), KERNEL, || {
-        format!("k {k:?} and v {v:?} must have the same shape")
-    })?;
+    let ks = k.shape();
+    let (kv_cap, n_kv_heads) = (ks[1], ks[2]);
+    guard(
+        ks == v.shape() && k.is_texture() == v.is_texture(),
+        KERNEL,
+        || format!("k {k:?} and v {v:?} must have the same shape and kind"),
+    )?;
+    guard(
+        !k.is_texture() || head_dim.is_multiple_of(4),
+        KERNEL,
+        || format!("k and v in textures need head_dim a multiple of 4, got {head_dim}"),
+    )?;
     // Packed rows belong to the sequences of k (q's batch is 1).
-    let kv_batch = if row_seq.is_some() { k.dim(0) } else { batch };
-    guard(k.dim(0) == kv_batch, KERNEL, || {
-        format!(
-            "q {q:?} has batch {batch} but k {k:?} has batch {}",
-            k.dim(0)
-        )
+    let kv_batch = if row_seq.is_some() { ks[0] } else { batch };
+    guard(ks[0] == kv_batch, KERNEL, || {
+        format!("q {q:?} has batch {batch} but k {k:?} has batch {}", ks[0])
     })?;
-    guard(k.dim(3) == head_dim && head_dim > 0, KERNEL, || {
+    guard(ks[3] == head_dim && head_dim > 0, KERNEL, || {
         format!(
             "head_dim differs: q {q:?} has {head_dim}, k {k:?} has {}",
-            k.dim(3)
+            ks[3]
         )
     })?;
     guard(n_kv_heads > 0 && n_heads % n_kv_heads == 0, KERNEL, || {
@@ -197,7 +346,7 @@ fn record(
         "k elements",
     )?;
     u32_of(batch * q_len * n_heads * head_dim, KERNEL, "q elements")?;
-    let params = AttentionParams {
+    let mut params = AttentionParams {
         batch: batch as u32,
         q_len: q_len as u32,
         n_heads: n_heads as u32,
@@ -209,7 +358,7 @@ fn record(
         scale: opts.scale.unwrap_or(1.0 / (head_dim as f32).sqrt()),
         group: (n_heads / n_kv_heads) as u32,
         packed: row_seq.is_some() as u32,
-        chunk: split_chunk(kv_cap) as u32,
+        score_stride: 0,
     };
     let variant = gpu.registry.variant(KERNEL);
     // Lanes share k/v loads when 8 lanes can split a head's vec4s evenly and sequences have
@@ -219,7 +368,19 @@ fn record(
         && gpu.registry.subgroup_loads()
         && head_dim.is_multiple_of(32)
         && batch * q_len >= 8 * kv_batch;
-    let split = variant == Variant::Register && !subgroup && batch * q_len <= SPLIT_MAX_ROWS;
+    // The few-rows path's scores: [rows · n_heads, score_stride] f32. Past the adapter's
+    // binding limit (a very long cache) the register loop, which stores none, takes over.
+    let score_stride = opts
+        .max_keys
+        .unwrap_or(kv_cap)
+        .clamp(1, kv_cap.max(1))
+        .next_multiple_of(SCORE_KEYS);
+    let score_bytes = rows as u64 * score_stride as u64 * 4;
+    let few_rows = variant == Variant::Register
+        && !subgroup
+        && batch * q_len <= FEW_ROWS_MAX
+        && score_bytes <= gpu.limits.max_storage_buffer_binding_size as u64;
+    params.score_stride = score_stride as u32;
     let group = n_heads / n_kv_heads;
     let build = || {
         // Only the entry point this dispatch uses is generated; the others stay empty.
@@ -227,53 +388,71 @@ fn record(
             true => subgroup_entry(head_dim / 32),
             false => String::new(),
         };
-        let split_code = match split {
-            true => split_entry(group, head_dim.div_ceil(4)),
+        let scores_code = match few_rows {
+            true => scores_entry(group, head_dim.div_ceil(4)),
             false => String::new(),
         };
         vec![
             ("HEAD_DIM", head_dim.to_string()),
             ("HEAD_DIM4", head_dim.div_ceil(4).to_string()),
             ("HEAD_CHUNKS", head_dim.div_ceil(64).to_string()),
-            ("LOAD_FNS", load_fns(head_dim)),
+            ("LOAD_FNS", load_fns(head_dim, k.is_texture())),
             ("SUBGROUP_ENTRY", subgroup_code),
-            ("SPLIT_ENTRY", split_code),
+            ("SCORES_ENTRY", scores_code),
         ]
     };
-    let key = format!("head_dim {head_dim} subgroup {subgroup} split {split} group {group}");
+    let key = format!(
+        "head_dim {head_dim} subgroup {subgroup} few_rows {few_rows} group {group} kv_textures {}",
+        k.is_texture()
+    );
     // Without seq or row_seq, q stands in for the unused (read-only) bindings.
     let seq_t = seq.unwrap_or(q);
     let row_seq_t = row_seq.unwrap_or(q);
-    let mut tensors = vec![q, k, v, seq_t, &out, &lse, row_seq_t];
-    let mut bindings = vec![Access::Read; 4];
+    let ((k_bind, k_access), (v_bind, v_access)) = (k.read_binding(), v.read_binding());
+    let t = Binding::Tensor;
+    let mut tensors = vec![
+        t(q),
+        k_bind,
+        v_bind,
+        t(seq_t),
+        t(&out),
+        t(&lse),
+        t(row_seq_t),
+    ];
+    let mut bindings = vec![Access::Read, k_access, v_access, Access::Read];
     bindings.extend([Access::ReadWrite, Access::ReadWrite, Access::Read]);
-    let part: Tensor;
-    let passes = if split {
-        // The chunks' partial results, then the pass that merges them.
-        let n_chunks = kv_cap.div_ceil(split_chunk(kv_cap));
-        let d4 = head_dim.div_ceil(4);
-        part = Tensor::empty(
-            gpu,
-            &[rows as usize * n_chunks.max(1), d4 + 1, 4],
-            DType::F32,
-        )?;
-        tensors.push(&part);
+    let scores: Tensor;
+    let passes = if few_rows {
+        scores = Tensor::empty(gpu, &[rows as usize, score_stride], DType::F32)?;
+        tensors.push(Binding::Tensor(&scores));
         bindings.push(Access::ReadWrite);
-        let invocations = u32_of(
-            batch * q_len * n_kv_heads * n_chunks,
-            KERNEL,
-            "split invocations",
-        )?;
+        // y: (query row, KV head) pairs, at most FEW_ROWS_MAX · n_kv_heads.
+        let pairs = u32_of(batch * q_len * n_kv_heads, KERNEL, "rows · KV heads")?;
         vec![
-            ("attention_split", invocations.div_ceil(8)),
-            ("attention_split_combine", rows.div_ceil(8)),
+            (
+                "attention_scores",
+                [
+                    (score_stride / SCORE_KEYS).div_ceil(SCORE_WG) as u32,
+                    pairs,
+                    1,
+                ],
+            ),
+            (
+                "attention_weigh",
+                [head_dim.div_ceil(4).div_ceil(WEIGH_WG) as u32, pairs, 1],
+            ),
         ]
     } else {
-        vec![match variant {
-            Variant::Register if subgroup => ("attention_subgroup", rows.div_ceil(64)),
-            Variant::Register => ("attention_register", rows.div_ceil(64)),
-            Variant::Workgroup => ("attention_workgroup", rows),
-        }]
+        let groups = match variant {
+            Variant::Register => rows.div_ceil(64),
+            Variant::Workgroup => rows,
+        };
+        let entry = match variant {
+            Variant::Register if subgroup => "attention_subgroup",
+            Variant::Register => "attention_register",
+            Variant::Workgroup => "attention_workgroup",
+        };
+        vec![(entry, grid_1d(gpu, groups))]
     };
     for (entry, groups) in passes {
         let spec = KernelSpec {
@@ -286,7 +465,7 @@ fn record(
             },
             bindings: &bindings,
         };
-        rec.dispatch(&spec, &params, &tensors, grid_1d(gpu, groups))?;
+        rec.dispatch_bindings(&spec, &params, &tensors, groups)?;
     }
     Ok((out, want_lse.then_some(lse)))
 }

@@ -1,17 +1,46 @@
-//! The generated parts of shaders/attention.wgsl: its load helpers, and the subgroup and split
+//! The generated parts of shaders/attention.wgsl: its load helpers, and the subgroup and scores
 //! entry points with their per-key code unrolled (constant indices keep private arrays in
 //! registers on lavapipe; a dynamically indexed one is per-lane memory).
+use crate::gpu::texel_tensor;
 
-/// The three load helpers of the register variant, vec4 when head_dim allows it.
-pub(super) fn load_fns(head_dim: usize) -> String {
+/// The k and v bindings (2 and 3) and the load helpers every entry point reads q, k and v
+/// through: `load_q4/k4/v4(base, c)`, dims 4c..4c+3 of the row starting at element `base`
+/// (vec4 loads when head_dim allows it, else guarded scalar ones), and `load_k1/v1(e)`, one
+/// element. With `kv_textures` k and v are texel tensors (gpu::texel_tensor), read with
+/// texel loads (head_dim a multiple of 4).
+pub(super) fn load_fns(head_dim: usize, kv_textures: bool) -> String {
     let mut text = String::new();
-    for (name, buf) in [("q", "q"), ("k", "k"), ("v", "v")] {
+    if kv_textures {
+        for name in ["k", "v"] {
+            let binding = if name == "k" { 2 } else { 3 };
+            text +=
+                &texel_tensor::wgsl_load(binding, &format!("{name}_tex"), &format!("{name}_vec4"));
+            text += &format!(
+                "fn load_{name}4(base: u32, c: u32) -> vec4<f32> {{\n    return {name}_vec4((base >> 2u) + c);\n}}\n\
+                 fn load_{name}1(e: u32) -> f32 {{\n    return {name}_vec4(e >> 2u)[e & 3u];\n}}\n"
+            );
+        }
+    } else {
+        for (name, binding) in [("k", 2), ("v", 3)] {
+            text += &format!(
+                "@group(0) @binding({binding}) var<storage, read> {name}: array<f32>;\n\
+                 @group(0) @binding({binding}) var<storage, read> {name}4: array<vec4<f32>>;\n\
+                 fn load_{name}1(e: u32) -> f32 {{\n    return {name}[e];\n}}\n"
+            );
+        }
+    }
+    let names: &[&str] = if kv_textures {
+        &["q"]
+    } else {
+        &["q", "k", "v"]
+    };
+    for name in names {
         let body = if head_dim.is_multiple_of(4) {
-            format!("return {buf}4[(base >> 2u) + c];")
+            format!("return {name}4[(base >> 2u) + c];")
         } else {
             format!(
                 "var r = vec4<f32>(0.0);\n    for (var t = 0u; t < 4u; t = t + 1u) {{\n        \
-                 let d = c * 4u + t;\n        if (d < D) {{ r[t] = {buf}[base + d]; }}\n    }}\n    return r;"
+                 let d = c * 4u + t;\n        if (d < D) {{ r[t] = {name}[base + d]; }}\n    }}\n    return r;"
             )
         };
         text.push_str(&format!(
@@ -22,55 +51,81 @@ pub(super) fn load_fns(head_dim: usize) -> String {
 }
 
 const SUBGROUP_SOURCE: &str = include_str!("../../../shaders/attention_subgroup.wgsl");
-const SPLIT_SOURCE: &str = include_str!("../../../shaders/attention_split.wgsl");
+const SCORES_SOURCE: &str = include_str!("../../../shaders/attention_scores.wgsl");
 
-/// shaders/attention_split.wgsl with its per-key code unrolled over the `group` query heads
-/// of a KV head and the `d4` vec4s of a head.
-pub(super) fn split_entry(group: usize, d4: usize) -> String {
-    let (mut init, mut key, mut write) = (String::new(), String::new(), String::new());
-    for c in 0..d4 {
-        key += &format!("let k{c} = load_k4(kv_base, {c}u);\n        ");
+/// shaders/attention_scores.wgsl with its per-key code unrolled over the `group` query heads
+/// of a KV head (and, for the scores, the KEYS = 8 keys of an invocation and the `d4` vec4s of
+/// a head).
+pub(super) fn scores_entry(group: usize, d4: usize) -> String {
+    const KEYS: usize = 8;
+    const C: [&str; 4] = ["x", "y", "z", "w"];
+    let mut scores = String::new();
+    for g in 0..group {
+        for c in 0..d4 {
+            scores +=
+                &format!("let q{g}_{c} = load_q4((q_head0 + {g}u) * D, {c}u) * p.scale;\n    ");
+        }
+        for h in 0..KEYS / 4 {
+            scores += &format!("var s{g}_{h} = vec4<f32>(0.0);\n    ");
+        }
+    }
+    for t in 0..KEYS {
+        scores +=
+            &format!("{{\n        let kb = kv_row(owner.x, min(j0 + {t}u, last), kvh);\n        ");
+        for c in 0..d4 {
+            scores += &format!("let k{c} = load_k4(kb, {c}u);\n        ");
+        }
+        for g in 0..group {
+            let mut chain = "vec4<f32>(0.0)".to_string();
+            for c in 0..d4 {
+                chain = format!("fma(q{g}_{c}, k{c}, {chain})");
+            }
+            scores += &format!(
+                "let a{g} = {chain};\n        s{g}_{}.{} = a{g}.x + a{g}.y + a{g}.z + a{g}.w;\n        ",
+                t / 4,
+                C[t % 4]
+            );
+        }
+        scores += "}\n    ";
     }
     for g in 0..group {
-        init += &format!(
-            "let qb{g} = (bi * p.n_heads + kvh * GROUP + {g}u) * D;\n    \
-             var m{g} = NEG_BIG;\n    var l{g} = 0.0;\n    "
-        );
-        let (mut score, mut rescale) = (Vec::new(), String::new());
-        for c in 0..d4 {
-            let i = g * d4 + c;
-            init += &format!(
-                "qs[{i}] = load_q4(qb{g}, {c}u) * p.scale;\n    acc[{i}] = vec4<f32>(0.0);\n    "
+        for h in 0..KEYS / 4 {
+            scores += &format!(
+                "scores4[((q_head0 + {g}u) * p.score_stride + j0) / 4u + {h}u] = s{g}_{h};\n    "
             );
-            score.push(format!("qs[{i}] * k{c}"));
-            rescale += &format!("acc[{i}] = acc[{i}] * corr;\n            ");
-            write += &format!("part[slot0 + {g}u * head_stride + {c}u] = acc[{i}];\n    ");
         }
-        write += &format!(
-            "part[slot0 + {g}u * head_stride + D4] = vec4<f32>(m{g}, l{g}, 0.0, 0.0);\n    "
-        );
-        key += &format!(
-            "let s4_{g} = {};\n        let s{g} = s4_{g}.x + s4_{g}.y + s4_{g}.z + s4_{g}.w;\n        \
-             if (s{g} > m{g}) {{\n            let corr = exp(m{g} - s{g});\n            \
-             l{g} = l{g} * corr;\n            {rescale}m{g} = s{g};\n        }}\n        \
-             let p{g} = exp(s{g} - m{g});\n        l{g} = l{g} + p{g};\n        ",
-            score.join(" + ")
-        );
     }
-    for c in 0..d4 {
-        key += &format!("let v{c} = load_v4(kv_base, {c}u);\n        ");
-        for g in 0..group {
-            let i = g * d4 + c;
-            key += &format!("acc[{i}] = fma(vec4<f32>(p{g}), v{c}, acc[{i}]);\n        ");
-        }
+    let (mut init, mut keys, mut write) = (String::new(), String::new(), String::new());
+    for g in 0..group {
+        init += &format!(
+            "var m{g} = NEG_BIG;\n    var l{g} = 0.0;\n    var acc{g} = vec4<f32>(0.0);\n    "
+        );
+        keys += &format!(
+            "{{\n            \
+             let s = select(vec4<f32>(NEG_BIG), scores4[s_base + {g}u * s_stride + j / 4u], live);\n            \
+             let m_new = max(m{g}, max(max(s.x, s.y), max(s.z, s.w)));\n            \
+             let corr = exp(m{g} - m_new);\n            \
+             let w = exp(s - vec4<f32>(m_new));\n            \
+             l{g} = fma(l{g}, corr, w.x + w.y + w.z + w.w);\n            \
+             acc{g} = fma(vec4<f32>(w.w), v3, fma(vec4<f32>(w.z), v2, fma(vec4<f32>(w.y), v1, fma(vec4<f32>(w.x), v0, acc{g} * corr))));\n            \
+             m{g} = m_new;\n        }}\n        "
+        );
+        write += &format!(
+            "var inv{g} = 0.0;\n    if (l{g} > 0.0) {{ inv{g} = 1.0 / l{g}; }}\n    \
+             if (visible > p.score_stride) {{ inv{g} = nan_from(0x7fc00000u); m{g} = inv{g}; }}\n    \
+             for (var t = 0u; t < 4u; t = t + 1u) {{\n        \
+             if (c * 4u + t < D) {{ out[(q_head0 + {g}u) * D + c * 4u + t] = acc{g}[t] * inv{g}; }}\n    }}\n    \
+             if (c == 0u) {{ finish_lse(q_head0 + {g}u, m{g}, l{g}); }}\n    "
+        );
     }
     crate::gpu::pipelines::expand_template(
-        SPLIT_SOURCE,
+        SCORES_SOURCE,
         &[
             ("GROUP", group.to_string()),
-            ("SPLIT_INIT", init),
-            ("SPLIT_KEY", key),
-            ("SPLIT_WRITE", write),
+            ("SCORES_BODY", scores),
+            ("WEIGH_INIT", init),
+            ("WEIGH_KEYS", keys),
+            ("WEIGH_WRITE", write),
         ],
     )
 }
@@ -82,8 +137,8 @@ pub(super) fn subgroup_entry(per: usize) -> String {
     let d4 = per * 8;
     let (mut shared_score, mut shared_acc) = (String::new(), String::new());
     for t in 0..per {
-        shared_score += &format!("let kl{t} = k4[kv4 + lane * PER + {t}u];\n            ");
-        shared_acc += &format!("let vl{t} = v4[kv4 + lane * PER + {t}u];\n            ");
+        shared_score += &format!("let kl{t} = load_k4(0u, kv4 + lane * PER + {t}u);\n            ");
+        shared_acc += &format!("let vl{t} = load_v4(0u, kv4 + lane * PER + {t}u);\n            ");
     }
     let (mut own_score, mut own_acc) = (String::new(), String::new());
     for c in 0..d4 {
@@ -93,9 +148,10 @@ pub(super) fn subgroup_entry(per: usize) -> String {
         shared_acc += &format!(
             "acc[{c}] = fma(vec4<f32>(pj), subgroupBroadcast(vl{t}, {from}u), acc[{c}] * corr);\n            "
         );
-        own_score += &format!("s4 = fma(qs[{c}], k4[kv4 + {c}u], s4);\n            ");
-        own_acc +=
-            &format!("acc[{c}] = fma(vec4<f32>(pj), v4[kv4 + {c}u], acc[{c}]);\n            ");
+        own_score += &format!("s4 = fma(qs[{c}], load_k4(0u, kv4 + {c}u), s4);\n            ");
+        own_acc += &format!(
+            "acc[{c}] = fma(vec4<f32>(pj), load_v4(0u, kv4 + {c}u), acc[{c}]);\n            "
+        );
     }
     crate::gpu::pipelines::expand_template(
         SUBGROUP_SOURCE,

@@ -8,6 +8,7 @@
 //! gate_i, `2i + 1` = up_i, see [`interleave_rows`]) and returns silu(gate) · up, `[.., n / 2]`.
 //! [`qkv_rope_scatter`] is the attention glue after a fused QKV projection; for the
 //! interleaved RoPE layout it can instead be that projection's epilogue ([`QkvRope`]).
+use super::attention::KvRef;
 use super::{u32_of, Activation, ACTIVATIONS_WGSL};
 use crate::gpu::error::{guard, GpuResult};
 use crate::gpu::tensor::QUANT_BLOCK;
@@ -63,13 +64,17 @@ pub struct QMatmulOptions<'a> {
 pub struct QkvRope<'a> {
     pub seq: &'a Tensor,
     pub row_seq: &'a Tensor,
-    pub k_cache: &'a Tensor,
-    pub v_cache: &'a Tensor,
+    /// Storage buffers, or on CPU adapters texel tensors (the fused epilogue only; head_dim a
+    /// multiple of 4), which attention reads with vector gathers.
+    pub k_cache: KvRef<'a>,
+    pub v_cache: KvRef<'a>,
     pub n_heads: usize,
     pub theta: f32,
 }
 
 const ROPE_SOURCE: &str = include_str!("../../../shaders/qmatmul_rope.wgsl");
+const SCATTER_SOURCE: &str = include_str!("../../../shaders/qkv_rope_scatter.wgsl");
+const SCATTER: &str = "qkv_rope_scatter";
 /// Storage buffers the fused QKV + RoPE dispatch binds; adapters allowing fewer per stage get
 /// the separate qkv_rope_scatter dispatch ([`fused_rope_fits`]).
 const ROPE_STORAGE_BUFFERS: u32 = 10;
@@ -88,19 +93,21 @@ fn rope_geometry(
     rope: &QkvRope,
 ) -> GpuResult<(usize, usize, usize, usize)> {
     let (k_cache, v_cache) = (rope.k_cache, rope.v_cache);
+    let ks = k_cache.shape();
     guard(
-        k_cache.rank() == 4 && k_cache.shape() == v_cache.shape() && k_cache.dtype() == DType::F32,
+        ks.len() == 4
+            && ks == v_cache.shape()
+            && k_cache.is_f32()
+            && k_cache.is_texture() == v_cache.is_texture(),
         kernel,
         || {
-            format!("caches must be f32 [batch, max_len, kv, d] of one shape, got {k_cache:?}, {v_cache:?}")
+            format!("caches must be f32 [batch, max_len, kv, d] of one shape and kind, got {k_cache:?}, {v_cache:?}")
         },
     )?;
-    let (batch, max_len, n_kv, d) = (
-        k_cache.dim(0),
-        k_cache.dim(1),
-        k_cache.dim(2),
-        k_cache.dim(3),
-    );
+    let (batch, max_len, n_kv, d) = (ks[0], ks[1], ks[2], ks[3]);
+    guard(!k_cache.is_texture() || d % 4 == 0, kernel, || {
+        format!("caches in textures need a head dim that is a multiple of 4, got {d}")
+    })?;
     let want = (rope.n_heads + 2 * n_kv) * d;
     guard(width == want && d % 2 == 0, kernel, || {
         format!("qkv must be [rows, (H + 2 KV) · D = {want}] with D even, got width {width}")
@@ -485,6 +492,7 @@ pub fn qmatmul(
     let x_tex = x_texture.is_some();
     let (dtype, fuse_norm, scales_vec4) = (w.dtype(), opts.norm.is_some(), n % 4 == 0);
     let (subgroup, rope) = (rec.gpu().registry.subgroup_loads(), opts.rope.is_some());
+    let kv_texels = opts.rope.is_some_and(|r| r.k_cache.is_texture());
     let build = || {
         let mut defines = vec![
             ("ROWS", rows.to_string()),
@@ -504,6 +512,8 @@ pub fn qmatmul(
         ));
         let rope_source = if rope { ROPE_SOURCE } else { "" };
         defines.push(("ROPE_FINISH", rope_source.to_string()));
+        defines.push(("KV_TEXELS", kv_texels.to_string()));
+        defines.push(("KV_STORES", kv_store_fns(kv_texels, [9, 10])));
         let w_decl = match w_texture {
             Some(_) => wgsl_texture_load(2, "w"),
             None => wgsl_buffer_load(2, "w"),
@@ -514,7 +524,7 @@ pub fn qmatmul(
     };
     let key = format!(
         "{dtype:?} rows {rows} cols {cols} norm {fuse_norm} scales_vec4 {scales_vec4} \
-         subgroup {subgroup} rope {rope} texture {} x_texture {x_tex}",
+         subgroup {subgroup} rope {rope} kv_texels {kv_texels} texture {} x_texture {x_tex}",
         w_texture.is_some()
     );
     let mut bindings = vec![
@@ -534,12 +544,12 @@ pub fn qmatmul(
         Access::Read,
     ];
     if opts.rope.is_some() {
-        bindings.extend([
-            Access::Read,
-            Access::Read,
-            Access::ReadWrite,
-            Access::ReadWrite,
-        ]);
+        let cache = if kv_texels {
+            Access::TextureWrite
+        } else {
+            Access::ReadWrite
+        };
+        bindings.extend([Access::Read, Access::Read, cache, cache]);
     }
     let spec = KernelSpec {
         family: KERNEL,
@@ -577,12 +587,37 @@ pub fn qmatmul(
         tensors.extend([
             Binding::Tensor(r.seq),
             Binding::Tensor(r.row_seq),
-            Binding::Tensor(r.k_cache),
-            Binding::Tensor(r.v_cache),
+            r.k_cache.write_binding(),
+            r.v_cache.write_binding(),
         ]);
     }
     rec.dispatch_bindings(&spec, &params, &tensors, groups)?;
     Ok(out)
+}
+
+/// Cache writers for the rope epilogue and qkv_rope_scatter, with k and v at `bindings`:
+/// `kv_put_k/v(e, value)` writes element e of a buffer cache, `kv_texel_k/v(i, value)` vec4 i
+/// of a texel tensor. Both pairs exist in either mode so every entry point compiles; the
+/// other pair is empty and never called.
+fn kv_store_fns(texels: bool, bindings: [u32; 2]) -> String {
+    let mut text = String::new();
+    for (name, binding) in [("k", bindings[0]), ("v", bindings[1])] {
+        if texels {
+            text += &crate::gpu::texel_tensor::wgsl_store(
+                binding,
+                &format!("{name}_cache_tex"),
+                &format!("kv_texel_{name}"),
+            );
+            text += &format!("fn kv_put_{name}(e: u32, value: f32) {{}}\n");
+        } else {
+            text += &format!(
+                "@group(0) @binding({binding}) var<storage, read_write> {name}_cache: array<f32>;\n\
+                 fn kv_put_{name}(e: u32, value: f32) {{\n    {name}_cache[e] = value;\n}}\n\
+                 fn kv_texel_{name}(i: u32, value: vec4<f32>) {{}}\n"
+            );
+        }
+    }
+    text
 }
 
 /// `xload(i)`: vec4 `i` of x, from its texture copy or its buffer.
@@ -617,18 +652,19 @@ struct RopeScatterParams {
 /// theta^(-2i / D) over the whole head.
 #[track_caller]
 #[allow(clippy::too_many_arguments)]
-pub fn qkv_rope_scatter(
+pub fn qkv_rope_scatter<'a>(
     rec: &mut Recorder,
     qkv: &Tensor,
     seq: &Tensor,
     row_seq: &Tensor,
-    k_cache: &Tensor,
-    v_cache: &Tensor,
+    k_cache: impl Into<KvRef<'a>>,
+    v_cache: impl Into<KvRef<'a>>,
     n_heads: usize,
     theta: f32,
     half_split: bool,
 ) -> GpuResult<Tensor> {
-    const K: &str = "qkv_rope_scatter";
+    const K: &str = SCATTER;
+    let (k_cache, v_cache) = (k_cache.into(), v_cache.into());
     guard(qkv.dtype() == DType::F32 && qkv.rank() == 2, K, || {
         format!("qkv must be f32 [rows, (H + 2 KV) · D], got {qkv:?}")
     })?;
@@ -643,7 +679,7 @@ pub fn qkv_rope_scatter(
     };
     let (_, max_len, n_kv, d) = rope_geometry(K, rows, qkv.dim(1), &geometry)?;
     let total = u32_of(rows * (n_heads + 2 * n_kv) * d / 2, K, "pairs")?;
-    let params = RopeScatterParams {
+    let mut params = RopeScatterParams {
         total,
         _pad: 0,
         n_heads: n_heads as u32,
@@ -653,45 +689,55 @@ pub fn qkv_rope_scatter(
         half_split: half_split as u32,
         log2_theta: (theta as f64).log2() as f32,
     };
-    // The qmatmul placeholders are never used by this entry point; any text compiles.
+    let texels = k_cache.is_texture();
+    if texels {
+        // One invocation per (row, head, vec4 of D) instead of per pair.
+        params.total = u32_of(rows * (n_heads + 2 * n_kv) * d / 4, K, "texels")?;
+    }
     let build = || {
-        let mut defines = vec![
-            ("ROWS", "1".to_string()),
-            ("COLS", "4".to_string()),
+        vec![
             ("ROPE_ANGLE", super::ROPE_ANGLE_WGSL.to_string()),
-            ("ACTIVATIONS", ACTIVATIONS_WGSL.to_string()),
-        ];
-        defines.extend(unrolled(DType::Q4_1, 1, 4, false, false, false, "finish"));
-        defines.push(("ROPE_FINISH", String::new()));
-        defines.push(("W_DECL", wgsl_buffer_load(2, "w")));
-        defines.push(("X_DECL", x_decl(false)));
-        defines
+            ("KV_DECL", kv_store_fns(texels, [4, 5])),
+        ]
+    };
+    let cache = if texels {
+        Access::TextureWrite
+    } else {
+        Access::ReadWrite
     };
     let spec = KernelSpec {
-        family: KERNEL,
-        source: SOURCE,
-        entry: "qkv_rope_scatter",
+        family: SCATTER,
+        source: SCATTER_SOURCE,
+        entry: if texels {
+            "qkv_rope_scatter_texels"
+        } else {
+            "qkv_rope_scatter"
+        },
         defines: Defines::Generated {
-            key: String::new(),
+            key: format!("texels {texels}"),
             build: &build,
         },
         bindings: &[
             Access::Read,
             Access::Read,
             Access::ReadWrite,
-            Access::ReadWrite,
-            Access::ReadWrite,
+            cache,
+            cache,
             Access::Read,
         ],
     };
     let q = Tensor::empty(rec.gpu(), &[rows, n_heads, d], DType::F32)?;
-    let groups = grid_1d(rec.gpu(), total.div_ceil(64));
-    rec.dispatch(
-        &spec,
-        &params,
-        &[qkv, seq, &q, k_cache, v_cache, row_seq],
-        groups,
-    )?;
+    let groups = grid_1d(rec.gpu(), params.total.div_ceil(64));
+    let t = Binding::Tensor;
+    let bindings = [
+        t(qkv),
+        t(seq),
+        t(&q),
+        k_cache.write_binding(),
+        v_cache.write_binding(),
+        t(row_seq),
+    ];
+    rec.dispatch_bindings(&spec, &params, &bindings, groups)?;
     Ok(q)
 }
 

@@ -32,7 +32,7 @@ use weights::{
     Raw, Source,
 };
 
-use crate::gpu::kernels::attention::{attention_packed, seq_info, AttentionOptions};
+use crate::gpu::kernels::attention::{attention_packed, seq_info, AttentionOptions, KvStore};
 use crate::gpu::kernels::elementwise::add;
 use crate::gpu::kernels::matmul::{matmul, MatmulOptions};
 use crate::gpu::kernels::norm::rms_norm;
@@ -103,8 +103,9 @@ pub struct Llama {
 
 /// Keys and values of `batch` independent sequences per layer, `[batch, max_len, n_kv, hd]`.
 pub struct LlamaCache {
-    k: Vec<Tensor>,
-    v: Vec<Tensor>,
+    /// Texel tensors on CPU adapters (attention reads them with vector gathers), else buffers.
+    k: Vec<KvStore>,
+    v: Vec<KvStore>,
     lens: Vec<usize>,
     max_len: usize,
 }
@@ -120,14 +121,18 @@ impl LlamaCache {
     pub fn lens(&self) -> &[usize] {
         &self.lens
     }
+    /// Whether the layers live in texel tensors (else storage buffers).
+    pub fn in_textures(&self) -> bool {
+        self.k.first().is_some_and(|k| k.as_kv().is_texture())
+    }
     /// Forget sequence `b` (the slot is reused by the next episode).
     pub fn reset(&mut self, b: usize) {
         self.lens[b] = 0;
     }
-    /// Bytes of one token row of one layer's K (or V).
-    fn row_bytes(&self) -> u64 {
-        let s = self.k[0].shape();
-        (s[2] * s[3] * 4) as u64
+    /// Elements of one token row of one layer's K (or V).
+    fn row_elements(&self) -> usize {
+        let s = self.k[0].as_kv().shape();
+        s[2] * s[3]
     }
     /// Record copies of sequence `src`'s rows (of `from`) into sequence `dst` of this cache.
     pub fn copy_sequence(
@@ -144,12 +149,11 @@ impl LlamaCache {
                 self.max_len
             )));
         }
-        let rb = self.row_bytes();
+        let row = self.row_elements();
+        let (s, d) = (src * from.max_len * row, dst * self.max_len * row);
         for l in 0..self.k.len() {
-            let s = (src * from.max_len) as u64 * rb;
-            let d = (dst * self.max_len) as u64 * rb;
-            rec.copy(&from.k[l], s, &self.k[l], d, n as u64 * rb);
-            rec.copy(&from.v[l], s, &self.v[l], d, n as u64 * rb);
+            KvStore::record_copy(rec, &from.k[l], s, &self.k[l], d, n * row)?;
+            KvStore::record_copy(rec, &from.v[l], s, &self.v[l], d, n * row)?;
         }
         self.lens[dst] = n;
         Ok(())
@@ -326,15 +330,28 @@ impl Llama {
         self.adapters.keys().map(|s| s.as_str()).collect()
     }
 
-    /// A cache for `batch` sequences of up to `max_len` tokens each.
+    /// A cache for `batch` sequences of up to `max_len` tokens each, in texel tensors where
+    /// the adapter reads textures faster (CPU adapters, see gpu::texel_tensor), else buffers.
     pub fn new_cache(&self, batch: usize, max_len: usize) -> ModelResult<LlamaCache> {
+        let textures = self.gpu.registry.texture_weights();
+        self.new_cache_with_textures(batch, max_len, textures)
+    }
+
+    /// [`Llama::new_cache`] with the placement chosen: texel tensors when `textures` (and the
+    /// adapter's texture limit holds them), else storage buffers.
+    pub fn new_cache_with_textures(
+        &self,
+        batch: usize,
+        max_len: usize,
+        textures: bool,
+    ) -> ModelResult<LlamaCache> {
         let c = &self.config;
         let shape = [batch, max_len, c.n_kv_heads, c.head_dim];
         let mut k = Vec::new();
         let mut v = Vec::new();
         for _ in 0..c.n_layers {
-            k.push(Tensor::empty(&self.gpu, &shape, DType::F32)?);
-            v.push(Tensor::empty(&self.gpu, &shape, DType::F32)?);
+            k.push(KvStore::new(&self.gpu, shape, textures)?);
+            v.push(KvStore::new(&self.gpu, shape, textures)?);
         }
         Ok(LlamaCache {
             k,
@@ -461,6 +478,13 @@ impl Llama {
         let old_lens = cache.lens.clone();
         let new_lens: Vec<usize> = old_lens.iter().zip(&n_rows).map(|(a, b)| a + b).collect();
         let seq = seq_info(gpu, &new_lens, &old_lens)?;
+        // No query row sees more keys than the longest sequence that has rows this step.
+        let max_keys = new_lens
+            .iter()
+            .zip(&n_rows)
+            .filter(|(_, &n)| n > 0)
+            .map(|(&len, _)| len)
+            .max();
         let row_seq: Vec<u32> = n_rows
             .iter()
             .enumerate()
@@ -482,8 +506,8 @@ impl Llama {
             let rope = QkvRope {
                 seq: &seq,
                 row_seq: &row_seq,
-                k_cache: &cache.k[l],
-                v_cache: &cache.v[l],
+                k_cache: cache.k[l].as_kv(),
+                v_cache: cache.v[l].as_kv(),
                 n_heads: c.n_heads,
                 theta: c.rope_theta,
             };
@@ -523,13 +547,14 @@ impl Llama {
             let att = attention_packed(
                 &mut rec,
                 &q,
-                &cache.k[l],
-                &cache.v[l],
+                cache.k[l].as_kv(),
+                cache.v[l].as_kv(),
                 &seq,
                 &row_seq,
                 AttentionOptions {
                     causal: true,
                     scale: None,
+                    max_keys,
                 },
             )?;
             let att = att.reshape(&[total, c.q_dim()])?;
