@@ -130,7 +130,7 @@ fn run_case(variant: Variant, c: &Case, seed: u64) {
     );
     check_output(&gpu, &label, &out, &lse, &want, &want_lse);
     // The same keys and values in texel tensors, as the LLM's cache on CPU adapters.
-    if s.head_dim % 4 == 0 {
+    if s.head_dim.is_multiple_of(4) {
         let tk = TexelTensor::from_f32(&gpu, &kv_shape, &k).unwrap();
         let tv = TexelTensor::from_f32(&gpu, &kv_shape, &v).unwrap();
         let (out, lse) = gpu

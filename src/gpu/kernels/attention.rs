@@ -130,7 +130,7 @@ impl KvStore {
             }
             (KvStore::Texture(s), KvStore::Texture(d)) => {
                 guard(
-                    src_at % 4 == 0 && dst_at % 4 == 0 && count % 4 == 0,
+                    src_at.is_multiple_of(4) && dst_at.is_multiple_of(4) && count.is_multiple_of(4),
                     KERNEL,
                     || {
                         format!("texel copies move whole vec4s: {count} elements from {src_at} to {dst_at}")
@@ -379,7 +379,7 @@ fn record(
     let few_rows = variant == Variant::Register
         && !subgroup
         && batch * q_len <= FEW_ROWS_MAX
-        && score_bytes <= gpu.limits.max_storage_buffer_binding_size as u64;
+        && score_bytes <= gpu.limits.max_storage_buffer_binding_size;
     params.score_stride = score_stride as u32;
     let group = n_heads / n_kv_heads;
     let build = || {

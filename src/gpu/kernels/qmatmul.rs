@@ -105,7 +105,7 @@ fn rope_geometry(
         },
     )?;
     let (batch, max_len, n_kv, d) = (ks[0], ks[1], ks[2], ks[3]);
-    guard(!k_cache.is_texture() || d % 4 == 0, kernel, || {
+    guard(!k_cache.is_texture() || d.is_multiple_of(4), kernel, || {
         format!("caches in textures need a head dim that is a multiple of 4, got {d}")
     })?;
     let want = (rope.n_heads + 2 * n_kv) * d;
