@@ -23,6 +23,14 @@ struct RopeParams {
 
 {{ROPE_ANGLE}}
 
+// (position, cache row) of new row `row`: its sequence's cached length plus its index among
+// the sequence's new rows, and that position's row in the cache.
+fn row_place(row: u32) -> vec2<u32> {
+    let b = row_seq[2u * row];
+    let pos = seq[2u * b + 1u] + row_seq[2u * row + 1u];
+    return vec2<u32>(pos, b * rp.max_len + pos);
+}
+
 @compute @workgroup_size(64, 1, 1)
 fn qkv_rope_scatter(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                     @builtin(local_invocation_id) lid: vec3<u32>) {
@@ -36,9 +44,7 @@ fn qkv_rope_scatter(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgrou
     let i = id % pairs;
     let head = (id / pairs) % heads;
     let row = id / (pairs * heads);
-    let b = row_seq[2u * row];
-    let ti = row_seq[2u * row + 1u];
-    let old_len = seq[2u * b + 1u];
+    let place = row_place(row);
     var ia = 2u * i;
     var ib = ia + 1u;
     if (rp.half_split != 0u) {
@@ -49,7 +55,7 @@ fn qkv_rope_scatter(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgrou
     let xa = qkv[src + ia];
     let xb = qkv[src + ib];
     let inv_freq = exp2(-f32(2u * i) / f32(d) * rp.log2_theta);
-    let angle = reduce_angle(f32(old_len + ti) * inv_freq);
+    let angle = reduce_angle(f32(place.x) * inv_freq);
     let c = cos(angle);
     let s = sin(angle);
     if (head < rp.n_heads) {
@@ -58,7 +64,7 @@ fn qkv_rope_scatter(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgrou
         q_out[dst + ib] = xb * c + xa * s;
         return;
     }
-    let cache_row = b * rp.max_len + old_len + ti;
+    let cache_row = place.y;
     if (head < rp.n_heads + rp.n_kv) {
         let dst = (cache_row * rp.n_kv + head - rp.n_heads) * d;
         kv_put_k(dst + ia, xa * c - xb * s);
@@ -86,9 +92,7 @@ fn qkv_rope_scatter_texels(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_w
     let t = id % d4;
     let head = (id / d4) % heads;
     let row = id / (d4 * heads);
-    let b = row_seq[2u * row];
-    let ti = row_seq[2u * row + 1u];
-    let old_len = seq[2u * b + 1u];
+    let place = row_place(row);
     let src = row * heads * d + head * d;
     let half = d / 2u;
     var o = vec4<f32>(0.0);
@@ -106,7 +110,7 @@ fn qkv_rope_scatter_texels(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_w
             }
             let xp = qkv[src + partner];
             let inv_freq = exp2(-f32(2u * pair) / f32(d) * rp.log2_theta);
-            let angle = reduce_angle(f32(old_len + ti) * inv_freq);
+            let angle = reduce_angle(f32(place.x) * inv_freq);
             o[e] = select(x * cos(angle) - xp * sin(angle), x * cos(angle) + xp * sin(angle), second);
         } else {
             o[e] = x;
@@ -119,7 +123,7 @@ fn qkv_rope_scatter_texels(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_w
         }
         return;
     }
-    let cache_row = b * rp.max_len + old_len + ti;
+    let cache_row = place.y;
     if (head < rp.n_heads + rp.n_kv) {
         kv_texel_k(((cache_row * rp.n_kv + head - rp.n_heads) * d) / 4u + t, o);
     } else {

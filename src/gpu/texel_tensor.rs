@@ -7,7 +7,7 @@
 //! `(i & (WIDTH - 1), i >> WIDTH_SHIFT)` (the `wload` layout of gpu::weight_texture), so a
 //! kernel swaps `kv4[i]` for `kv_load(i)`. wgpu zero-fills a new texture.
 use super::error::{guard, GpuResult};
-use super::weight_texture::WIDTH_SHIFT;
+use super::weight_texture::{texture_2d, WIDTH_SHIFT};
 use super::{Gpu, Recorder, Tensor};
 use crate::gpu::DType;
 
@@ -48,22 +48,15 @@ impl TexelTensor {
         if height > max_dim as u64 {
             return None;
         }
-        let texture = gpu.device.create_texture(&wgpu::TextureDescriptor {
-            label: Some("texel tensor"),
-            size: wgpu::Extent3d {
-                width,
-                height: height as u32,
-                depth_or_array_layers: 1,
-            },
-            mip_level_count: 1,
-            sample_count: 1,
-            dimension: wgpu::TextureDimension::D2,
-            format: wgpu::TextureFormat::Rgba32Float,
-            usage: wgpu::TextureUsages::STORAGE_BINDING
+        let texture = texture_2d(
+            gpu,
+            "texel tensor",
+            [width, height as u32],
+            wgpu::TextureFormat::Rgba32Float,
+            wgpu::TextureUsages::STORAGE_BINDING
                 | wgpu::TextureUsages::COPY_SRC
                 | wgpu::TextureUsages::COPY_DST,
-            view_formats: &[],
-        });
+        );
         let view = texture.create_view(&Default::default());
         Some(TexelTensor {
             texture,

@@ -86,20 +86,13 @@ pub(crate) fn record_texture_copy(
     }
     // A copy within one row is as wide as the data, so small tensors make small textures.
     let width = if full_rows == 0 { rest } else { WIDTH };
-    let texture = gpu.device.create_texture(&wgpu::TextureDescriptor {
-        label: Some(label),
-        size: wgpu::Extent3d {
-            width,
-            height: height as u32,
-            depth_or_array_layers: 1,
-        },
-        mip_level_count: 1,
-        sample_count: 1,
-        dimension: wgpu::TextureDimension::D2,
-        format: wgpu::TextureFormat::Rgba32Uint,
-        usage: wgpu::TextureUsages::COPY_DST | wgpu::TextureUsages::STORAGE_BINDING,
-        view_formats: &[],
-    });
+    let texture = texture_2d(
+        gpu,
+        label,
+        [width, height as u32],
+        wgpu::TextureFormat::Rgba32Uint,
+        wgpu::TextureUsages::COPY_DST | wgpu::TextureUsages::STORAGE_BINDING,
+    );
     let mut copy = |first_row: u32, width: u32, rows: u32| {
         encoder.copy_buffer_to_texture(
             wgpu::TexelCopyBufferInfo {
@@ -134,4 +127,28 @@ pub(crate) fn record_texture_copy(
         copy(full_rows as u32, rest, 1);
     }
     Some(texture.create_view(&Default::default()))
+}
+
+/// A plain 2D texture (one mip level, one sample) of `size` texels.
+pub(crate) fn texture_2d(
+    gpu: &Gpu,
+    label: &str,
+    size: [u32; 2],
+    format: wgpu::TextureFormat,
+    usage: wgpu::TextureUsages,
+) -> wgpu::Texture {
+    gpu.device.create_texture(&wgpu::TextureDescriptor {
+        label: Some(label),
+        size: wgpu::Extent3d {
+            width: size[0],
+            height: size[1],
+            depth_or_array_layers: 1,
+        },
+        mip_level_count: 1,
+        sample_count: 1,
+        dimension: wgpu::TextureDimension::D2,
+        format,
+        usage,
+        view_formats: &[],
+    })
 }

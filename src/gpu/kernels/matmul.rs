@@ -207,20 +207,13 @@ fn pack_texture(
 ) -> GpuResult<wgpu::TextureView> {
     let gpu = rec.gpu();
     let width = cols.div_ceil(4) as u32;
-    let texture = gpu.device.create_texture(&wgpu::TextureDescriptor {
-        label: Some("matmul operand"),
-        size: wgpu::Extent3d {
-            width,
-            height: rows as u32,
-            depth_or_array_layers: 1,
-        },
-        mip_level_count: 1,
-        sample_count: 1,
-        dimension: wgpu::TextureDimension::D2,
-        format: wgpu::TextureFormat::Rgba32Float,
-        usage: wgpu::TextureUsages::STORAGE_BINDING,
-        view_formats: &[],
-    });
+    let texture = crate::gpu::weight_texture::texture_2d(
+        gpu,
+        "matmul operand",
+        [width, rows as u32],
+        wgpu::TextureFormat::Rgba32Float,
+        wgpu::TextureUsages::STORAGE_BINDING,
+    );
     let view = texture.create_view(&Default::default());
     let params = MatmulParams {
         m: rows as u32,
