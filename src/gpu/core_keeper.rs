@@ -10,7 +10,11 @@
 //! While work is in flight (a submit, a wait, and a short linger after either), one thread
 //! per core spins at the lowest scheduling class (`SCHED_IDLE` on Linux): it only ever runs
 //! on a core nothing else wants, and any woken worker preempts it at once, but the core never
-//! halts. Off for GPUs; off where the process has a CPU quota (a cgroup `cpu.max`), where
+//! halts. The spinners also yield every few spins: a worker woken onto a core that a spinner
+//! holds otherwise waits for the reschedule interrupt, which a busy vCPU takes tens of
+//! microseconds to receive (`perf sched latency` over a loop of GEMVs: lavapipe's threads
+//! waited 59 µs on average per wake-up with a pure spin and 38 µs yielding every 16 spins, and
+//! their share of the two cores rose from 68 to 88 %); a decode step wakes them ~360 times. Off for GPUs; off where the process has a CPU quota (a cgroup `cpu.max`), where
 //! spinning would spend the quota; `NAVAGENT_KEEP_CORES_AWAKE=0` turns it off, `=1` on.
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Condvar, Mutex, OnceLock};
@@ -19,6 +23,9 @@ use std::time::{Duration, Instant};
 /// How long the cores stay awake after the last submit or wait: longer than the host-side
 /// recording between two decode steps (2-4 ms), so the cores do not halt in that gap.
 const LINGER: Duration = Duration::from_millis(20);
+/// Pause instructions between two `sched_yield` calls of a spinning thread: 16 gave decode
+/// 1.2x the tokens/s of a pure spin on the development VM (two alternating rounds), 256 1.1x.
+const SPINS_BETWEEN_YIELDS: usize = 16;
 /// Name prefix of the spinning threads (benchmarks leave them out of CPU-time figures).
 pub const THREAD_PREFIX: &str = "core-keeper";
 
@@ -127,9 +134,11 @@ impl CoreKeeper {
         }
         loop {
             while self.awake() {
-                for _ in 0..256 {
+                for _ in 0..SPINS_BETWEEN_YIELDS {
                     std::hint::spin_loop();
                 }
+                // SAFETY: sched_yield takes no arguments and cannot fail on Linux.
+                unsafe { libc::sched_yield() };
             }
             let mut guard = self.lock.lock().unwrap_or_else(|e| e.into_inner());
             while !self.awake() {
