@@ -4,8 +4,8 @@
 //!
 //! Layouts (row-major, f32):
 //! - q and the output: `[batch, q_len, n_heads, head_dim]`;
-//! - k and v: `[batch, kv_cap, n_kv_heads, head_dim]` (a [`KvCache`] holds them with
-//!   `kv_cap = max_len`); `n_heads` is a multiple of `n_kv_heads` and query head `h` reads KV
+//! - k and v: `[batch, kv_cap, n_kv_heads, head_dim]`, storage buffers or texel tensors
+//!   ([`KvRef`], gpu::kernels::kv_store; a [`KvCache`] holds buffers with `kv_cap = max_len`); `n_heads` is a multiple of `n_kv_heads` and query head `h` reads KV
 //!   head `h / (n_heads / n_kv_heads)`;
 //! - `seq` (optional): u32 `[batch, 2]` holding `(kv_len, q_offset)` per sequence: query row
 //!   `i` sits at position `q_offset + i`, sees keys `j < kv_len` and, when causal, only
@@ -17,146 +17,15 @@
 //!   `ln Σ_j exp(scale · q·k_j)` over the visible keys. A row that sees no key gets output 0
 //!   and log-sum-exp -inf.
 use super::attention_wgsl::{load_fns, scores_entry, subgroup_entry};
+pub use super::kv_store::{KvRef, KvStore};
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
 use crate::gpu::{
-    grid_1d, Access, Binding, DType, Defines, Gpu, KernelSpec, Recorder, Tensor, TexelTensor,
-    Variant,
+    grid_1d, Access, Binding, DType, Defines, Gpu, KernelSpec, Recorder, Tensor, Variant,
 };
 
 const SOURCE: &str = include_str!("../../../shaders/attention.wgsl");
 const KERNEL: &str = "attention";
-
-/// Where one layer's keys (or values) live: a storage buffer, or on CPU adapters a texel
-/// tensor (gpu::texel_tensor), which lavapipe reads with vector gathers instead of a loop over
-/// the lanes. Both hold f32 `[batch, kv_cap, n_kv_heads, head_dim]` in the same element order.
-#[derive(Clone, Copy, Debug)]
-pub enum KvRef<'a> {
-    Buffer(&'a Tensor),
-    Texture(&'a TexelTensor),
-}
-
-impl<'a> KvRef<'a> {
-    pub fn shape(&self) -> &'a [usize] {
-        match *self {
-            KvRef::Buffer(t) => t.shape(),
-            KvRef::Texture(t) => t.shape(),
-        }
-    }
-
-    pub fn is_f32(&self) -> bool {
-        match self {
-            KvRef::Buffer(t) => t.dtype() == DType::F32,
-            KvRef::Texture(_) => true,
-        }
-    }
-
-    pub fn is_texture(&self) -> bool {
-        matches!(self, KvRef::Texture(_))
-    }
-
-    /// The elements in row-major order (tests and debugging).
-    pub fn read_f32(&self, gpu: &Gpu) -> GpuResult<Vec<f32>> {
-        match self {
-            KvRef::Buffer(t) => t.read_f32(gpu),
-            KvRef::Texture(t) => t.read_f32(gpu),
-        }
-    }
-
-    /// The binding of a kernel that writes it.
-    pub(crate) fn write_binding(&self) -> Binding<'a> {
-        match *self {
-            KvRef::Buffer(t) => Binding::Tensor(t),
-            KvRef::Texture(t) => Binding::Texture(t.view()),
-        }
-    }
-
-    /// The binding and how a kernel that reads it declares it.
-    pub(crate) fn read_binding(&self) -> (Binding<'a>, Access) {
-        match *self {
-            KvRef::Buffer(t) => (Binding::Tensor(t), Access::Read),
-            KvRef::Texture(t) => (Binding::Texture(t.view()), Access::Texture),
-        }
-    }
-}
-
-/// An owned layer of keys (or values): what a [`KvRef`] points at.
-#[derive(Debug)]
-pub enum KvStore {
-    Buffer(Tensor),
-    Texture(TexelTensor),
-}
-
-impl KvStore {
-    /// f32 `[batch, kv_cap, n_kv_heads, head_dim]`: a texel tensor when `textures` asks for one
-    /// and the adapter's texture limit holds it (head_dim a multiple of 4), else a buffer.
-    pub fn new(gpu: &Gpu, shape: [usize; 4], textures: bool) -> GpuResult<KvStore> {
-        if textures && shape[3].is_multiple_of(4) {
-            if let Some(t) = TexelTensor::zeros(gpu, &shape) {
-                return Ok(KvStore::Texture(t));
-            }
-        }
-        Ok(KvStore::Buffer(Tensor::empty(gpu, &shape, DType::F32)?))
-    }
-
-    pub fn as_kv(&self) -> KvRef<'_> {
-        match self {
-            KvStore::Buffer(t) => KvRef::Buffer(t),
-            KvStore::Texture(t) => KvRef::Texture(t),
-        }
-    }
-
-    /// Record a copy of `count` elements from element `src_at` of `src` to `dst_at` of `dst`
-    /// (whole rows of a cache: multiples of 4 for texel tensors). Both must be of one kind.
-    pub fn record_copy(
-        rec: &mut Recorder,
-        src: &KvStore,
-        src_at: usize,
-        dst: &KvStore,
-        dst_at: usize,
-        count: usize,
-    ) -> GpuResult<()> {
-        match (src, dst) {
-            (KvStore::Buffer(s), KvStore::Buffer(d)) => {
-                guard(
-                    (src_at + count) <= s.numel() && (dst_at + count) <= d.numel(),
-                    KERNEL,
-                    || {
-                        format!("copy of {count} elements from {src_at} of {s:?} to {dst_at} of {d:?} does not fit")
-                    },
-                )?;
-                rec.copy(s, src_at as u64 * 4, d, dst_at as u64 * 4, count as u64 * 4);
-                Ok(())
-            }
-            (KvStore::Texture(s), KvStore::Texture(d)) => {
-                guard(
-                    src_at.is_multiple_of(4) && dst_at.is_multiple_of(4) && count.is_multiple_of(4),
-                    KERNEL,
-                    || {
-                        format!("texel copies move whole vec4s: {count} elements from {src_at} to {dst_at}")
-                    },
-                )?;
-                TexelTensor::record_copy(rec, s, src_at / 4, d, dst_at / 4, count / 4)
-            }
-            _ => Err(crate::gpu::error::shape_error(
-                KERNEL,
-                format!("cannot copy between a buffer and a texture cache ({src:?} → {dst:?})"),
-            )),
-        }
-    }
-}
-
-impl<'a> From<&'a Tensor> for KvRef<'a> {
-    fn from(t: &'a Tensor) -> Self {
-        KvRef::Buffer(t)
-    }
-}
-
-impl<'a> From<&'a TexelTensor> for KvRef<'a> {
-    fn from(t: &'a TexelTensor) -> Self {
-        KvRef::Texture(t)
-    }
-}
 
 #[derive(Clone, Copy, Debug, Default)]
 pub struct AttentionOptions {

@@ -6,16 +6,18 @@
 //! Options that save dispatches: an RMSNorm of x fused in front ([`QMatmulOptions::norm`]), a
 //! residual added behind, and `swiglu`, which reads W as interleaved gate/up rows (`2i` =
 //! gate_i, `2i + 1` = up_i, see [`interleave_rows`]) and returns silu(gate) · up, `[.., n / 2]`.
-//! [`qkv_rope_scatter`] is the attention glue after a fused QKV projection; for the
-//! interleaved RoPE layout it can instead be that projection's epilogue ([`QkvRope`]).
-use super::attention::KvRef;
+//! [`qkv_rope_scatter`] (gpu::kernels::qkv_rope, re-exported here) is the attention glue after
+//! a fused QKV projection; for the interleaved RoPE layout it can instead be that
+//! projection's epilogue ([`QkvRope`]).
+use super::kv_store::{wgsl_cache_writers, KvRef};
+pub use super::qkv_rope::qkv_rope_scatter;
 use super::{u32_of, Activation, ACTIVATIONS_WGSL};
 use crate::gpu::error::{guard, GpuResult};
 use crate::gpu::tensor::QUANT_BLOCK;
 use crate::gpu::weight_texture::{
     wgsl_buffer_fn, wgsl_buffer_load, wgsl_texture_fn, wgsl_texture_load,
 };
-use crate::gpu::{grid_1d, Access, Binding, DType, Defines, KernelSpec, Recorder, Tensor};
+use crate::gpu::{Access, Binding, DType, Defines, KernelSpec, Recorder, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/qmatmul.wgsl");
 const KERNEL: &str = "qmatmul";
@@ -73,8 +75,6 @@ pub struct QkvRope<'a> {
 }
 
 const ROPE_SOURCE: &str = include_str!("../../../shaders/qmatmul_rope.wgsl");
-const SCATTER_SOURCE: &str = include_str!("../../../shaders/qkv_rope_scatter.wgsl");
-const SCATTER: &str = "qkv_rope_scatter";
 /// Storage buffers the fused QKV + RoPE dispatch binds; adapters allowing fewer per stage get
 /// the separate qkv_rope_scatter dispatch ([`fused_rope_fits`]).
 const ROPE_STORAGE_BUFFERS: u32 = 10;
@@ -86,7 +86,7 @@ pub fn fused_rope_fits(gpu: &crate::gpu::Gpu) -> bool {
 
 /// (batch, max_len, n_kv, head_dim) of the caches, after checking `rows` rows of a
 /// `width`-wide QKV output, `seq` and `row_seq` against them.
-fn rope_geometry(
+pub(super) fn rope_geometry(
     kernel: &'static str,
     rows: usize,
     width: usize,
@@ -513,7 +513,7 @@ pub fn qmatmul(
         let rope_source = if rope { ROPE_SOURCE } else { "" };
         defines.push(("ROPE_FINISH", rope_source.to_string()));
         defines.push(("KV_TEXELS", kv_texels.to_string()));
-        defines.push(("KV_STORES", kv_store_fns(kv_texels, [9, 10])));
+        defines.push(("KV_STORES", wgsl_cache_writers(kv_texels, [9, 10])));
         let w_decl = match w_texture {
             Some(_) => wgsl_texture_load(2, "w"),
             None => wgsl_buffer_load(2, "w"),
@@ -595,31 +595,6 @@ pub fn qmatmul(
     Ok(out)
 }
 
-/// Cache writers for the rope epilogue and qkv_rope_scatter, with k and v at `bindings`:
-/// `kv_put_k/v(e, value)` writes element e of a buffer cache, `kv_texel_k/v(i, value)` vec4 i
-/// of a texel tensor. Both pairs exist in either mode so every entry point compiles; the
-/// other pair is empty and never called.
-fn kv_store_fns(texels: bool, bindings: [u32; 2]) -> String {
-    let mut text = String::new();
-    for (name, binding) in [("k", bindings[0]), ("v", bindings[1])] {
-        if texels {
-            text += &crate::gpu::texel_tensor::wgsl_store(
-                binding,
-                &format!("{name}_cache_tex"),
-                &format!("kv_texel_{name}"),
-            );
-            text += &format!("fn kv_put_{name}(e: u32, value: f32) {{}}\n");
-        } else {
-            text += &format!(
-                "@group(0) @binding({binding}) var<storage, read_write> {name}_cache: array<f32>;\n\
-                 fn kv_put_{name}(e: u32, value: f32) {{\n    {name}_cache[e] = value;\n}}\n\
-                 fn kv_texel_{name}(i: u32, value: vec4<f32>) {{}}\n"
-            );
-        }
-    }
-    text
-}
-
 /// `xload(i)`: vec4 `i` of x, from its texture copy or its buffer.
 fn x_decl(texture: bool) -> String {
     let words = if texture {
@@ -628,117 +603,6 @@ fn x_decl(texture: bool) -> String {
         wgsl_buffer_fn(1, "x", "xload_words")
     };
     format!("{words}\nfn xload(i: u32) -> vec4<f32> {{\n    return bitcast<vec4<f32>>(xload_words(i));\n}}")
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct RopeScatterParams {
-    total: u32,
-    _pad: u32,
-    n_heads: u32,
-    n_kv: u32,
-    head_dim: u32,
-    max_len: u32,
-    half_split: u32,
-    log2_theta: f32,
-}
-
-/// After a fused QKV projection `qkv` f32 `[rows, (H + 2 KV) · D]` (the new rows of all
-/// sequences back to back, `row_seq` u32 `[rows, 2]` = (sequence, index among its new rows)):
-/// returns q with RoPE `[rows, H, D]` and writes k (with RoPE) and v into
-/// `k_cache`/`v_cache` `[batch, max_len, KV, D]` at rows `seq[b].1 + index`.
-/// `seq` is the u32 `[batch, 2]` tensor attention reads, `(kv_len, q_offset)` with q_offset the
-/// cached length before this step. Positions are cached length + index, frequencies
-/// theta^(-2i / D) over the whole head.
-#[track_caller]
-#[allow(clippy::too_many_arguments)]
-pub fn qkv_rope_scatter<'a>(
-    rec: &mut Recorder,
-    qkv: &Tensor,
-    seq: &Tensor,
-    row_seq: &Tensor,
-    k_cache: impl Into<KvRef<'a>>,
-    v_cache: impl Into<KvRef<'a>>,
-    n_heads: usize,
-    theta: f32,
-    half_split: bool,
-) -> GpuResult<Tensor> {
-    const K: &str = SCATTER;
-    let (k_cache, v_cache) = (k_cache.into(), v_cache.into());
-    guard(qkv.dtype() == DType::F32 && qkv.rank() == 2, K, || {
-        format!("qkv must be f32 [rows, (H + 2 KV) · D], got {qkv:?}")
-    })?;
-    let rows = qkv.dim(0);
-    let geometry = QkvRope {
-        seq,
-        row_seq,
-        k_cache,
-        v_cache,
-        n_heads,
-        theta,
-    };
-    let (_, max_len, n_kv, d) = rope_geometry(K, rows, qkv.dim(1), &geometry)?;
-    let total = u32_of(rows * (n_heads + 2 * n_kv) * d / 2, K, "pairs")?;
-    let mut params = RopeScatterParams {
-        total,
-        _pad: 0,
-        n_heads: n_heads as u32,
-        n_kv: n_kv as u32,
-        head_dim: d as u32,
-        max_len: max_len as u32,
-        half_split: half_split as u32,
-        log2_theta: (theta as f64).log2() as f32,
-    };
-    let texels = k_cache.is_texture();
-    if texels {
-        // One invocation per (row, head, vec4 of D) instead of per pair.
-        params.total = u32_of(rows * (n_heads + 2 * n_kv) * d / 4, K, "texels")?;
-    }
-    let build = || {
-        vec![
-            ("ROPE_ANGLE", super::ROPE_ANGLE_WGSL.to_string()),
-            ("KV_DECL", kv_store_fns(texels, [4, 5])),
-        ]
-    };
-    let cache = if texels {
-        Access::TextureWrite
-    } else {
-        Access::ReadWrite
-    };
-    let spec = KernelSpec {
-        family: SCATTER,
-        source: SCATTER_SOURCE,
-        entry: if texels {
-            "qkv_rope_scatter_texels"
-        } else {
-            "qkv_rope_scatter"
-        },
-        defines: Defines::Generated {
-            key: format!("texels {texels}"),
-            build: &build,
-        },
-        bindings: &[
-            Access::Read,
-            Access::Read,
-            Access::ReadWrite,
-            cache,
-            cache,
-            Access::Read,
-        ],
-    };
-    let q = Tensor::empty(rec.gpu(), &[rows, n_heads, d], DType::F32)?;
-    let groups = grid_1d(rec.gpu(), params.total.div_ceil(64));
-    let t = Binding::Tensor;
-    let bindings = [
-        t(qkv),
-        t(seq),
-        t(&q),
-        k_cache.write_binding(),
-        v_cache.write_binding(),
-        t(row_seq),
-    ];
-    rec.dispatch_bindings(&spec, &params, &bindings, groups)?;
-    Ok(q)
 }
 
 /// Rows of `gate` and `up` (`[n, row_bytes]` each, row-major, any element or block format)
