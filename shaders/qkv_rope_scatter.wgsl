@@ -31,19 +31,30 @@ fn row_place(row: u32) -> vec2<u32> {
     return vec2<u32>(pos, b * rp.max_len + pos);
 }
 
+// (index within the head, head, row) of invocation `id` of a grid with `per_head` invocations
+// per (row, head), or none (x = u32 max) past rp.total.
+fn split_id(wid: vec3<u32>, nwg: vec3<u32>, lid: vec3<u32>, per_head: u32) -> vec3<u32> {
+    let id = (wid.x + wid.y * nwg.x) * 64u + lid.x;
+    if (id >= rp.total) {
+        return vec3<u32>(0xffffffffu, 0u, 0u);
+    }
+    let heads = rp.n_heads + 2u * rp.n_kv;
+    return vec3<u32>(id % per_head, (id / per_head) % heads, id / (per_head * heads));
+}
+
 @compute @workgroup_size(64, 1, 1)
 fn qkv_rope_scatter(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                     @builtin(local_invocation_id) lid: vec3<u32>) {
-    let id = (wid.x + wid.y * nwg.x) * 64u + lid.x;
-    if (id >= rp.total) {
-        return;
-    }
     let d = rp.head_dim;
     let pairs = d / 2u;
     let heads = rp.n_heads + 2u * rp.n_kv;
-    let i = id % pairs;
-    let head = (id / pairs) % heads;
-    let row = id / (pairs * heads);
+    let at = split_id(wid, nwg, lid, pairs);
+    if (at.x == 0xffffffffu) {
+        return;
+    }
+    let i = at.x;
+    let head = at.y;
+    let row = at.z;
     let place = row_place(row);
     var ia = 2u * i;
     var ib = ia + 1u;
@@ -82,16 +93,15 @@ fn qkv_rope_scatter(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgrou
 @compute @workgroup_size(64, 1, 1)
 fn qkv_rope_scatter_texels(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                            @builtin(local_invocation_id) lid: vec3<u32>) {
-    let id = (wid.x + wid.y * nwg.x) * 64u + lid.x;
-    if (id >= rp.total) {
+    let d = rp.head_dim;
+    let heads = rp.n_heads + 2u * rp.n_kv;
+    let at = split_id(wid, nwg, lid, d / 4u);
+    if (at.x == 0xffffffffu) {
         return;
     }
-    let d = rp.head_dim;
-    let d4 = d / 4u;
-    let heads = rp.n_heads + 2u * rp.n_kv;
-    let t = id % d4;
-    let head = (id / d4) % heads;
-    let row = id / (d4 * heads);
+    let t = at.x;
+    let head = at.y;
+    let row = at.z;
     let place = row_place(row);
     let src = row * heads * d + head * d;
     let half = d / 2u;

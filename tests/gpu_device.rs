@@ -271,4 +271,12 @@ fn texel_tensor_copies_match_host_copies() {
     let mut rec = Recorder::new(&gpu);
     let err = TexelTensor::record_copy(&mut rec, &big, 0, &small, 100, 150).unwrap_err();
     assert!(err.to_string().contains("do not fit"), "{err}");
+    // Uploads that cannot be held say why.
+    let err = TexelTensor::from_f32(&gpu, &[2, 4], &[0.0; 7]).unwrap_err();
+    assert!(
+        err.to_string().contains("7 values for shape [2, 4]"),
+        "{err}"
+    );
+    let err = TexelTensor::from_f32(&gpu, &[3], &[0.0; 3]).unwrap_err();
+    assert!(err.to_string().contains("multiple of 4"), "{err}");
 }

@@ -445,8 +445,8 @@ fn attention_device(gpu: &Gpu, q_len: usize, kv_len: usize) -> GpuResult<DeviceW
     let textures = gpu.registry.texture_weights();
     if let (true, Some(k), Some(v)) = (
         textures,
-        TexelTensor::from_f32(gpu, &shape, &k),
-        TexelTensor::from_f32(gpu, &shape, &v),
+        TexelTensor::from_f32(gpu, &shape, &k).ok(),
+        TexelTensor::from_f32(gpu, &shape, &v).ok(),
     ) {
         return Ok(Box::new(move |rec| {
             attention(rec, &q, &k, &v, Some(&seq), opts).map(drop)

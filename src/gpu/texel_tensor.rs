@@ -6,7 +6,7 @@
 //! Layout: the elements in row-major order, as a buffer would hold them, vec4 `i` at texel
 //! `(i & (WIDTH - 1), i >> WIDTH_SHIFT)` (the `wload` layout of gpu::weight_texture), so a
 //! kernel swaps `kv4[i]` for `kv_load(i)`. wgpu zero-fills a new texture.
-use super::error::{guard, GpuResult};
+use super::error::{guard, shape_error, GpuResult};
 use super::weight_texture::{texture_2d, WIDTH_SHIFT};
 use super::{Gpu, Recorder, Tensor};
 use crate::gpu::DType;
@@ -66,12 +66,27 @@ impl TexelTensor {
         })
     }
 
-    /// A texel tensor holding `data` (None as for [`TexelTensor::zeros`]).
-    pub fn from_f32(gpu: &Gpu, shape: &[usize], data: &[f32]) -> Option<TexelTensor> {
-        let t = Self::zeros(gpu, shape)?;
-        if data.len() != t.numel() {
-            return None;
-        }
+    /// A texel tensor holding `data`; an error names what does not fit (a length that is
+    /// not the shape's, or a tensor this layout or the adapter's texture limit cannot hold).
+    pub fn from_f32(gpu: &Gpu, shape: &[usize], data: &[f32]) -> GpuResult<TexelTensor> {
+        let numel: usize = shape.iter().product();
+        guard(data.len() == numel, "texel upload", || {
+            format!(
+                "{} values for shape {shape:?} ({numel} elements)",
+                data.len()
+            )
+        })?;
+        let t = Self::zeros(gpu, shape).ok_or_else(|| {
+            shape_error(
+                "texel upload",
+                format!(
+                    "f32 {shape:?} does not fit a texel tensor: the element count must be a \
+                     multiple of 4 and at most {} rows of {WIDTH} texels \
+                     (max_texture_dimension_2d); keep it in a buffer",
+                    gpu.limits.max_texture_dimension_2d
+                ),
+            )
+        })?;
         let (width, rows) = (t.width, t.texture.height());
         let mut padded = data.to_vec();
         padded.resize((width * rows * 4) as usize, 0.0);
@@ -89,7 +104,7 @@ impl TexelTensor {
                 depth_or_array_layers: 1,
             },
         );
-        Some(t)
+        Ok(t)
     }
 
     pub fn shape(&self) -> &[usize] {

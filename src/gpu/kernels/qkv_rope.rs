@@ -43,11 +43,12 @@ pub fn qkv_rope_scatter<'a>(
     theta: f32,
     half_split: bool,
 ) -> GpuResult<Tensor> {
-    const K: &str = SCATTER;
     let (k_cache, v_cache) = (k_cache.into(), v_cache.into());
-    guard(qkv.dtype() == DType::F32 && qkv.rank() == 2, K, || {
-        format!("qkv must be f32 [rows, (H + 2 KV) · D], got {qkv:?}")
-    })?;
+    guard(
+        qkv.dtype() == DType::F32 && qkv.rank() == 2,
+        SCATTER,
+        || format!("qkv must be f32 [rows, (H + 2 KV) · D], got {qkv:?}"),
+    )?;
     let rows = qkv.dim(0);
     let geometry = QkvRope {
         seq,
@@ -57,8 +58,8 @@ pub fn qkv_rope_scatter<'a>(
         n_heads,
         theta,
     };
-    let (_, max_len, n_kv, d) = rope_geometry(K, rows, qkv.dim(1), &geometry)?;
-    let total = u32_of(rows * (n_heads + 2 * n_kv) * d / 2, K, "pairs")?;
+    let (_, max_len, n_kv, d) = rope_geometry(SCATTER, rows, qkv.dim(1), &geometry)?;
+    let total = u32_of(rows * (n_heads + 2 * n_kv) * d / 2, SCATTER, "pairs")?;
     let mut params = RopeScatterParams {
         total,
         _pad: 0,
@@ -72,7 +73,7 @@ pub fn qkv_rope_scatter<'a>(
     let texels = k_cache.is_texture();
     if texels {
         // One invocation per (row, head, vec4 of D) instead of per pair.
-        params.total = u32_of(rows * (n_heads + 2 * n_kv) * d / 4, K, "texels")?;
+        params.total = u32_of(rows * (n_heads + 2 * n_kv) * d / 4, SCATTER, "texels")?;
     }
     let build = || {
         vec![
