@@ -44,14 +44,18 @@ struct Params {
 const COLS: u32 = {{COLS}}u;
 const ROWS: u32 = {{ROWS}}u;
 const WG: u32 = 16u;
+// The output has a texel copy that `ystore(i, v)` writes (see gpu::texel_tensor).
+const Y_TEXELS: bool = {{Y_TEXELS}};
 
 @group(0) @binding(0) var<uniform> p: Params;
 {{X_DECL}}
 {{W_DECL}}
 @group(0) @binding(3) var<storage, read> residual: array<f32>;
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;
-@group(0) @binding(5) var<storage, read> norm_w: array<vec4<f32>>;
+// The fused RMSNorm's weights, vec4 i: `norm_load(i)` (buffer or weight texture).
+{{NORM_DECL}}
 @group(0) @binding(6) var<storage, read> bias: array<f32>;
+{{Y_TEXELS_DECL}}
 
 {{ACTIVATIONS}}
 
@@ -87,46 +91,92 @@ fn norm_scaled(acc: vec4<f32>, ss: f32) -> vec4<f32> {
     return acc;
 }
 
-// Write 4 outputs (columns c0..c0+3) of row `row` (nothing past m or n), applying norm scale and epilogue.
-fn finish(row: u32, c0: u32, acc_in: vec4<f32>, ss: f32) {
+// Outputs of columns c0..c0+3 of row `row` without swiglu: norm scale, bias, activation,
+// residual (columns past n come out 0).
+fn epilogue4(row: u32, c0: u32, acc_in: vec4<f32>, ss: f32) -> vec4<f32> {
+    let acc = norm_scaled(acc_in, ss);
+    var o = vec4<f32>(0.0);
+    for (var c = 0u; c < 4u; c = c + 1u) {
+        let col = c0 + c;
+        if (col < p.n) {
+            var v = acc[c];
+            if (p.has_bias != 0u) {
+                v = v + bias[col];
+            }
+            v = activate(v, p.act);
+            if (p.has_residual == 1u) {
+                v = v + residual[row * p.n + col];
+            }
+            o[c] = v;
+        }
+    }
+    return o;
+}
+
+// With swiglu: outputs c0 / 2 and c0 / 2 + 1 of row `row` from the interleaved (gate, up)
+// columns c0..c0+3.
+fn swiglu2(row: u32, c0: u32, acc_in: vec4<f32>, ss: f32) -> vec2<f32> {
+    let acc = norm_scaled(acc_in, ss);
+    let half_n = p.n / 2u;
+    var o = vec2<f32>(0.0);
+    for (var c = 0u; c < 4u; c = c + 2u) {
+        let col = c0 + c;
+        if (col + 1u < p.n) {
+            var g = acc[c];
+            var u = acc[c + 1u];
+            if (p.has_residual == 2u) {
+                g = g + residual[row * p.n + col];
+                u = u + residual[row * p.n + col + 1u];
+            }
+            var v = g / (1.0 + exp(-g)) * u;
+            if (p.has_residual == 1u) {
+                v = v + residual[row * half_n + col / 2u];
+            }
+            o[c / 2u] = v;
+        }
+    }
+    return o;
+}
+
+// Write the outputs of columns c0..c0+3 of row `row` (nothing past m or n), and without
+// swiglu their texel when the output has a texel copy (Y_TEXELS: n is then a multiple of 4).
+fn finish(row: u32, c0: u32, acc: vec4<f32>, ss: f32) {
     if (row >= p.m) {
         return;
     }
-    let acc = norm_scaled(acc_in, ss);
     if (p.swiglu == 0u) {
+        let o = epilogue4(row, c0, acc, ss);
         for (var c = 0u; c < 4u; c = c + 1u) {
-            let col = c0 + c;
-            if (col < p.n) {
-                var v = acc[c];
-                if (p.has_bias != 0u) {
-                    v = v + bias[col];
-                }
-                v = activate(v, p.act);
-                if (p.has_residual == 1u) {
-                    v = v + residual[row * p.n + col];
-                }
-                y[row * p.n + col] = v;
+            if (c0 + c < p.n) {
+                y[row * p.n + c0 + c] = o[c];
             }
         }
+        if (Y_TEXELS && c0 < p.n) {
+            ystore((row * p.n + c0) / 4u, o);
+        }
     } else {
+        let o = swiglu2(row, c0, acc, ss);
         let half_n = p.n / 2u;
-        for (var c = 0u; c < 4u; c = c + 2u) {
-            let col = c0 + c;
-            if (col + 1u < p.n) {
-                var g = acc[c];
-                var u = acc[c + 1u];
-                if (p.has_residual == 2u) {
-                    g = g + residual[row * p.n + col];
-                    u = u + residual[row * p.n + col + 1u];
-                }
-                var v = g / (1.0 + exp(-g)) * u;
-                if (p.has_residual == 1u) {
-                    v = v + residual[row * half_n + col / 2u];
-                }
-                y[row * half_n + col / 2u] = v;
+        for (var c = 0u; c < 2u; c = c + 1u) {
+            if (c0 + 2u * c + 1u < p.n) {
+                y[row * half_n + c0 / 2u + c] = o[c];
             }
         }
     }
+}
+
+// swiglu with a texel copy of the output: the two vec4s of interleaved columns c0..c0+7
+// (COLS = 8) give outputs c0 / 2 .. c0 / 2 + 3, one texel (n / 2 is a multiple of 4).
+fn finish_swiglu_texel(row: u32, c0: u32, acc0: vec4<f32>, acc1: vec4<f32>, ss: f32) {
+    if (row >= p.m || c0 >= p.n) {
+        return;
+    }
+    let o = vec4<f32>(swiglu2(row, c0, acc0, ss), swiglu2(row, c0 + 4u, acc1, ss));
+    let i = row * (p.n / 2u) + c0 / 2u;
+    for (var c = 0u; c < 4u; c = c + 1u) {
+        y[i + c] = o[c];
+    }
+    ystore(i / 4u, o);
 }
 
 {{ROPE_ANGLE}}

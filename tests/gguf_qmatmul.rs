@@ -195,6 +195,129 @@ fn dense_rows_residual_and_fused_swiglu_on(gpu: &navagent_gpu::gpu::Gpu) {
     assert_close("swiglu q4_1", &got.read_f32(&gpu).unwrap(), &want, 1e-5);
 }
 
+/// A tensor's texel copy (where the device keeps one) holds exactly its buffer's values.
+fn assert_texels_match(what: &str, t: &Tensor, gpu: &navagent_gpu::gpu::Gpu, want: bool) {
+    assert_eq!(t.texels().is_some(), want, "{what}: texel copy present");
+    if let Some(texels) = t.texels() {
+        assert_eq!(
+            texels.read_f32(gpu).unwrap(),
+            t.read_f32(gpu).unwrap(),
+            "{what}: texel copy differs from the buffer"
+        );
+    }
+}
+
+#[test]
+fn activations_chained_through_texel_copies_match_reference() {
+    // An MLP block as the LLM runs it: RMSNorm + gate/up + SwiGLU (8 interleaved columns an
+    // invocation: n = 1024), down projection + residual, then a product that reads the
+    // residual stream. Where the device keeps texel copies every producer writes one and
+    // every consumer reads it; one row (decode) and a 4-row tile.
+    let (k, inter, n_out, eps) = (64, 512, 40, 1e-5f32);
+    for variant in VARIANTS {
+        let gpu = gpu_with(variant);
+        let texels = gpu.registry.texel_activations();
+        let (gb, gv) = random_blocks(DType::Q4_1, inter, k, 31);
+        let (ub, uv) = random_blocks(DType::Q4_1, inter, k, 32);
+        let (db, dv) = random_blocks(DType::Q8_0, k, inter, 33);
+        let (ob, ov) = random_blocks(DType::Q4_1, n_out, k, 34);
+        let upload = |shape: &[usize], ty, bytes: &[u8]| {
+            Tensor::from_ggml_blocks(&gpu, shape, ty, bytes)
+                .unwrap()
+                .into_weight(&gpu)
+        };
+        let w_gu = upload(
+            &[2 * inter, k],
+            DType::Q4_1,
+            &interleave_rows(&gb, &ub, k / 32 * 20),
+        );
+        let w_down = upload(&[k, inter], DType::Q8_0, &db);
+        let w_o = upload(&[n_out, k], DType::Q4_1, &ob);
+        let norm: Vec<f32> = random(35, k).iter().map(|v| 1.0 + 0.5 * v).collect();
+        let norm_t = Tensor::from_f32(&gpu, &[k], &norm)
+            .unwrap()
+            .into_weight(&gpu);
+        for m in [1, 3] {
+            let x = random(36 + m as u64, m * k);
+            let xt = Tensor::activation_from_f32(&gpu, &[m, k], &x).unwrap();
+            assert_texels_match("x upload", &xt, &gpu, texels);
+            let (a, b, c) = gpu
+                .record(|rec| {
+                    let a = qmatmul(
+                        rec,
+                        &xt,
+                        &w_gu,
+                        QMatmulOptions {
+                            swiglu: true,
+                            norm: Some((&norm_t, eps)),
+                            ..Default::default()
+                        },
+                    )?;
+                    let b = qmatmul(
+                        rec,
+                        &a,
+                        &w_down,
+                        QMatmulOptions {
+                            residual: Some(&xt),
+                            ..Default::default()
+                        },
+                    )?;
+                    let c = qmatmul(rec, &b, &w_o, QMatmulOptions::default())?;
+                    Ok((a, b, c))
+                })
+                .unwrap();
+            // f64 reference of the same chain.
+            let mut xn = vec![0.0f32; m * k];
+            for r in 0..m {
+                let row = &x[r * k..(r + 1) * k];
+                let ms = row.iter().map(|&v| v as f64 * v as f64).sum::<f64>() / k as f64;
+                let inv = 1.0 / (ms + eps as f64).sqrt();
+                for i in 0..k {
+                    xn[r * k + i] = (row[i] as f64 * inv * norm[i] as f64) as f32;
+                }
+            }
+            let (g, u) = (
+                reference(&xn, &gv, m, inter, k),
+                reference(&xn, &uv, m, inter, k),
+            );
+            let a_want: Vec<f64> = g
+                .iter()
+                .zip(&u)
+                .map(|(&g, &u)| g / (1.0 + (-g).exp()) * u)
+                .collect();
+            let a32: Vec<f32> = a_want.iter().map(|&v| v as f32).collect();
+            let mut b_want = reference(&a32, &dv, m, k, inter);
+            for (bw, &xv) in b_want.iter_mut().zip(&x) {
+                *bw += xv as f64;
+            }
+            let b32: Vec<f32> = b_want.iter().map(|&v| v as f32).collect();
+            let c_want = reference(&b32, &ov, m, n_out, k);
+            let what = format!("{variant:?} m={m}");
+            assert_close(
+                &format!("{what} swiglu"),
+                &a.read_f32(&gpu).unwrap(),
+                &a_want,
+                1e-5,
+            );
+            assert_close(
+                &format!("{what} down + residual"),
+                &b.read_f32(&gpu).unwrap(),
+                &b_want,
+                1e-5,
+            );
+            assert_close(
+                &format!("{what} o"),
+                &c.read_f32(&gpu).unwrap(),
+                &c_want,
+                1e-5,
+            );
+            assert_texels_match(&format!("{what} swiglu"), &a, &gpu, texels);
+            assert_texels_match(&format!("{what} down + residual"), &b, &gpu, texels);
+            assert_texels_match(&format!("{what} o"), &c, &gpu, texels);
+        }
+    }
+}
+
 #[test]
 fn shape_errors_are_reported_before_recording() {
     let gpu = gpu_with(VARIANTS[0]);

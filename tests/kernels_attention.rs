@@ -335,6 +335,22 @@ fn kv_cache_appended_over_steps_equals_full_attention() {
                 })
                 .unwrap();
             let got = out.read_f32(&gpu).unwrap();
+            // Every step here has at most 10 query rows: on the register variant they take the
+            // few-rows passes, which also write a texel copy of the output where the device
+            // keeps texel activations.
+            let want_texels = variant == Variant::Register && gpu.registry.texel_activations();
+            assert_eq!(
+                out.texels().is_some(),
+                want_texels,
+                "step {step}: texel copy"
+            );
+            if let Some(texels) = out.texels() {
+                assert_eq!(
+                    texels.read_f32(&gpu).unwrap(),
+                    got,
+                    "step {step}: texel copy differs from the buffer"
+                );
+            }
             for b in 0..batch {
                 let w = heads * d;
                 let g = &got[b * t * w..(b * t + new[b]) * w];

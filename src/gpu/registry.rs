@@ -73,6 +73,13 @@ pub struct KernelRegistry {
     /// load a per-lane loop (1.3x less CPU per decode token, 1.6-2x in the GEMV benches).
     /// On for CPU adapters unless `NAVAGENT_TEXTURE_WEIGHTS=0`.
     texture_weights: AtomicBool,
+    /// Kernels that produce activations read by GEMVs (qmatmul, attention's weighting pass)
+    /// also write them into a texel tensor (gpu::texel_tensor), and the consumers read that:
+    /// lavapipe's storage-buffer load is a loop over the lanes that inserts each element
+    /// through the stack, a store-forwarding stall per element (seen in its JIT code), which
+    /// was a third of a one-row Q4_1 GEMV's time. On for CPU adapters unless
+    /// `NAVAGENT_TEXEL_ACTIVATIONS=0`.
+    texel_activations: AtomicBool,
 }
 
 impl KernelRegistry {
@@ -92,6 +99,9 @@ impl KernelRegistry {
             ),
             texture_weights: AtomicBool::new(
                 profile == AdapterProfile::Cpu && !env_off("NAVAGENT_TEXTURE_WEIGHTS"),
+            ),
+            texel_activations: AtomicBool::new(
+                profile == AdapterProfile::Cpu && !env_off("NAVAGENT_TEXEL_ACTIVATIONS"),
             ),
         }
     }
@@ -118,6 +128,17 @@ impl KernelRegistry {
     /// paths; weights already uploaded keep what they have).
     pub fn set_texture_weights(&self, on: bool) {
         self.texture_weights.store(on, Ordering::Relaxed);
+    }
+
+    /// Whether kernels recorded from now on write texel copies of their activations.
+    pub fn texel_activations(&self) -> bool {
+        self.texel_activations.load(Ordering::Relaxed)
+    }
+
+    /// Turn texel copies of activations on or off for kernels recorded from now on (tests
+    /// check both paths).
+    pub fn set_texel_activations(&self, on: bool) {
+        self.texel_activations.store(on, Ordering::Relaxed);
     }
 
     pub fn default_variant(profile: AdapterProfile, _family: &str) -> Variant {

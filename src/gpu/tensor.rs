@@ -5,6 +5,7 @@ use wgpu::util::DeviceExt;
 
 use super::device::Gpu;
 use super::error::{GpuError, GpuResult};
+use super::texel_tensor::TexelTensor;
 use super::weight_texture::WeightTexture;
 
 /// Element types on the device. F16 is stored two to a u32 (element `i` in word `i / 2`, low
@@ -104,6 +105,10 @@ pub struct Tensor {
     dtype: DType,
     /// A read-only copy for kernels that read weights as a texture (see [`Tensor::into_weight`]).
     texture: Option<Arc<WeightTexture>>,
+    /// The same values in a texel tensor, written by the kernel that wrote the buffer, for
+    /// kernels that read activations cheaper from a texture (see
+    /// `KernelRegistry::texel_activations`).
+    texels: Option<Arc<TexelTensor>>,
 }
 
 impl std::fmt::Debug for Tensor {
@@ -160,6 +165,7 @@ impl Tensor {
             shape: shape.to_vec(),
             dtype: self.dtype,
             texture: self.texture.clone(),
+            texels: self.texels.clone(),
         })
     }
 
@@ -205,6 +211,7 @@ impl Tensor {
             shape: shape.to_vec(),
             dtype,
             texture: None,
+            texels: None,
         })
     }
 
@@ -232,6 +239,7 @@ impl Tensor {
             shape: shape.to_vec(),
             dtype,
             texture: None,
+            texels: None,
         })
     }
 
@@ -313,6 +321,37 @@ impl Tensor {
             self.texture = WeightTexture::copy_of(gpu, &self.buffer, bytes);
         }
         self
+    }
+
+    /// An f32 output tensor with a texel copy beside its buffer when the registry wants
+    /// texel activations and the texture limit holds it (element count a multiple of 4);
+    /// the kernel that writes it must write both (see [`Tensor::texels`]).
+    pub fn empty_activation(gpu: &Gpu, shape: &[usize]) -> GpuResult<Tensor> {
+        let mut t = Self::empty(gpu, shape, DType::F32)?;
+        if gpu.registry.texel_activations() {
+            t.texels = TexelTensor::zeros(gpu, shape).map(Arc::new);
+        }
+        Ok(t)
+    }
+
+    /// An f32 upload with a texel copy, as [`Tensor::empty_activation`] decides.
+    pub fn activation_from_f32(gpu: &Gpu, shape: &[usize], data: &[f32]) -> GpuResult<Tensor> {
+        let mut t = Self::from_f32(gpu, shape, data)?;
+        if gpu.registry.texel_activations() && TexelTensor::fits(gpu, shape) {
+            t.texels = Some(Arc::new(TexelTensor::from_f32(gpu, shape, data)?));
+        }
+        Ok(t)
+    }
+
+    /// The same tensor without its texel copy (for a writer that fills only the buffer).
+    pub fn without_texels(mut self) -> Tensor {
+        self.texels = None;
+        self
+    }
+
+    /// The texel copy of an activation, holding the same values as the buffer.
+    pub fn texels(&self) -> Option<&TexelTensor> {
+        self.texels.as_deref()
     }
 
     /// The texture copy made by [`Tensor::into_weight`], if any.

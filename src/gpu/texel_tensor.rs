@@ -33,25 +33,11 @@ impl TexelTensor {
     /// multiple of 4 or the adapter's 2D texture limit cannot hold it: the caller keeps a
     /// storage buffer then.
     pub fn zeros(gpu: &Gpu, shape: &[usize]) -> Option<TexelTensor> {
-        let numel: usize = shape.iter().product();
-        let max_dim = gpu.limits.max_texture_dimension_2d;
-        if numel == 0 || !numel.is_multiple_of(4) || max_dim < WIDTH {
-            return None;
-        }
-        let texels = (numel / 4) as u64;
-        let width = if texels < WIDTH as u64 {
-            (texels as u32).next_multiple_of(ROW_ALIGN_TEXELS)
-        } else {
-            WIDTH
-        };
-        let height = texels.div_ceil(width as u64);
-        if height > max_dim as u64 {
-            return None;
-        }
+        let (width, height) = geometry(gpu, shape)?;
         let texture = texture_2d(
             gpu,
             "texel tensor",
-            [width, height as u32],
+            [width, height],
             wgpu::TextureFormat::Rgba32Float,
             wgpu::TextureUsages::STORAGE_BINDING
                 | wgpu::TextureUsages::COPY_SRC
@@ -105,6 +91,11 @@ impl TexelTensor {
             },
         );
         Ok(t)
+    }
+
+    /// Whether a texel tensor can hold an f32 tensor of `shape` on this adapter.
+    pub fn fits(gpu: &Gpu, shape: &[usize]) -> bool {
+        geometry(gpu, shape).is_some()
     }
 
     pub fn shape(&self) -> &[usize] {
@@ -204,6 +195,24 @@ fn texel_origin(
         },
         aspect: wgpu::TextureAspect::All,
     }
+}
+
+/// Texture width and height for `shape`: whole texels, rows of WIDTH texels (narrower for a
+/// tensor shorter than one row), within the adapter's 2D texture limit.
+fn geometry(gpu: &Gpu, shape: &[usize]) -> Option<(u32, u32)> {
+    let numel: usize = shape.iter().product();
+    let max_dim = gpu.limits.max_texture_dimension_2d;
+    if numel == 0 || !numel.is_multiple_of(4) || max_dim < WIDTH {
+        return None;
+    }
+    let texels = (numel / 4) as u64;
+    let width = if texels < WIDTH as u64 {
+        (texels as u32).next_multiple_of(ROW_ALIGN_TEXELS)
+    } else {
+        WIDTH
+    };
+    let height = texels.div_ceil(width as u64);
+    (height <= max_dim as u64).then_some((width, height as u32))
 }
 
 /// WGSL: `func(i: u32) -> vec4<f32>`, vec4 `i` of the texel tensor bound read-only at `binding`.

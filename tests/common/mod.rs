@@ -11,16 +11,19 @@ fn open(variant: Variant) -> Arc<Gpu> {
     let gpu = Gpu::new(&AdapterChoice::default()).unwrap_or_else(|e| panic!("{e}"));
     gpu.registry.force_all(Some(variant));
     gpu.set_poison_new_tensors(true);
-    // Subgroup-shared loads (where the adapter has them) and texture copies of weights on the
-    // register device only, so a test that loops over VARIANTS checks kernels with and
+    // Subgroup-shared loads (where the adapter has them), texture copies of weights and texel
+    // copies of activations on the register device only, so a test that loops over VARIANTS checks kernels with and
     // without them.
     let shared = gpu
         .registry
         .set_subgroup_loads(variant == Variant::Register);
     gpu.registry
         .set_texture_weights(variant == Variant::Register);
+    gpu.registry
+        .set_texel_activations(variant == Variant::Register);
     eprintln!(
-        "testing on {} ({:?}), variant {}, subgroup loads {shared}, texture weights {}",
+        "testing on {} ({:?}), variant {}, subgroup loads {shared}, texture weights and texel \
+         activations {}",
         gpu.info.name,
         gpu.info.backend,
         variant.name(),

@@ -201,7 +201,6 @@ fn record(
         )?;
     }
     let gpu = rec.gpu();
-    let out = Tensor::empty(gpu, q.shape(), DType::F32)?;
     let lse = if want_lse {
         Tensor::empty(gpu, &[batch, q_len, n_heads], DType::F32)?
     } else {
@@ -250,6 +249,14 @@ fn record(
         && batch * q_len <= FEW_ROWS_MAX
         && score_bytes <= gpu.limits.max_storage_buffer_binding_size;
     params.score_stride = score_stride as u32;
+    // The few-rows weighting pass writes whole vec4s of a head: it can fill a texel copy of
+    // the output for the O projection to read.
+    let out_texels = few_rows && gpu.registry.texel_activations() && head_dim.is_multiple_of(4);
+    let out = match out_texels {
+        true => Tensor::empty_activation(gpu, q.shape())?,
+        false => Tensor::empty(gpu, q.shape(), DType::F32)?,
+    };
+    let out_texels = out.texels().is_some();
     let group = n_heads / n_kv_heads;
     let build = || {
         // Only the entry point this dispatch uses is generated; the others stay empty.
@@ -258,7 +265,7 @@ fn record(
             false => String::new(),
         };
         let scores_code = match few_rows {
-            true => scores_entry(group, head_dim.div_ceil(4)),
+            true => scores_entry(group, head_dim.div_ceil(4), out_texels),
             false => String::new(),
         };
         vec![
@@ -271,7 +278,8 @@ fn record(
         ]
     };
     let key = format!(
-        "head_dim {head_dim} subgroup {subgroup} few_rows {few_rows} group {group} kv_textures {}",
+        "head_dim {head_dim} subgroup {subgroup} few_rows {few_rows} group {group} kv_textures {} \
+         out_texels {out_texels}",
         k.is_texture()
     );
     // Without seq or row_seq, q stands in for the unused (read-only) bindings.
@@ -295,6 +303,10 @@ fn record(
         scores = Tensor::empty(gpu, &[rows as usize, score_stride], DType::F32)?;
         tensors.push(Binding::Tensor(&scores));
         bindings.push(Access::ReadWrite);
+        if let Some(t) = out.texels() {
+            tensors.push(Binding::Texture(t.view()));
+            bindings.push(Access::TextureWrite);
+        }
         // y: (query row, KV head) pairs, at most FEW_ROWS_MAX · n_kv_heads.
         let pairs = u32_of(batch * q_len * n_kv_heads, KERNEL, "rows · KV heads")?;
         vec![

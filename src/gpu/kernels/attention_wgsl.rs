@@ -56,7 +56,7 @@ const SCORES_SOURCE: &str = include_str!("../../../shaders/attention_scores.wgsl
 /// shaders/attention_scores.wgsl with its per-key code unrolled over the `group` query heads
 /// of a KV head (and, for the scores, the KEYS = 8 keys of an invocation and the `d4` vec4s of
 /// a head).
-pub(super) fn scores_entry(group: usize, d4: usize) -> String {
+pub(super) fn scores_entry(group: usize, d4: usize, out_texels: bool) -> String {
     const KEYS: usize = 8;
     const C: [&str; 4] = ["x", "y", "z", "w"];
     let mut scores = String::new();
@@ -115,6 +115,7 @@ pub(super) fn scores_entry(group: usize, d4: usize) -> String {
              if (visible > p.score_stride) {{ inv{g} = nan_from(0x7fc00000u); m{g} = inv{g}; }}\n    \
              for (var t = 0u; t < 4u; t = t + 1u) {{\n        \
              if (c * 4u + t < D) {{ out[(q_head0 + {g}u) * D + c * 4u + t] = acc{g}[t] * inv{g}; }}\n    }}\n    \
+             if (OUT_TEXELS) {{ ostore((q_head0 + {g}u) * D4 + c, acc{g} * inv{g}); }}\n    \
              if (c == 0u) {{ finish_lse(q_head0 + {g}u, m{g}, l{g}); }}\n    "
         );
     }
@@ -122,6 +123,15 @@ pub(super) fn scores_entry(group: usize, d4: usize) -> String {
         SCORES_SOURCE,
         &[
             ("GROUP", group.to_string()),
+            ("OUT_TEXELS", out_texels.to_string()),
+            (
+                "OUT_TEXELS_DECL",
+                if out_texels {
+                    texel_tensor::wgsl_store(9, "out_texels", "ostore")
+                } else {
+                    "fn ostore(i: u32, v: vec4<f32>) {}".to_string()
+                },
+            ),
             ("SCORES_BODY", scores),
             ("WEIGH_INIT", init),
             ("WEIGH_KEYS", keys),

@@ -14,10 +14,11 @@ pub use super::qkv_rope::qkv_rope_scatter;
 use super::{u32_of, Activation, ACTIVATIONS_WGSL};
 use crate::gpu::error::{guard, GpuResult};
 use crate::gpu::tensor::QUANT_BLOCK;
+use crate::gpu::texel_tensor::{wgsl_load, wgsl_store};
 use crate::gpu::weight_texture::{
     wgsl_buffer_fn, wgsl_buffer_load, wgsl_texture_fn, wgsl_texture_load,
 };
-use crate::gpu::{Access, Binding, DType, Defines, KernelSpec, Recorder, Tensor};
+use crate::gpu::{Access, Binding, DType, Defines, KernelSpec, Recorder, Tensor, TexelTensor};
 
 const SOURCE: &str = include_str!("../../../shaders/qmatmul.wgsl");
 const KERNEL: &str = "qmatmul";
@@ -218,6 +219,17 @@ fn block_dot(dtype: DType) -> String {
 /// `shared_x`: the 8 vec4 of x per block and row are loaded one per subgroup lane and
 /// broadcast (subgroups of at least 8 lanes, all active), so each lane issues 1 load instead
 /// of 8: on lavapipe every load is a per-lane loop, so this cuts most of the multi-row cost.
+/// Which epilogue the unrolled kernel calls with its accumulators.
+#[derive(Clone, Copy, PartialEq)]
+enum Finish {
+    /// `finish` per vec4 of columns.
+    Plain,
+    /// `finish_rope` (shaders/qmatmul_rope.wgsl) per vec4 of columns.
+    Rope,
+    /// `finish_swiglu_texel` once for both vec4s of 8 interleaved columns (COLS = 8).
+    SwigluTexel,
+}
+
 fn unrolled(
     dtype: DType,
     rows: usize,
@@ -225,12 +237,17 @@ fn unrolled(
     fuse_norm: bool,
     scales_vec4: bool,
     shared_x: bool,
-    finish_fn: &str,
+    epilogue: Finish,
 ) -> [(&'static str, String); 7] {
     const C: [&str; 4] = ["x", "y", "z", "w"];
     let qv = block_vec4s(dtype);
     let mut setup = String::new();
     let mut body = String::new();
+    let finish_fn = match epilogue {
+        Finish::Plain => "finish",
+        Finish::Rope => "finish_rope",
+        Finish::SwigluTexel => "finish_swiglu_texel",
+    };
     let mut finish = String::new();
     if shared_x {
         setup += "let lane8 = sg_lane & 7u;\n    ";
@@ -262,13 +279,13 @@ fn unrolled(
         // The norm weights are the same for every lane: shared like x when subgroups allow
         // (8 per-lane load loops per block become 1 on lavapipe: ~25 % of a fused GEMV).
         if shared_x {
-            body += "let gl = norm_w[j * 8u + lane8];\n        ";
+            body += "let gl = norm_load(j * 8u + lane8);\n        ";
         }
         for t in 0..8 {
             let load = if shared_x {
                 format!("subgroupBroadcast(gl, {t}u)")
             } else {
-                format!("norm_w[j * 8u + {t}u]")
+                format!("norm_load(j * 8u + {t}u)")
             };
             body += &format!("let g{t} = {load};\n        ");
         }
@@ -317,10 +334,15 @@ fn unrolled(
                 "acc{r}_{h} = acc{r}_{h} + vec4<f32>({});\n        ",
                 dots.join(",\n            ")
             );
-            finish += &format!(
-                "{finish_fn}(r0 + {r}u, c0 + {}u, acc{r}_{h}, ss{r});\n    ",
-                4 * h
-            );
+            if epilogue != Finish::SwigluTexel {
+                finish += &format!(
+                    "{finish_fn}(r0 + {r}u, c0 + {}u, acc{r}_{h}, ss{r});\n    ",
+                    4 * h
+                );
+            }
+        }
+        if epilogue == Finish::SwigluTexel {
+            finish += &format!("{finish_fn}(r0 + {r}u, c0, acc{r}_0, acc{r}_1, ss{r});\n    ");
         }
     }
     let params: Vec<String> = (0..qv).map(|t| format!("q{t}: vec4<u32>")).collect();
@@ -484,12 +506,23 @@ pub fn qmatmul(
     // lavapipe and saves a loop over the lanes per load (128x576x1536: 5-12 % faster; a
     // one-row GEMV: slower by the copy).
     let w_texture = w.weight_texture();
-    let x_texture = if rec.gpu().registry.texture_weights() && m >= X_TEXTURE_MIN_ROWS {
-        rec.texture_copy(x)
-    } else {
-        None
-    };
+    let norm_texture = opts.norm.and_then(|(g, _)| g.weight_texture());
+    // x written with a texel copy (Tensor::empty_activation) is read from it, no copy needed.
+    let x_texels = x.texels().filter(|t| t.numel() == x.numel());
+    let x_texture =
+        if x_texels.is_none() && rec.gpu().registry.texture_weights() && m >= X_TEXTURE_MIN_ROWS {
+            rec.texture_copy(x)
+        } else {
+            None
+        };
     let x_tex = x_texture.is_some();
+    // The output gets a texel copy for the GEMV that reads it next where whole texels are
+    // written by one invocation: 4 columns, or with swiglu 8 interleaved ones.
+    let out_texels = rec.gpu().registry.texel_activations()
+        && opts.rope.is_none()
+        && out_n % 4 == 0
+        && (!opts.swiglu || cols == 8)
+        && TexelTensor::fits(rec.gpu(), &out_shape);
     let (dtype, fuse_norm, scales_vec4) = (w.dtype(), opts.norm.is_some(), n % 4 == 0);
     let (subgroup, rope) = (rec.gpu().registry.subgroup_loads(), opts.rope.is_some());
     let kv_texels = opts.rope.is_some_and(|r| r.k_cache.is_texture());
@@ -500,7 +533,11 @@ pub fn qmatmul(
             ("ROPE_ANGLE", super::ROPE_ANGLE_WGSL.to_string()),
             ("ACTIVATIONS", ACTIVATIONS_WGSL.to_string()),
         ];
-        let finish_fn = if rope { "finish_rope" } else { "finish" };
+        let epilogue = match (rope, opts.swiglu && out_texels) {
+            (true, _) => Finish::Rope,
+            (false, true) => Finish::SwigluTexel,
+            (false, false) => Finish::Plain,
+        };
         defines.extend(unrolled(
             dtype,
             rows,
@@ -508,7 +545,16 @@ pub fn qmatmul(
             fuse_norm,
             scales_vec4,
             subgroup,
-            finish_fn,
+            epilogue,
+        ));
+        defines.push(("Y_TEXELS", out_texels.to_string()));
+        defines.push((
+            "Y_TEXELS_DECL",
+            if out_texels {
+                wgsl_store(7, "y_texels", "ystore")
+            } else {
+                "fn ystore(i: u32, v: vec4<f32>) {}".to_string()
+            },
         ));
         let rope_source = if rope { ROPE_SOURCE } else { "" };
         defines.push(("ROPE_FINISH", rope_source.to_string()));
@@ -519,16 +565,40 @@ pub fn qmatmul(
             None => wgsl_buffer_load(2, "w"),
         };
         defines.push(("W_DECL", w_decl));
-        defines.push(("X_DECL", x_decl(x_tex)));
+        let norm_words = match norm_texture {
+            Some(_) => wgsl_texture_fn(5, "norm_w", "norm_words"),
+            None => wgsl_buffer_fn(5, "norm_w", "norm_words"),
+        };
+        defines.push((
+            "NORM_DECL",
+            format!(
+                "{norm_words}\nfn norm_load(i: u32) -> vec4<f32> {{\n    \
+                 return bitcast<vec4<f32>>(norm_words(i));\n}}"
+            ),
+        ));
+        defines.push((
+            "X_DECL",
+            if x_texels.is_some() {
+                wgsl_load(1, "x_texels", "xload")
+            } else {
+                x_decl(x_tex)
+            },
+        ));
         defines
     };
     let key = format!(
         "{dtype:?} rows {rows} cols {cols} norm {fuse_norm} scales_vec4 {scales_vec4} \
-         subgroup {subgroup} rope {rope} kv_texels {kv_texels} texture {} x_texture {x_tex}",
-        w_texture.is_some()
+         subgroup {subgroup} rope {rope} kv_texels {kv_texels} texture {} x_texture {x_tex} \
+         x_texels {} y_texels {out_texels} swiglu {} norm_texture {}",
+        w_texture.is_some(),
+        x_texels.is_some(),
+        opts.swiglu,
+        norm_texture.is_some()
     );
     let mut bindings = vec![
-        if x_tex {
+        if x_texels.is_some() {
+            Access::Texture
+        } else if x_tex {
             Access::TextureU32
         } else {
             Access::Read
@@ -540,9 +610,16 @@ pub fn qmatmul(
         },
         Access::Read,
         Access::ReadWrite,
-        Access::Read,
+        if norm_texture.is_some() {
+            Access::TextureU32
+        } else {
+            Access::Read
+        },
         Access::Read,
     ];
+    if out_texels {
+        bindings.push(Access::TextureWrite);
+    }
     if opts.rope.is_some() {
         let cache = if kv_texels {
             Access::TextureWrite
@@ -558,7 +635,11 @@ pub fn qmatmul(
         defines: Defines::Generated { key, build: &build },
         bindings: &bindings,
     };
-    let out = Tensor::empty(rec.gpu(), &out_shape, DType::F32)?;
+    let out = if out_texels {
+        Tensor::empty_activation(rec.gpu(), &out_shape)?
+    } else {
+        Tensor::empty(rec.gpu(), &out_shape, DType::F32)?
+    };
     let residual = opts.residual.or(opts.pre_swiglu).unwrap_or(x);
     let norm_w = opts.norm.map_or(x, |(g, _)| g);
     let bias = opts.bias.unwrap_or(x);
@@ -571,18 +652,25 @@ pub fn qmatmul(
         Some(view) => Binding::Texture(view),
         None => Binding::Tensor(w),
     };
-    let x_binding = match &x_texture {
-        Some(view) => Binding::Texture(view),
-        None => Binding::Tensor(x),
+    let x_binding = match (x_texels, &x_texture) {
+        (Some(t), _) => Binding::Texture(t.view()),
+        (None, Some(view)) => Binding::Texture(view),
+        (None, None) => Binding::Tensor(x),
     };
     let mut tensors = vec![
         x_binding,
         w_binding,
         Binding::Tensor(residual),
         Binding::Tensor(&out),
-        Binding::Tensor(norm_w),
+        match norm_texture {
+            Some(view) => Binding::Texture(view),
+            None => Binding::Tensor(norm_w),
+        },
         Binding::Tensor(bias),
     ];
+    if let Some(t) = out.texels() {
+        tensors.push(Binding::Texture(t.view()));
+    }
     if let Some(r) = &opts.rope {
         tensors.extend([
             Binding::Tensor(r.seq),

@@ -40,7 +40,7 @@ use crate::gpu::kernels::qmatmul::{
     fused_rope_fits, qkv_rope_scatter, qmatmul, QMatmulOptions, QkvRope,
 };
 use crate::gpu::kernels::rope::RopeLayout;
-use crate::gpu::{DType, Gpu, Recorder, Tensor};
+use crate::gpu::{Gpu, Recorder, Tensor, TexelTensor};
 use crate::model::error::{ModelError, ModelResult};
 use crate::model::loaders::gguf::{dequantize_ggml, GgmlType, GgufFile};
 use crate::model::loaders::safetensors::SafetensorsFiles;
@@ -275,7 +275,7 @@ impl Llama {
         };
         let norm = |layer: Option<usize>, name: &str| -> ModelResult<Tensor> {
             let raw = source.get(layer, name, &[c.hidden])?;
-            Ok(Tensor::from_f32(&gpu, &[c.hidden], &raw.to_f32())?)
+            Ok(Tensor::from_f32(&gpu, &[c.hidden], &raw.to_f32())?.into_weight(&gpu))
         };
         let mut layers = Vec::with_capacity(c.n_layers);
         for l in 0..c.n_layers {
@@ -491,7 +491,7 @@ impl Llama {
             .flat_map(|(b, &n)| (0..n as u32).flat_map(move |i| [b as u32, i]))
             .collect();
         let row_seq = Tensor::from_u32(gpu, &[total, 2], &row_seq)?;
-        let mut x = Tensor::from_f32(gpu, &[total, h], &x_host)?;
+        let mut x = Tensor::activation_from_f32(gpu, &[total, h], &x_host)?;
         let half_split = c.rope_layout == RopeLayout::HalfSplit;
         // The interleaved layout (GGUF) rotates pairs an invocation of the QKV projection holds
         // together, so RoPE and the cache writes become that dispatch's epilogue.
@@ -597,7 +597,7 @@ impl Llama {
         let xl = match rows {
             LogitRows::All => x,
             LogitRows::Last => {
-                let xl = Tensor::empty(gpu, &[picked.len(), h], DType::F32)?;
+                let xl = Tensor::empty_activation(gpu, &[picked.len(), h])?;
                 for (i, &(_, r)) in picked.iter().enumerate() {
                     rec.copy(
                         &x,
@@ -607,7 +607,23 @@ impl Llama {
                         (h * 4) as u64,
                     );
                 }
-                xl
+                // Keep the texel copy in step (the LM head reads x from it) or drop it.
+                match (x.texels(), xl.texels()) {
+                    (Some(src), Some(dst)) if h % 4 == 0 => {
+                        for (i, &(_, r)) in picked.iter().enumerate() {
+                            TexelTensor::record_copy(
+                                &mut rec,
+                                src,
+                                r * h / 4,
+                                dst,
+                                i * h / 4,
+                                h / 4,
+                            )?;
+                        }
+                        xl
+                    }
+                    _ => xl.without_texels(),
+                }
             }
         };
         let logits = qmatmul(
