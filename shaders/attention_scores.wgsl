@@ -19,7 +19,7 @@ const KEYS: u32 = 8u;
 const SCORE_WG: u32 = 8u;
 const WEIGH_WG: u32 = 8u;
 
-@group(0) @binding(8) var<storage, read_write> scores4: array<vec4<f32>>;
+{{SCORES_DECL}}
 // The output has a texel copy for the GEMV that reads it (gpu::texel_tensor): `ostore`.
 const OUT_TEXELS: bool = {{OUT_TEXELS}};
 {{OUT_TEXELS_DECL}}

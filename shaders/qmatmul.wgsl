@@ -50,7 +50,9 @@ const Y_TEXELS: bool = {{Y_TEXELS}};
 @group(0) @binding(0) var<uniform> p: Params;
 {{X_DECL}}
 {{W_DECL}}
-@group(0) @binding(3) var<storage, read> residual: array<f32>;
+// The residual (or pre-SwiGLU addend): `residual_at(i)`, element i, and `residual4(row, c0)`,
+// columns c0..c0+3 of row `row` (0 past n), from its buffer or its texel copy.
+{{RESIDUAL_DECL}}
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;
 // The fused RMSNorm's weights, vec4 i: `norm_load(i)` (buffer or weight texture).
 {{NORM_DECL}}
@@ -103,12 +105,11 @@ fn epilogue4(row: u32, c0: u32, acc_in: vec4<f32>, ss: f32) -> vec4<f32> {
             if (p.has_bias != 0u) {
                 v = v + bias[col];
             }
-            v = activate(v, p.act);
-            if (p.has_residual == 1u) {
-                v = v + residual[row * p.n + col];
-            }
-            o[c] = v;
+            o[c] = activate(v, p.act);
         }
+    }
+    if (p.has_residual == 1u) {
+        o = o + residual4(row, c0);
     }
     return o;
 }
@@ -125,12 +126,12 @@ fn swiglu2(row: u32, c0: u32, acc_in: vec4<f32>, ss: f32) -> vec2<f32> {
             var g = acc[c];
             var u = acc[c + 1u];
             if (p.has_residual == 2u) {
-                g = g + residual[row * p.n + col];
-                u = u + residual[row * p.n + col + 1u];
+                g = g + residual_at(row * p.n + col);
+                u = u + residual_at(row * p.n + col + 1u);
             }
             var v = g / (1.0 + exp(-g)) * u;
             if (p.has_residual == 1u) {
-                v = v + residual[row * half_n + col / 2u];
+                v = v + residual_at(row * half_n + col / 2u);
             }
             o[c / 2u] = v;
         }

@@ -10,6 +10,7 @@
 // (kv_put_k/v), or with KV_TEXELS texel tensors (gpu::texel_tensor), written a texel of 4
 // columns at a time (kv_texel_k/v; the launcher requires D % 4 == 0, so the 4 columns share
 // a head). The launcher defines all four helpers either way; the unused pair is never called.
+// With KV_TEXELS q may get a texel copy as well (Y_TEXELS, `ystore`), for attention's scores.
 @group(0) @binding(7) var<storage, read> rope_seq: array<u32>;
 @group(0) @binding(8) var<storage, read> rope_row_seq: array<u32>;
 const KV_TEXELS: bool = {{KV_TEXELS}};
@@ -44,6 +45,8 @@ fn finish_rope(row: u32, c0: u32, acc_in: vec4<f32>, ss: f32) {
                     let dst = (row * p.rope_heads + head) * d + ia;
                     y[dst] = ra;
                     y[dst + 1u] = rb;
+                    texel[c] = ra;
+                    texel[c + 1u] = rb;
                 } else if (KV_TEXELS) {
                     texel[c] = ra;
                     texel[c + 1u] = rb;
@@ -63,6 +66,10 @@ fn finish_rope(row: u32, c0: u32, acc_in: vec4<f32>, ss: f32) {
         }
     }
     let head = c0 / d;
+    // q's texel copy (Y_TEXELS: only with KV_TEXELS, so D % 4 == 0 here too).
+    if (Y_TEXELS && c0 < p.n && head < p.rope_heads) {
+        ystore(((row * p.rope_heads + head) * d + c0 % d) / 4u, texel);
+    }
     if (KV_TEXELS && c0 < p.n && head >= p.rope_heads) {
         let ia = c0 % d;
         if (head < p.rope_heads + p.rope_kv) {

@@ -508,6 +508,14 @@ fn fused_qkv_rope_and_scatter_match_f64_reference() {
                 })
                 .unwrap();
             assert_eq!(q.shape(), [rows, heads, d]);
+            // The fused epilogue writes a texel copy of q beside texel caches (for attention's
+            // scores) where the device keeps texel activations.
+            assert_texels_match(
+                &format!("q fused={fused} textures={textures} {variant:?}"),
+                &q,
+                &gpu,
+                fused && textures && gpu.registry.texel_activations(),
+            );
             for (what, got, want) in [
                 ("q", q.read_f32(&gpu).unwrap(), &want_q),
                 ("k cache", kc.read_f32(&gpu).unwrap(), &want_k),

@@ -56,13 +56,14 @@ pub fn info(args: &InfoArgs) -> anyhow::Result<()> {
         gpu.info.subgroup_min_size,
         gpu.info.subgroup_max_size
     );
+    let on_off = |on: bool| if on { "on" } else { "off" };
     println!(
         "texture copies of weights: {}",
-        if gpu.registry.texture_weights() {
-            "on"
-        } else {
-            "off"
-        }
+        on_off(gpu.registry.texture_weights())
+    );
+    println!(
+        "texel copies of activations: {}",
+        on_off(gpu.registry.texel_activations())
     );
     let l = &gpu.limits;
     println!("limits:");
@@ -79,6 +80,10 @@ pub fn info(args: &InfoArgs) -> anyhow::Result<()> {
     println!(
         "  max_storage_buffers_per_shader_stage: {}",
         l.max_storage_buffers_per_shader_stage
+    );
+    println!(
+        "  max_storage_textures_per_shader_stage: {}",
+        l.max_storage_textures_per_shader_stage
     );
     println!(
         "  max_compute_workgroup_storage_size: {}",

@@ -21,7 +21,8 @@ pub use super::kv_store::{KvRef, KvStore};
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
 use crate::gpu::{
-    grid_1d, Access, Binding, DType, Defines, Gpu, KernelSpec, Recorder, Tensor, Variant,
+    grid_1d, Access, Binding, DType, Defines, Gpu, KernelSpec, Recorder, Tensor, TexelTensor,
+    Variant,
 };
 
 const SOURCE: &str = include_str!("../../../shaders/attention.wgsl");
@@ -257,6 +258,14 @@ fn record(
         false => Tensor::empty(gpu, q.shape(), DType::F32)?,
     };
     let out_texels = out.texels().is_some();
+    // q written with a texel copy (the fused QKV projection's) is read from it.
+    let q_texels = q
+        .texels()
+        .filter(|t| few_rows && head_dim.is_multiple_of(4) && t.numel() == q.numel());
+    // The scores too, so the weighting pass reads them with texel loads.
+    let score_texels = few_rows
+        && gpu.registry.texel_activations()
+        && TexelTensor::fits(gpu, &[rows as usize, score_stride]);
     let group = n_heads / n_kv_heads;
     let build = || {
         // Only the entry point this dispatch uses is generated; the others stay empty.
@@ -265,22 +274,26 @@ fn record(
             false => String::new(),
         };
         let scores_code = match few_rows {
-            true => scores_entry(group, head_dim.div_ceil(4), out_texels),
+            true => scores_entry(group, head_dim.div_ceil(4), score_texels, out_texels),
             false => String::new(),
         };
         vec![
             ("HEAD_DIM", head_dim.to_string()),
             ("HEAD_DIM4", head_dim.div_ceil(4).to_string()),
             ("HEAD_CHUNKS", head_dim.div_ceil(64).to_string()),
-            ("LOAD_FNS", load_fns(head_dim, k.is_texture())),
+            (
+                "LOAD_FNS",
+                load_fns(head_dim, k.is_texture(), q_texels.is_some()),
+            ),
             ("SUBGROUP_ENTRY", subgroup_code),
             ("SCORES_ENTRY", scores_code),
         ]
     };
     let key = format!(
         "head_dim {head_dim} subgroup {subgroup} few_rows {few_rows} group {group} kv_textures {} \
-         out_texels {out_texels}",
-        k.is_texture()
+         out_texels {out_texels} score_texels {score_texels} q_texels {}",
+        k.is_texture(),
+        q_texels.is_some()
     );
     // Without seq or row_seq, q stands in for the unused (read-only) bindings.
     let seq_t = seq.unwrap_or(q);
@@ -288,7 +301,10 @@ fn record(
     let ((k_bind, k_access), (v_bind, v_access)) = (k.read_binding(), v.read_binding());
     let t = Binding::Tensor;
     let mut tensors = vec![
-        t(q),
+        match q_texels {
+            Some(texels) => Binding::Texture(texels.view()),
+            None => t(q),
+        },
         k_bind,
         v_bind,
         t(seq_t),
@@ -296,17 +312,47 @@ fn record(
         t(&lse),
         t(row_seq_t),
     ];
-    let mut bindings = vec![Access::Read, k_access, v_access, Access::Read];
+    let q_access = match q_texels {
+        Some(_) => Access::Texture,
+        None => Access::Read,
+    };
+    let mut bindings = vec![q_access, k_access, v_access, Access::Read];
     bindings.extend([Access::ReadWrite, Access::ReadWrite, Access::Read]);
-    let scores: Tensor;
+    let (scores_buffer, scores_texels): (Tensor, Option<TexelTensor>);
+    // Each pass with its own bindings: the scores pass writes binding 8, the weighting pass
+    // reads it (read-only and write-only texture views cannot share one dispatch).
     let passes = if few_rows {
-        scores = Tensor::empty(gpu, &[rows as usize, score_stride], DType::F32)?;
-        tensors.push(Binding::Tensor(&scores));
-        bindings.push(Access::ReadWrite);
+        let score_shape = [rows as usize, score_stride];
+        scores_texels = match score_texels {
+            true => TexelTensor::zeros(gpu, &score_shape),
+            false => None,
+        };
+        scores_buffer = match scores_texels {
+            // The binding-8 slot of the buffer layout is unused then; any tensor fills it.
+            Some(_) => Tensor::empty(gpu, &[1], DType::F32)?,
+            None => Tensor::empty(gpu, &score_shape, DType::F32)?,
+        };
+        let (write, read) = match &scores_texels {
+            Some(t) => {
+                tensors.push(Binding::Texture(t.view()));
+                (Access::TextureWrite, Access::Texture)
+            }
+            None => {
+                tensors.push(Binding::Tensor(&scores_buffer));
+                (Access::ReadWrite, Access::ReadWrite)
+            }
+        };
         if let Some(t) = out.texels() {
             tensors.push(Binding::Texture(t.view()));
-            bindings.push(Access::TextureWrite);
         }
+        let with_scores = |access: Access| {
+            let mut b = bindings.clone();
+            b.push(access);
+            if out_texels {
+                b.push(Access::TextureWrite);
+            }
+            b
+        };
         // y: (query row, KV head) pairs, at most FEW_ROWS_MAX · n_kv_heads.
         let pairs = u32_of(batch * q_len * n_kv_heads, KERNEL, "rows · KV heads")?;
         vec![
@@ -317,10 +363,12 @@ fn record(
                     pairs,
                     1,
                 ],
+                with_scores(write),
             ),
             (
                 "attention_weigh",
                 [head_dim.div_ceil(4).div_ceil(WEIGH_WG) as u32, pairs, 1],
+                with_scores(read),
             ),
         ]
     } else {
@@ -333,9 +381,9 @@ fn record(
             Variant::Register => "attention_register",
             Variant::Workgroup => "attention_workgroup",
         };
-        vec![(entry, grid_1d(gpu, groups))]
+        vec![(entry, grid_1d(gpu, groups), bindings)]
     };
-    for (entry, groups) in passes {
+    for (entry, groups, bindings) in passes {
         let spec = KernelSpec {
             family: KERNEL,
             source: SOURCE,

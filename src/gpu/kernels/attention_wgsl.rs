@@ -7,9 +7,15 @@ use crate::gpu::texel_tensor;
 /// through: `load_q4/k4/v4(base, c)`, dims 4c..4c+3 of the row starting at element `base`
 /// (vec4 loads when head_dim allows it, else guarded scalar ones), and `load_k1/v1(e)`, one
 /// element. With `kv_textures` k and v are texel tensors (gpu::texel_tensor), read with
-/// texel loads (head_dim a multiple of 4).
-pub(super) fn load_fns(head_dim: usize, kv_textures: bool) -> String {
+/// texel loads (head_dim a multiple of 4); with `q_texels` so is q.
+pub(super) fn load_fns(head_dim: usize, kv_textures: bool, q_texels: bool) -> String {
     let mut text = String::new();
+    if q_texels {
+        // q's texel copy (head_dim a multiple of 4), binding 1 like its buffer: the entry
+        // points that read q through load_q4 use this one only.
+        text += &texel_tensor::wgsl_load(1, "q_tex", "q_vec4");
+        text += "fn load_q4(base: u32, c: u32) -> vec4<f32> {\n    return q_vec4((base >> 2u) + c);\n}\n";
+    }
     if kv_textures {
         for name in ["k", "v"] {
             let binding = if name == "k" { 2 } else { 3 };
@@ -29,10 +35,11 @@ pub(super) fn load_fns(head_dim: usize, kv_textures: bool) -> String {
             );
         }
     }
-    let names: &[&str] = if kv_textures {
-        &["q"]
-    } else {
-        &["q", "k", "v"]
+    let names: &[&str] = match (kv_textures, q_texels) {
+        (true, true) => &[],
+        (true, false) => &["q"],
+        (false, true) => &["k", "v"],
+        (false, false) => &["q", "k", "v"],
     };
     for name in names {
         let body = if head_dim.is_multiple_of(4) {
@@ -56,7 +63,12 @@ const SCORES_SOURCE: &str = include_str!("../../../shaders/attention_scores.wgsl
 /// shaders/attention_scores.wgsl with its per-key code unrolled over the `group` query heads
 /// of a KV head (and, for the scores, the KEYS = 8 keys of an invocation and the `d4` vec4s of
 /// a head).
-pub(super) fn scores_entry(group: usize, d4: usize, out_texels: bool) -> String {
+pub(super) fn scores_entry(
+    group: usize,
+    d4: usize,
+    score_texels: bool,
+    out_texels: bool,
+) -> String {
     const KEYS: usize = 8;
     const C: [&str; 4] = ["x", "y", "z", "w"];
     let mut scores = String::new();
@@ -91,7 +103,7 @@ pub(super) fn scores_entry(group: usize, d4: usize, out_texels: bool) -> String 
     for g in 0..group {
         for h in 0..KEYS / 4 {
             scores += &format!(
-                "scores4[((q_head0 + {g}u) * p.score_stride + j0) / 4u + {h}u] = s{g}_{h};\n    "
+                "score_store(((q_head0 + {g}u) * p.score_stride + j0) / 4u + {h}u, s{g}_{h});\n    "
             );
         }
     }
@@ -102,7 +114,7 @@ pub(super) fn scores_entry(group: usize, d4: usize, out_texels: bool) -> String 
         );
         keys += &format!(
             "{{\n            \
-             let s = select(vec4<f32>(NEG_BIG), scores4[s_base + {g}u * s_stride + j / 4u], live);\n            \
+             let s = select(vec4<f32>(NEG_BIG), score_load(s_base + {g}u * s_stride + j / 4u), live);\n            \
              let m_new = max(m{g}, max(max(s.x, s.y), max(s.z, s.w)));\n            \
              let corr = exp(m{g} - m_new);\n            \
              let w = exp(s - vec4<f32>(m_new));\n            \
@@ -123,6 +135,7 @@ pub(super) fn scores_entry(group: usize, d4: usize, out_texels: bool) -> String 
         SCORES_SOURCE,
         &[
             ("GROUP", group.to_string()),
+            ("SCORES_DECL", scores_decl(score_texels)),
             ("OUT_TEXELS", out_texels.to_string()),
             (
                 "OUT_TEXELS_DECL",
@@ -173,4 +186,22 @@ pub(super) fn subgroup_entry(per: usize) -> String {
             ("OWN_ACC", own_acc),
         ],
     )
+}
+
+/// The scores (binding 8) and `score_store(i, v)` / `score_load(i)` of their vec4 `i`: a
+/// storage buffer, or a texel tensor that the scores pass binds write-only and the weighting
+/// pass read-only (two declarations of binding 8, one used by each entry point).
+fn scores_decl(texels: bool) -> String {
+    if texels {
+        format!(
+            "{}{}",
+            texel_tensor::wgsl_store(8, "scores_out", "score_store"),
+            texel_tensor::wgsl_load(8, "scores_in", "score_load")
+        )
+    } else {
+        "@group(0) @binding(8) var<storage, read_write> scores4: array<vec4<f32>>;\n\
+         fn score_store(i: u32, v: vec4<f32>) {\n    scores4[i] = v;\n}\n\
+         fn score_load(i: u32) -> vec4<f32> {\n    return scores4[i];\n}\n"
+            .to_string()
+    }
 }

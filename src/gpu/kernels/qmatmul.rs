@@ -516,12 +516,20 @@ pub fn qmatmul(
             None
         };
     let x_tex = x_texture.is_some();
+    // A residual with a texel copy is read a texel per 4 columns (not with swiglu, whose
+    // residual columns are halved).
+    let residual_texels = opts
+        .residual
+        .and_then(|r| r.texels())
+        .filter(|t| !opts.swiglu && n % 4 == 0 && t.numel() == m * n);
     // The output gets a texel copy for the GEMV that reads it next where whole texels are
     // written by one invocation: 4 columns, or with swiglu 8 interleaved ones.
+    // The fused QKV epilogue writes q's texels 4 columns at a time as it does the caches'.
     let out_texels = rec.gpu().registry.texel_activations()
-        && opts.rope.is_none()
-        && out_n % 4 == 0
-        && (!opts.swiglu || cols == 8)
+        && match &opts.rope {
+            Some(r) => r.k_cache.is_texture(),
+            None => out_n % 4 == 0 && (!opts.swiglu || cols == 8),
+        }
         && TexelTensor::fits(rec.gpu(), &out_shape);
     let (dtype, fuse_norm, scales_vec4) = (w.dtype(), opts.norm.is_some(), n % 4 == 0);
     let (subgroup, rope) = (rec.gpu().registry.subgroup_loads(), opts.rope.is_some());
@@ -551,7 +559,8 @@ pub fn qmatmul(
         defines.push((
             "Y_TEXELS_DECL",
             if out_texels {
-                wgsl_store(7, "y_texels", "ystore")
+                // After the fused QKV epilogue's bindings (7-10) when it has them.
+                wgsl_store(if rope { 11 } else { 7 }, "y_texels", "ystore")
             } else {
                 "fn ystore(i: u32, v: vec4<f32>) {}".to_string()
             },
@@ -565,6 +574,7 @@ pub fn qmatmul(
             None => wgsl_buffer_load(2, "w"),
         };
         defines.push(("W_DECL", w_decl));
+        defines.push(("RESIDUAL_DECL", residual_decl(residual_texels.is_some())));
         let norm_words = match norm_texture {
             Some(_) => wgsl_texture_fn(5, "norm_w", "norm_words"),
             None => wgsl_buffer_fn(5, "norm_w", "norm_words"),
@@ -589,11 +599,12 @@ pub fn qmatmul(
     let key = format!(
         "{dtype:?} rows {rows} cols {cols} norm {fuse_norm} scales_vec4 {scales_vec4} \
          subgroup {subgroup} rope {rope} kv_texels {kv_texels} texture {} x_texture {x_tex} \
-         x_texels {} y_texels {out_texels} swiglu {} norm_texture {}",
+         x_texels {} y_texels {out_texels} swiglu {} norm_texture {} residual_texels {}",
         w_texture.is_some(),
         x_texels.is_some(),
         opts.swiglu,
-        norm_texture.is_some()
+        norm_texture.is_some(),
+        residual_texels.is_some()
     );
     let mut bindings = vec![
         if x_texels.is_some() {
@@ -608,7 +619,11 @@ pub fn qmatmul(
         } else {
             Access::Read
         },
-        Access::Read,
+        if residual_texels.is_some() {
+            Access::Texture
+        } else {
+            Access::Read
+        },
         Access::ReadWrite,
         if norm_texture.is_some() {
             Access::TextureU32
@@ -617,9 +632,6 @@ pub fn qmatmul(
         },
         Access::Read,
     ];
-    if out_texels {
-        bindings.push(Access::TextureWrite);
-    }
     if opts.rope.is_some() {
         let cache = if kv_texels {
             Access::TextureWrite
@@ -627,6 +639,9 @@ pub fn qmatmul(
             Access::ReadWrite
         };
         bindings.extend([Access::Read, Access::Read, cache, cache]);
+    }
+    if out_texels {
+        bindings.push(Access::TextureWrite);
     }
     let spec = KernelSpec {
         family: KERNEL,
@@ -660,7 +675,10 @@ pub fn qmatmul(
     let mut tensors = vec![
         x_binding,
         w_binding,
-        Binding::Tensor(residual),
+        match residual_texels {
+            Some(t) => Binding::Texture(t.view()),
+            None => Binding::Tensor(residual),
+        },
         Binding::Tensor(&out),
         match norm_texture {
             Some(view) => Binding::Texture(view),
@@ -668,9 +686,6 @@ pub fn qmatmul(
         },
         Binding::Tensor(bias),
     ];
-    if let Some(t) = out.texels() {
-        tensors.push(Binding::Texture(t.view()));
-    }
     if let Some(r) = &opts.rope {
         tensors.extend([
             Binding::Tensor(r.seq),
@@ -679,8 +694,33 @@ pub fn qmatmul(
             r.v_cache.write_binding(),
         ]);
     }
+    if let Some(t) = out.texels() {
+        tensors.push(Binding::Texture(t.view()));
+    }
     rec.dispatch_bindings(&spec, &params, &tensors, groups)?;
     Ok(out)
+}
+
+/// Binding 3: `residual_at(i)` and `residual4(row, c0)` from the buffer, or from a texel copy
+/// (n a multiple of 4).
+fn residual_decl(texels: bool) -> String {
+    if texels {
+        format!(
+            "{}fn residual_at(i: u32) -> f32 {{\n    return residual_vec4(i >> 2u)[i & 3u];\n}}\n\
+             fn residual4(row: u32, c0: u32) -> vec4<f32> {{\n    \
+             return residual_vec4((row * p.n + c0) >> 2u);\n}}",
+            wgsl_load(3, "residual_texels", "residual_vec4")
+        )
+    } else {
+        "@group(0) @binding(3) var<storage, read> residual: array<f32>;\n\
+         fn residual_at(i: u32) -> f32 {\n    return residual[i];\n}\n\
+         fn residual4(row: u32, c0: u32) -> vec4<f32> {\n    \
+         var r = vec4<f32>(0.0);\n    \
+         for (var c = 0u; c < 4u; c = c + 1u) {\n        \
+         if (c0 + c < p.n) {\n            r[c] = residual[row * p.n + c0 + c];\n        }\n    }\n    \
+         return r;\n}"
+            .to_string()
+    }
 }
 
 /// `xload(i)`: vec4 `i` of x, from its texture copy or its buffer.
