@@ -89,6 +89,9 @@ fn type_rank(t: wgpu::DeviceType) -> u8 {
     }
 }
 
+/// Storage textures a stage must allow for texel activations (the most any kernel binds).
+const TEXEL_ACTIVATION_TEXTURES: u32 = 6;
+
 /// Optional features we use when present; none is required.
 const WANTED_FEATURES: wgpu::Features = wgpu::Features::SHADER_F16
     .union(wgpu::Features::SUBGROUP)
@@ -184,10 +187,16 @@ impl Gpu {
                 }
             })?;
         let profile = AdapterProfile::of(&info);
+        let registry = KernelRegistry::for_profile(profile, subgroup_min(&features, &info));
+        // The fused QKV projection with texel caches and texel activations binds 6 storage
+        // textures, few-rows attention 5; WebGPU's default limit is 4.
+        if limits.max_storage_textures_per_shader_stage < TEXEL_ACTIVATION_TEXTURES {
+            registry.set_texel_activations(false);
+        }
         Ok(Arc::new(Gpu {
             device,
             queue,
-            registry: KernelRegistry::for_profile(profile, subgroup_min(&features, &info)),
+            registry,
             info,
             limits,
             features,
