@@ -131,9 +131,11 @@ fn qmatmul_quant_device(
     fused: bool,
 ) -> GpuResult<DeviceWork> {
     let bytes = random_ggml_blocks(dtype, n * k / 32);
-    let x = Tensor::from_f32(gpu, &[m, k], &data(1, m * k))?;
+    // x and the norm weights as the LLM has them: x with a texel copy where the device keeps
+    // texel activations, the norm weights uploaded as a weight.
+    let x = Tensor::activation_from_f32(gpu, &[m, k], &data(1, m * k))?;
     let w = Tensor::from_ggml_blocks(gpu, &[n, k], dtype, &bytes)?.into_weight(gpu);
-    let norm = Tensor::from_f32(gpu, &[k], &data(4, k))?;
+    let norm = Tensor::from_f32(gpu, &[k], &data(4, k))?.into_weight(gpu);
     Ok(Box::new(move |rec| {
         let opts = QMatmulOptions {
             norm: fused.then_some((&norm, 1e-5)),
@@ -432,7 +434,7 @@ fn attention_case(q_len: usize, kv_len: usize) -> BenchCase {
 
 fn attention_device(gpu: &Gpu, q_len: usize, kv_len: usize) -> GpuResult<DeviceWork> {
     let (h, kvh, d) = (9, 3, HEAD_DIM);
-    let q = Tensor::from_f32(gpu, &[1, q_len, h, d], &data(8, q_len * h * d))?;
+    let q = Tensor::activation_from_f32(gpu, &[1, q_len, h, d], &data(8, q_len * h * d))?;
     let shape = [1, kv_len, kvh, d];
     let (k, v) = (data(9, kv_len * kvh * d), data(10, kv_len * kvh * d));
     let seq = seq_info(gpu, &[kv_len], &[kv_len - q_len])?;

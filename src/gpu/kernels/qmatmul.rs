@@ -213,12 +213,6 @@ fn block_dot(dtype: DType) -> String {
     format!("{body}let a = dot(v, vec4<f32>(1.0));\n    {ret}")
 }
 
-/// The unrolled per-block code and its setup/finish for `rows` rows of x.
-/// `scales_vec4`: W's row count is a multiple of 4, so the scales of 4 rows at one block are
-/// one aligned vec4 of the block-major scale plane.
-/// `shared_x`: the 8 vec4 of x per block and row are loaded one per subgroup lane and
-/// broadcast (subgroups of at least 8 lanes, all active), so each lane issues 1 load instead
-/// of 8: on lavapipe every load is a per-lane loop, so this cuts most of the multi-row cost.
 /// Which epilogue the unrolled kernel calls with its accumulators.
 #[derive(Clone, Copy, PartialEq)]
 enum Finish {
@@ -230,6 +224,12 @@ enum Finish {
     SwigluTexel,
 }
 
+/// The unrolled per-block code and its setup/finish for `rows` rows of x.
+/// `scales_vec4`: W's row count is a multiple of 4, so the scales of 4 rows at one block are
+/// one aligned vec4 of the block-major scale plane.
+/// `shared_x`: the 8 vec4 of x per block and row are loaded one per subgroup lane and
+/// broadcast (subgroups of at least 8 lanes, all active), so each lane issues 1 load instead
+/// of 8: on lavapipe every load is a per-lane loop, so this cuts most of the multi-row cost.
 fn unrolled(
     dtype: DType,
     rows: usize,
