@@ -2,11 +2,12 @@
 //! the engine: prefill tokens/s on a 344-token prompt, decode tokens/s for one sequence and
 //! for a batch of 8, and the bytes a decode step reads with the bandwidth that implies.
 //! One JSON object per line. Wall time and process CPU time are both given: on a shared
-//! machine the CPU time is the steadier figure.
+//! machine the CPU time is the steadier figure. With NAVAGENT_PROFILE=1 each decode case also
+//! prints device time per kernel to stderr (timed dispatches are slower: read the split).
 use std::path::Path;
 use std::time::Instant;
 
-use navagent_gpu::gpu::{core_keeper, AdapterChoice, Gpu};
+use navagent_gpu::gpu::{core_keeper, format_kernel_times, AdapterChoice, Gpu};
 use navagent_gpu::model::llama::{GenerateOptions, Llama, LoadOptions, LogitRows, SeqInput};
 
 const PROMPT_TOKENS: usize = 344;
@@ -101,9 +102,14 @@ fn main() {
                 },
             )
             .unwrap();
+        gpu.kernel_times(true);
         let c0 = cpu_secs();
         let outs = model.generate_batch(&prompts, &opts).unwrap();
         let cpu = cpu_secs() - c0 - 0.0;
+        if gpu.is_profiling() {
+            eprintln!("decode batch {batch}, device time per kernel (NAVAGENT_PROFILE=1):");
+            eprint!("{}", format_kernel_times(&gpu.kernel_times(true)));
+        }
         let g = &outs[0];
         // Bytes one decode step reads: every weight once (shared by the batch), plus each
         // sequence's KV cache (mean length over the run) and its activations (small).

@@ -1,6 +1,6 @@
 //! Device layer: adapter choice, limits, errors for missing adapters and oversized tensors,
 //! NaN poisoning, f16 packing, texel tensors (upload, read-back, copies that wrap texture
-//! rows), and the `info` command.
+//! rows), per-kernel profiling, and the `info` command.
 mod common;
 
 use navagent_gpu::gpu::{
@@ -279,4 +279,60 @@ fn texel_tensor_copies_match_host_copies() {
     );
     let err = TexelTensor::from_f32(&gpu, &[3], &[0.0; 3]).unwrap_err();
     assert!(err.to_string().contains("multiple of 4"), "{err}");
+}
+
+/// With profiling on, every dispatch is timed once under its kernel and grid, results are the
+/// same as without it, and a reset starts the totals afresh.
+#[test]
+fn profiling_times_each_dispatch_under_its_kernel_and_grid() {
+    use navagent_gpu::gpu::kernels::elementwise::add;
+    let gpu = Gpu::new(&AdapterChoice::default()).unwrap();
+    if !gpu.features.contains(wgpu::Features::TIMESTAMP_QUERY) {
+        let err = gpu.set_profiling(true).unwrap_err().to_string();
+        assert!(err.contains("TIMESTAMP_QUERY"), "{err}");
+        return;
+    }
+    let (small, large) = (common::random(31, 1000), common::random(32, 100_000));
+    let a = Tensor::from_f32(&gpu, &[small.len()], &small).unwrap();
+    let b = Tensor::from_f32(&gpu, &[large.len()], &large).unwrap();
+    // Not timed: profiling is off.
+    gpu.record(|rec| add(rec, &a, &a).map(|_| ())).unwrap();
+    gpu.set_profiling(true).unwrap();
+    let mut rec = Recorder::new(&gpu);
+    let mut s = add(&mut rec, &a, &a).unwrap();
+    for _ in 0..2 {
+        s = add(&mut rec, &s, &a).unwrap();
+    }
+    rec.flush();
+    let t = add(&mut rec, &b, &b).unwrap();
+    let t = add(&mut rec, &t, &b).unwrap();
+    rec.submit();
+    gpu.set_profiling(false).unwrap();
+    let rows = gpu.kernel_times(true);
+    let mut counts: Vec<u64> = rows.iter().map(|r| r.dispatches).collect();
+    counts.sort();
+    assert_eq!(counts, [2, 3], "{rows:?}");
+    for r in &rows {
+        assert!(r.kernel.starts_with("elementwise/"), "{rows:?}");
+        assert!(r.seconds > 0.0 && r.seconds < 10.0, "{rows:?}");
+    }
+    assert!(gpu.kernel_times(false).is_empty(), "reset keeps totals");
+    // The same f32 additions in order on the host.
+    let want = |v: &[f32], terms: usize| -> Vec<f64> {
+        v.iter()
+            .map(|&x| (1..terms).fold(x, |acc, _| acc + x) as f64)
+            .collect()
+    };
+    common::assert_close(
+        "timed chain",
+        &s.read_f32(&gpu).unwrap(),
+        &want(&small, 4),
+        1e-7,
+    );
+    common::assert_close(
+        "timed pair",
+        &t.read_f32(&gpu).unwrap(),
+        &want(&large, 3),
+        1e-7,
+    );
 }

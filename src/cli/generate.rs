@@ -2,7 +2,7 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use navagent_gpu::gpu::Gpu;
+use navagent_gpu::gpu::{format_kernel_times, Gpu};
 use navagent_gpu::model::llama::{GenerateOptions, Llama, LoadOptions, Sampling};
 
 #[derive(clap::Args, Debug)]
@@ -37,12 +37,19 @@ pub struct GenerateArgs {
     /// Fold the (single) LoRA adapter into the weights on load.
     #[arg(long)]
     pub merge_lora: bool,
+    /// Time every dispatch and print device time per kernel (and grid) to stderr; each
+    /// dispatch then runs in its own timed pass, so tokens/s drop.
+    #[arg(long)]
+    pub profile: bool,
     #[command(flatten)]
     pub adapter: super::info::AdapterArgs,
 }
 
 pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
     let gpu = Gpu::new(&args.adapter.choice())?;
+    if args.profile {
+        gpu.set_profiling(true)?;
+    }
     let adapters = args
         .lora
         .iter()
@@ -92,5 +99,8 @@ pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
         out.decode_steps,
         out.decode_steps as f64 / out.decode_secs.max(1e-9)
     );
+    if args.profile {
+        eprint!("{}", format_kernel_times(&model.gpu.kernel_times(true)));
+    }
     Ok(())
 }

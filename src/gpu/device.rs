@@ -5,6 +5,7 @@ use std::sync::Arc;
 use super::core_keeper::{self, CoreKeeper};
 use super::error::{GpuError, GpuResult};
 use super::pipelines::PipelineCache;
+use super::profiler::KernelProfile;
 use super::registry::{AdapterProfile, KernelRegistry};
 
 /// How the caller wants the adapter chosen. Empty fields fall back to `WGPU_BACKEND` /
@@ -115,6 +116,8 @@ pub struct Gpu {
     pub features: wgpu::Features,
     pub registry: KernelRegistry,
     pub(crate) pipelines: PipelineCache,
+    /// Per-kernel device time while profiling (see gpu::profiler).
+    pub(crate) kernel_profile: KernelProfile,
     poison_new_tensors: AtomicBool,
     /// CPU adapters: keeps the cores from halting while work is in flight (see core_keeper).
     keeper: Option<&'static CoreKeeper>,
@@ -193,7 +196,7 @@ impl Gpu {
         if limits.max_storage_textures_per_shader_stage < TEXEL_ACTIVATION_TEXTURES {
             registry.set_texel_activations(false);
         }
-        Ok(Arc::new(Gpu {
+        let gpu = Arc::new(Gpu {
             device,
             queue,
             registry,
@@ -201,10 +204,15 @@ impl Gpu {
             limits,
             features,
             pipelines: PipelineCache::default(),
+            kernel_profile: KernelProfile::default(),
             poison_new_tensors: AtomicBool::new(false),
             keeper: (profile == AdapterProfile::Cpu && core_keeper::wanted())
                 .then(core_keeper::global),
-        }))
+        });
+        if std::env::var("NAVAGENT_PROFILE").is_ok_and(|v| v == "1") {
+            gpu.set_profiling(true)?;
+        }
+        Ok(gpu)
     }
 
     /// Tests turn this on so every freshly allocated tensor starts as NaN: an element a kernel

@@ -8,6 +8,7 @@ use std::num::NonZeroU64;
 use super::device::Gpu;
 use super::error::{shape_error, GpuResult};
 use super::pipelines::{Access, KernelSpec};
+use super::profiler::DispatchTimer;
 use super::tensor::Tensor;
 
 /// What one binding of a dispatch refers to.
@@ -23,6 +24,8 @@ pub struct Recorder<'g> {
     encoder: wgpu::CommandEncoder,
     params: ParamArena,
     dispatches: usize,
+    /// While the device is profiling: the timestamps around each dispatch.
+    timer: Option<DispatchTimer>,
 }
 
 /// Bytes of each uniform buffer the parameters of a recorder's dispatches are packed into.
@@ -88,6 +91,7 @@ impl<'g> Recorder<'g> {
             encoder,
             params: ParamArena::new(gpu),
             dispatches: 0,
+            timer: gpu.is_profiling().then(DispatchTimer::new),
         }
     }
 
@@ -193,18 +197,37 @@ impl<'g> Recorder<'g> {
                 layout: &compiled.layout,
                 entries: &entries,
             });
-        let encoder = &mut self.encoder;
-        let pass = self.pass.get_or_insert_with(|| {
-            encoder
+        if let Some(timer) = &mut self.timer {
+            // A pass of its own between two timestamps.
+            self.pass = None;
+            let kernel = if spec.family == spec.entry {
+                format!("{} {workgroups:?}", spec.entry)
+            } else {
+                format!("{}/{} {workgroups:?}", spec.family, spec.entry)
+            };
+            let mut pass = self
+                .encoder
                 .begin_compute_pass(&wgpu::ComputePassDescriptor {
-                    label: Some("dispatches"),
-                    timestamp_writes: None,
-                })
-                .forget_lifetime()
-        });
-        pass.set_pipeline(&compiled.pipeline);
-        pass.set_bind_group(0, &bind_group, &[]);
-        pass.dispatch_workgroups(workgroups[0], workgroups[1], workgroups[2]);
+                    label: Some("timed dispatch"),
+                    timestamp_writes: Some(timer.next_pass(self.gpu, kernel)),
+                });
+            pass.set_pipeline(&compiled.pipeline);
+            pass.set_bind_group(0, &bind_group, &[]);
+            pass.dispatch_workgroups(workgroups[0], workgroups[1], workgroups[2]);
+        } else {
+            let encoder = &mut self.encoder;
+            let pass = self.pass.get_or_insert_with(|| {
+                encoder
+                    .begin_compute_pass(&wgpu::ComputePassDescriptor {
+                        label: Some("dispatches"),
+                        timestamp_writes: None,
+                    })
+                    .forget_lifetime()
+            });
+            pass.set_pipeline(&compiled.pipeline);
+            pass.set_bind_group(0, &bind_group, &[]);
+            pass.dispatch_workgroups(workgroups[0], workgroups[1], workgroups[2]);
+        }
         self.dispatches += 1;
         Ok(())
     }
@@ -254,11 +277,23 @@ impl<'g> Recorder<'g> {
         self.dispatches = dispatches;
     }
 
+    /// Submit what is recorded. While profiling, this waits for the submission and adds its
+    /// dispatch times to the device's totals (a failed readback drops them with a warning:
+    /// timings never fail a step).
     pub fn submit(mut self) -> wgpu::SubmissionIndex {
         self.pass = None;
         self.params.write(&self.gpu.queue);
+        let timer = self.timer.take();
+        let resolved = timer
+            .as_ref()
+            .and_then(|t| t.resolve(self.gpu, &mut self.encoder));
         let index = self.gpu.queue.submit([self.encoder.finish()]);
         self.gpu.submitted();
+        if let (Some(timer), Some(resolved)) = (timer, resolved) {
+            if let Err(e) = timer.collect(self.gpu, &resolved) {
+                eprintln!("warning: dispatch timings lost: {e}");
+            }
+        }
         index
     }
 }

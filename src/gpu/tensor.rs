@@ -386,41 +386,7 @@ impl Tensor {
 
     /// Copy to the host as raw words (submits and waits: call only for what you need).
     pub fn read_words(&self, gpu: &Gpu) -> GpuResult<Vec<u32>> {
-        let bytes = self.buffer.size();
-        let staging = gpu.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("readback"),
-            size: bytes,
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
-        let mut encoder = gpu.device.create_command_encoder(&Default::default());
-        encoder.copy_buffer_to_buffer(&self.buffer, 0, &staging, 0, bytes);
-        gpu.queue.submit([encoder.finish()]);
-        let (tx, rx) = std::sync::mpsc::channel();
-        staging.map_async(wgpu::MapMode::Read, .., move |r| {
-            let _ = tx.send(r);
-        });
-        gpu.wait_idle()?;
-        let what = format!("{self:?}");
-        rx.recv()
-            .map_err(|e| GpuError::Readback {
-                what: what.clone(),
-                message: e.to_string(),
-            })?
-            .map_err(|e| GpuError::Readback {
-                what: what.clone(),
-                message: e.to_string(),
-            })?;
-        let view = staging
-            .get_mapped_range(..)
-            .map_err(|e| GpuError::Readback {
-                what,
-                message: e.to_string(),
-            })?;
-        let words: Vec<u32> = bytemuck::cast_slice(&view).to_vec();
-        drop(view);
-        staging.unmap();
-        Ok(words)
+        read_buffer_words(gpu, &self.buffer, &format!("{self:?}"))
     }
 
     /// Values as f32 whatever the float dtype.
@@ -543,4 +509,42 @@ pub fn dequantize_words(dtype: DType, words: &[u32], n: usize, row_len: usize) -
     }
     out.truncate(n);
     out
+}
+
+/// The words of `buffer` (COPY_SRC usage), through a staging buffer: submits and waits.
+/// `what` names it in a readback error.
+pub(crate) fn read_buffer_words(
+    gpu: &Gpu,
+    buffer: &wgpu::Buffer,
+    what: &str,
+) -> GpuResult<Vec<u32>> {
+    let bytes = buffer.size();
+    let staging = gpu.device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some("readback"),
+        size: bytes,
+        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+        mapped_at_creation: false,
+    });
+    let mut encoder = gpu.device.create_command_encoder(&Default::default());
+    encoder.copy_buffer_to_buffer(buffer, 0, &staging, 0, bytes);
+    gpu.queue.submit([encoder.finish()]);
+    let (tx, rx) = std::sync::mpsc::channel();
+    staging.map_async(wgpu::MapMode::Read, .., move |r| {
+        let _ = tx.send(r);
+    });
+    gpu.wait_idle()?;
+    let failed = |message: String| GpuError::Readback {
+        what: what.to_string(),
+        message,
+    };
+    rx.recv()
+        .map_err(|e| failed(e.to_string()))?
+        .map_err(|e| failed(e.to_string()))?;
+    let view = staging
+        .get_mapped_range(..)
+        .map_err(|e| failed(e.to_string()))?;
+    let words: Vec<u32> = bytemuck::cast_slice(&view).to_vec();
+    drop(view);
+    staging.unmap();
+    Ok(words)
 }

@@ -1,0 +1,199 @@
+//! Device time per kernel, from timestamp queries around every dispatch: which kernels a
+//! model step spends its time in, measured where they run (inside the step, with the caches
+//! and textures the step really uses), not in a microbenchmark.
+//!
+//! Off by default. While on (`Gpu::set_profiling`, or `NAVAGENT_PROFILE=1` when the device
+//! opens), each dispatch runs in a compute pass of its own between two timestamp writes, and
+//! each submission waits for its timings, so a profiled step is slower than a plain one; the
+//! per-kernel split is what it is for. Needs the adapter's TIMESTAMP_QUERY feature; without it
+//! `set_profiling` refuses with an error that says so.
+use std::collections::HashMap;
+use std::sync::Mutex;
+
+use super::device::Gpu;
+use super::error::{GpuError, GpuResult};
+use super::tensor::read_buffer_words;
+
+/// A query set holds at most this many timestamps (wgpu's QUERY_SET_MAX_QUERIES).
+const QUERIES_PER_SET: u32 = wgpu::QUERY_SET_MAX_QUERIES;
+
+/// Device time of one kernel (entry point and grid) summed over its dispatches.
+#[derive(Clone, Debug, PartialEq)]
+pub struct KernelTime {
+    /// `family/entry [x, y, z]`: the same kernel on another grid (another shape) is its own row.
+    pub kernel: String,
+    pub dispatches: u64,
+    pub seconds: f64,
+}
+
+/// The device's running totals, and whether dispatches are being timed.
+#[derive(Default)]
+pub(crate) struct KernelProfile {
+    on: std::sync::atomic::AtomicBool,
+    totals: Mutex<HashMap<String, (u64, f64)>>,
+}
+
+impl KernelProfile {
+    pub(crate) fn is_on(&self) -> bool {
+        self.on.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    pub(crate) fn set(&self, on: bool) {
+        self.on.store(on, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    fn add(&self, kernel: &str, seconds: f64) {
+        let mut totals = self.totals.lock().expect("kernel profile lock");
+        let entry = totals.entry(kernel.to_string()).or_insert((0, 0.0));
+        entry.0 += 1;
+        entry.1 += seconds;
+    }
+
+    /// The totals so far, most time first; `reset` clears them.
+    pub(crate) fn snapshot(&self, reset: bool) -> Vec<KernelTime> {
+        let mut totals = self.totals.lock().expect("kernel profile lock");
+        let mut rows: Vec<KernelTime> = totals
+            .iter()
+            .map(|(kernel, &(dispatches, seconds))| KernelTime {
+                kernel: kernel.clone(),
+                dispatches,
+                seconds,
+            })
+            .collect();
+        if reset {
+            totals.clear();
+        }
+        rows.sort_by(|a, b| b.seconds.total_cmp(&a.seconds));
+        rows
+    }
+}
+
+/// The timestamps of one recorder's dispatches: two per dispatch, in query sets of
+/// QUERIES_PER_SET.
+pub(crate) struct DispatchTimer {
+    sets: Vec<wgpu::QuerySet>,
+    kernels: Vec<String>,
+}
+
+impl DispatchTimer {
+    pub(crate) fn new() -> Self {
+        Self {
+            sets: Vec::new(),
+            kernels: Vec::new(),
+        }
+    }
+
+    /// The timestamp writes for the pass of the next dispatch, `kernel`.
+    pub(crate) fn next_pass(
+        &mut self,
+        gpu: &Gpu,
+        kernel: String,
+    ) -> wgpu::ComputePassTimestampWrites<'_> {
+        let index = 2 * self.kernels.len() as u32;
+        let (set, at) = (index / QUERIES_PER_SET, index % QUERIES_PER_SET);
+        if set as usize == self.sets.len() {
+            self.sets
+                .push(gpu.device.create_query_set(&wgpu::QuerySetDescriptor {
+                    label: Some("dispatch timestamps"),
+                    ty: wgpu::QueryType::Timestamp,
+                    count: QUERIES_PER_SET,
+                }));
+        }
+        self.kernels.push(kernel);
+        wgpu::ComputePassTimestampWrites {
+            query_set: &self.sets[set as usize],
+            beginning_of_pass_write_index: Some(at),
+            end_of_pass_write_index: Some(at + 1),
+        }
+    }
+
+    /// Record the resolution of every timestamp into a buffer (before the encoder finishes).
+    pub(crate) fn resolve(
+        &self,
+        gpu: &Gpu,
+        encoder: &mut wgpu::CommandEncoder,
+    ) -> Option<wgpu::Buffer> {
+        if self.kernels.is_empty() {
+            return None;
+        }
+        let total = 2 * self.kernels.len() as u64;
+        let buffer = gpu.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("dispatch timestamps"),
+            size: total * 8,
+            usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        });
+        for (i, set) in self.sets.iter().enumerate() {
+            let first = i as u64 * QUERIES_PER_SET as u64;
+            let count = (total - first).min(QUERIES_PER_SET as u64) as u32;
+            encoder.resolve_query_set(set, 0..count, &buffer, first * 8);
+        }
+        Some(buffer)
+    }
+
+    /// After the submission: read the timestamps and add each dispatch to the device totals.
+    pub(crate) fn collect(self, gpu: &Gpu, resolved: &wgpu::Buffer) -> GpuResult<()> {
+        let words = read_buffer_words(gpu, resolved, "dispatch timestamps")?;
+        let period_ns = gpu.queue.get_timestamp_period() as f64;
+        for (i, kernel) in self.kernels.iter().enumerate() {
+            let tick = |q: usize| words[2 * q] as u64 | (words[2 * q + 1] as u64) << 32;
+            let (begin, end) = (tick(2 * i), tick(2 * i + 1));
+            gpu.kernel_profile
+                .add(kernel, end.saturating_sub(begin) as f64 * period_ns * 1e-9);
+        }
+        Ok(())
+    }
+}
+
+impl Gpu {
+    /// Time every dispatch from now on (see gpu::profiler), or stop. An adapter without
+    /// timestamp queries gets an error.
+    pub fn set_profiling(&self, on: bool) -> GpuResult<()> {
+        if on && !self.features.contains(wgpu::Features::TIMESTAMP_QUERY) {
+            return Err(GpuError::Validation {
+                what: "kernel profile".into(),
+                message: format!(
+                    "adapter {} has no timestamp queries (TIMESTAMP_QUERY), so dispatches \
+                     cannot be timed; profile on another adapter",
+                    self.info.name
+                ),
+            });
+        }
+        self.kernel_profile.set(on);
+        Ok(())
+    }
+
+    pub fn is_profiling(&self) -> bool {
+        self.kernel_profile.is_on()
+    }
+
+    /// Device time per kernel since the last reset, most time first; `reset` starts afresh.
+    pub fn kernel_times(&self, reset: bool) -> Vec<KernelTime> {
+        self.kernel_profile.snapshot(reset)
+    }
+}
+
+/// The kernel times as a table: one line per kernel, with its share of the total.
+pub fn format_kernel_times(rows: &[KernelTime]) -> String {
+    let total: f64 = rows.iter().map(|r| r.seconds).sum();
+    let mut out = format!(
+        "{:>10} {:>7} {:>10} {:>6}  kernel\n",
+        "total ms", "calls", "µs/call", "share"
+    );
+    for r in rows {
+        out += &format!(
+            "{:>10.3} {:>7} {:>10.1} {:>5.1}%  {}\n",
+            r.seconds * 1e3,
+            r.dispatches,
+            r.seconds * 1e6 / r.dispatches.max(1) as f64,
+            100.0 * r.seconds / total.max(1e-12),
+            r.kernel
+        );
+    }
+    out += &format!(
+        "{:>10.3} {:>7}  all kernels\n",
+        total * 1e3,
+        rows.iter().map(|r| r.dispatches).sum::<u64>()
+    );
+    out
+}
