@@ -1,6 +1,8 @@
 // y = x · Wᵀ (+ residual) with W [n, k] stored in 32-element blocks along k and dequantized
 // inside the kernel: Q8_0, Q4_0, Q4_1 (the device layout of gpu::DType: a quant plane of
-// QV vec4<u32> per block, then a block-major plane of one scale word per block, read four rows
+// QV vec4<u32> per block, rows in tiles of 64 with the tile's blocks j side by side (the
+// launcher's b{c} = wrow{c} + j · tile_width), then a block-major plane of one scale word per
+// block, read four rows
 // at a time with one vec4 load when n % 4 == 0), or plain f32 / f16 rows read the
 // same way (QV = 8 / 4). Strict f32: weights are expanded to f32 and every product and sum is
 // f32; the activations x are never quantized (llama.cpp's 8-bit activations move logits by

@@ -531,3 +531,31 @@ fn fused_qkv_rope_and_scatter_match_f64_reference() {
         }
     }
 }
+
+/// The quant plane's row tiles place every block of a tensor in its own slot, with a last
+/// partial tile packed after the full ones, and block j of a tile's rows side by side.
+#[test]
+fn quant_block_slots_are_a_permutation_with_tiles_block_major() {
+    use navagent_gpu::gpu::tensor::{quant_block_slot, QUANT_ROW_TILE};
+    for (rows, nb) in [(1, 1), (64, 2), (130, 3), (200, 18)] {
+        let mut seen = vec![false; rows * nb];
+        for r in 0..rows {
+            for j in 0..nb {
+                let slot = quant_block_slot(r, j, rows, nb);
+                assert!(
+                    slot < rows * nb && !seen[slot],
+                    "rows {rows} nb {nb}: ({r}, {j})"
+                );
+                seen[slot] = true;
+            }
+        }
+        if rows > QUANT_ROW_TILE {
+            // Rows 0 and 1 of the first tile are neighbours at every block.
+            assert_eq!(
+                quant_block_slot(1, 1, rows, nb),
+                quant_block_slot(0, 1, rows, nb) + 1
+            );
+            assert_eq!(quant_block_slot(0, 1, rows, nb), QUANT_ROW_TILE);
+        }
+    }
+}

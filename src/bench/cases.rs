@@ -624,6 +624,8 @@ pub fn all_cases() -> Vec<BenchCase> {
         quant_case!(Q4_1, 8, 576, 1536),
         quant_case!(Q4_1, 128, 576, 1536),
         quant_case!(Q8_0, 1, 576, 49152),
+        // Past the last-level cache, as a decode step's 98 MB of weights are.
+        quant_case!(Q4_1, 1, 576, 49152),
         product_case!("gemv", 1, 576, 1536, true, false),
         product_case!("gemv", 1, 576, 1536, true, true),
         product_case!("gemv", 1, 1536, 576, false, false),

@@ -12,9 +12,11 @@ use super::weight_texture::WeightTexture;
 /// half first) and read with `unpack2x16float`, so no `shader-f16` feature is needed.
 ///
 /// The quantized dtypes hold GGUF (ggml) blocks of 32 consecutive elements of a row, repacked
-/// on upload so the kernels can use 16-byte loads: a *quant plane* (block `b` owns
-/// `quant_words()` u32 words at `b * quant_words()`, the block's bytes in ggml order), then a
-/// *scale plane* (one u32 per block, block-major: the scale of block `j` of row `r` at
+/// on upload so the kernels can use 16-byte loads: a *quant plane* (each block owns
+/// `quant_words()` u32 words, the block's bytes in ggml order, at the slot
+/// [`quant_block_slot`] gives: rows in tiles of [`QUANT_ROW_TILE`], block-major inside a
+/// tile, so the GEMV lanes that each own some of a tile's rows read one ascending stream),
+/// then a *scale plane* (one u32 per block, block-major: the scale of block `j` of row `r` at
 /// `blocks * quant_words() + j * rows + r`, so the scales of consecutive rows at one block
 /// are adjacent and a kernel owning 4 rows reads them with one 16-byte load): Q8_0 and Q4_0 hold the
 /// scale `d` as f32, Q4_1 holds `d` (low half) and the minimum `m` (high half) as two f16.
@@ -34,6 +36,21 @@ pub enum DType {
 
 /// Elements per quantized block (ggml's QK8_0 = QK4_0 = QK4_1 = 32).
 pub const QUANT_BLOCK: usize = 32;
+
+/// Rows per tile of the quant plane: the 8 lanes of a qmatmul subgroup own 64 consecutive
+/// rows (8 each), so block `j` of all of them is one contiguous run. Row-major blocks put
+/// the lanes' loads 64 rows apart: 64 interleaved streams, more than a CPU's prefetchers
+/// follow (a 576x49152 Q4_1 GEMV past the cache ran 1.25x slower on lavapipe).
+pub const QUANT_ROW_TILE: usize = 64;
+
+/// Quant-plane slot (in blocks) of block `j` of row `r` of a tensor with `rows` rows of `nb`
+/// blocks: tile `t0 = r - r % QUANT_ROW_TILE` starts at `t0 · nb`, and inside it block `j` of
+/// its `width` rows (QUANT_ROW_TILE, fewer in a last partial tile) is `width` slots long.
+pub fn quant_block_slot(r: usize, j: usize, rows: usize, nb: usize) -> usize {
+    let t0 = r - r % QUANT_ROW_TILE;
+    let width = QUANT_ROW_TILE.min(rows - t0);
+    t0 * nb + j * width + (r - t0)
+}
 
 impl DType {
     /// Bytes a buffer needs for `numel` elements (rounded up to whole u32 words).
@@ -457,8 +474,10 @@ pub fn repack_ggml_blocks(dtype: DType, ggml: &[u8], row_len: usize) -> Vec<u32>
             ),
             _ => (f16_bits(blk[0], blk[1]).to_bits(), &blk[2..]),
         };
-        scales[(b % nb) * rows + b / nb] = scale_word;
-        for (w, q) in quants[b * qw..(b + 1) * qw]
+        let (r, j) = (b / nb, b % nb);
+        scales[j * rows + r] = scale_word;
+        let slot = quant_block_slot(r, j, rows, nb);
+        for (w, q) in quants[slot * qw..(slot + 1) * qw]
             .iter_mut()
             .zip(qs.chunks_exact(4))
         {
@@ -468,8 +487,8 @@ pub fn repack_ggml_blocks(dtype: DType, ggml: &[u8], row_len: usize) -> Vec<u32>
     words
 }
 
-/// The first `n` values of a device-layout quantized tensor with rows of `row_len`
-/// elements, dequantized on the host.
+/// The values of a device-layout quantized tensor of `n` elements in rows of `row_len`,
+/// dequantized on the host.
 pub fn dequantize_words(dtype: DType, words: &[u32], n: usize, row_len: usize) -> Vec<f32> {
     let qw = dtype.quant_words();
     let blocks = n.div_ceil(QUANT_BLOCK);
@@ -478,11 +497,13 @@ pub fn dequantize_words(dtype: DType, words: &[u32], n: usize, row_len: usize) -
     let rows = blocks / nb;
     let mut out = Vec::with_capacity(blocks * QUANT_BLOCK);
     for b in 0..blocks {
-        let bytes: Vec<u8> = words[b * qw..(b + 1) * qw]
+        let (r, j) = (b / nb, b % nb);
+        let slot = quant_block_slot(r, j, rows, nb);
+        let bytes: Vec<u8> = words[slot * qw..(slot + 1) * qw]
             .iter()
             .flat_map(|w| w.to_le_bytes())
             .collect();
-        let s = words[scale_base + (b % nb) * rows + b / nb];
+        let s = words[scale_base + j * rows + r];
         match dtype {
             DType::Q8_0 => {
                 let d = f32::from_bits(s);

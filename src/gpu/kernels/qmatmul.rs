@@ -13,7 +13,7 @@ use super::kv_store::{wgsl_cache_writers, KvRef};
 pub use super::qkv_rope::qkv_rope_scatter;
 use super::{u32_of, Activation, ACTIVATIONS_WGSL};
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::tensor::QUANT_BLOCK;
+use crate::gpu::tensor::{QUANT_BLOCK, QUANT_ROW_TILE};
 use crate::gpu::texel_tensor::{wgsl_load, wgsl_store};
 use crate::gpu::weight_texture::{
     wgsl_buffer_fn, wgsl_buffer_load, wgsl_texture_fn, wgsl_texture_load,
@@ -260,11 +260,27 @@ fn unrolled(
             );
         }
     }
-    for c in 0..cols {
+    if dtype.is_quantized() {
+        // The quant plane's row tiles (gpu::tensor::quant_block_slot): an invocation's
+        // columns, clamped or not, lie in one tile, whose width sets the stride of j.
         setup += &format!(
-            "let row{c} = min(c0 + {c}u, p.n - 1u);\n    let wrow{c} = row{c} * p.nb;\n    "
+            "let tile_width = min({QUANT_ROW_TILE}u, p.n - (min(c0, p.n - 1u) & ~{}u));\n    ",
+            QUANT_ROW_TILE - 1
         );
-        body += &format!("let b{c} = wrow{c} + j;\n        ");
+        body += "let jw = j * tile_width;\n        ";
+    }
+    for c in 0..cols {
+        setup += &format!("let row{c} = min(c0 + {c}u, p.n - 1u);\n    ");
+        if dtype.is_quantized() {
+            setup += &format!(
+                "let wrow{c} = (row{c} & ~{m}u) * p.nb + (row{c} & {m}u);\n    ",
+                m = QUANT_ROW_TILE - 1
+            );
+            body += &format!("let b{c} = wrow{c} + jw;\n        ");
+        } else {
+            setup += &format!("let wrow{c} = row{c} * p.nb;\n    ");
+            body += &format!("let b{c} = wrow{c} + j;\n        ");
+        }
         for t in 0..qv {
             body += &format!("let q{c}_{t} = wload(b{c} * {qv}u + {t}u);\n        ");
         }
