@@ -8,6 +8,7 @@
 //! per-kernel split is what it is for. Needs the adapter's TIMESTAMP_QUERY feature; without it
 //! `set_profiling` refuses with an error that says so.
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Mutex;
 
 use super::device::Gpu;
@@ -29,17 +30,17 @@ pub struct KernelTime {
 /// The device's running totals, and whether dispatches are being timed.
 #[derive(Default)]
 pub(crate) struct KernelProfile {
-    on: std::sync::atomic::AtomicBool,
+    on: AtomicBool,
     totals: Mutex<HashMap<String, (u64, f64)>>,
 }
 
 impl KernelProfile {
     pub(crate) fn is_on(&self) -> bool {
-        self.on.load(std::sync::atomic::Ordering::Relaxed)
+        self.on.load(Ordering::Relaxed)
     }
 
     pub(crate) fn set(&self, on: bool) {
-        self.on.store(on, std::sync::atomic::Ordering::Relaxed);
+        self.on.store(on, Ordering::Relaxed);
     }
 
     fn add(&self, kernel: &str, seconds: f64) {
@@ -135,8 +136,8 @@ impl DispatchTimer {
     pub(crate) fn collect(self, gpu: &Gpu, resolved: &wgpu::Buffer) -> GpuResult<()> {
         let words = read_buffer_words(gpu, resolved, "dispatch timestamps")?;
         let period_ns = gpu.queue.get_timestamp_period() as f64;
+        let tick = |q: usize| words[2 * q] as u64 | (words[2 * q + 1] as u64) << 32;
         for (i, kernel) in self.kernels.iter().enumerate() {
-            let tick = |q: usize| words[2 * q] as u64 | (words[2 * q + 1] as u64) << 32;
             let (begin, end) = (tick(2 * i), tick(2 * i + 1));
             gpu.kernel_profile
                 .add(kernel, end.saturating_sub(begin) as f64 * period_ns * 1e-9);

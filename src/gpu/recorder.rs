@@ -198,35 +198,36 @@ impl<'g> Recorder<'g> {
                 entries: &entries,
             });
         if let Some(timer) = &mut self.timer {
-            // A pass of its own between two timestamps.
-            self.pass = None;
+            // A pass of its own between two timestamps (ended after the dispatch).
             let kernel = if spec.family == spec.entry {
                 format!("{} {workgroups:?}", spec.entry)
             } else {
                 format!("{}/{} {workgroups:?}", spec.family, spec.entry)
             };
-            let mut pass = self
+            self.pass = None;
+            let timed = self
                 .encoder
                 .begin_compute_pass(&wgpu::ComputePassDescriptor {
                     label: Some("timed dispatch"),
                     timestamp_writes: Some(timer.next_pass(self.gpu, kernel)),
-                });
-            pass.set_pipeline(&compiled.pipeline);
-            pass.set_bind_group(0, &bind_group, &[]);
-            pass.dispatch_workgroups(workgroups[0], workgroups[1], workgroups[2]);
-        } else {
-            let encoder = &mut self.encoder;
-            let pass = self.pass.get_or_insert_with(|| {
-                encoder
-                    .begin_compute_pass(&wgpu::ComputePassDescriptor {
-                        label: Some("dispatches"),
-                        timestamp_writes: None,
-                    })
-                    .forget_lifetime()
-            });
-            pass.set_pipeline(&compiled.pipeline);
-            pass.set_bind_group(0, &bind_group, &[]);
-            pass.dispatch_workgroups(workgroups[0], workgroups[1], workgroups[2]);
+                })
+                .forget_lifetime();
+            self.pass = Some(timed);
+        }
+        let encoder = &mut self.encoder;
+        let pass = self.pass.get_or_insert_with(|| {
+            encoder
+                .begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some("dispatches"),
+                    timestamp_writes: None,
+                })
+                .forget_lifetime()
+        });
+        pass.set_pipeline(&compiled.pipeline);
+        pass.set_bind_group(0, &bind_group, &[]);
+        pass.dispatch_workgroups(workgroups[0], workgroups[1], workgroups[2]);
+        if self.timer.is_some() {
+            self.pass = None;
         }
         self.dispatches += 1;
         Ok(())
