@@ -38,7 +38,8 @@ pub struct GenerateArgs {
     #[arg(long)]
     pub merge_lora: bool,
     /// Time every dispatch and print device time per kernel (and grid) to stderr; each
-    /// dispatch then runs in its own timed pass, so tokens/s drop.
+    /// dispatch then runs in its own timed pass, so tokens/s drop, and on lavapipe a
+    /// kernel's first call includes compiling it.
     #[arg(long)]
     pub profile: bool,
     #[command(flatten)]

@@ -6,7 +6,9 @@
 //! opens), each dispatch runs in a compute pass of its own between two timestamp writes, and
 //! each submission waits for its timings, so a profiled step is slower than a plain one; the
 //! per-kernel split is what it is for. Needs the adapter's TIMESTAMP_QUERY feature; without it
-//! `set_profiling` refuses with an error that says so.
+//! `set_profiling` refuses with an error that says so. lavapipe compiles a pipeline's machine
+//! code at its first dispatch, inside that dispatch's time: reset the totals after a warm-up
+//! (`kernel_times(true)`), as the llm bench does.
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Mutex;
