@@ -286,6 +286,7 @@ fn texel_tensor_copies_match_host_copies() {
 #[test]
 fn profiling_times_each_dispatch_under_its_kernel_and_grid() {
     use navagent_gpu::gpu::kernels::elementwise::add;
+    // A device of its own: profiling is device-wide and would time the other tests' dispatches.
     let gpu = Gpu::new(&AdapterChoice::default()).unwrap();
     if !gpu.features.contains(wgpu::Features::TIMESTAMP_QUERY) {
         let err = gpu.set_profiling(true).unwrap_err().to_string();
