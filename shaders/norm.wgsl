@@ -141,3 +141,71 @@ fn norm_workgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups
         y[base + j] = o;
     }
 }
+
+// RMSNorm backward with the weight frozen (dx only). With r = 1/sqrt(mean(x^2) + eps),
+// g = w * dy and c = mean(g * x):   dx = r * (g - x * c / (mean(x^2) + eps)).
+// Bindings: x (1), w (2), dy (3, the forward's bias slot), dx (4, the forward's y).
+//   rms_backward_register   – one invocation per row; CPUs.
+//   rms_backward_workgroup  – GPUs: 256 threads per row, tree reduction in workgroup memory.
+@group(0) @binding(3) var<storage, read> dy: array<f32>;
+
+// (r, c / (mean(x^2) + eps)) from s2 = sum(x^2) and sgx = sum(w * dy * x).
+fn rms_backward_stats(s2: f32, sgx: f32) -> vec2<f32> {
+    let inv_d = 1.0 / f32(p.d);
+    let ms_eps = s2 * inv_d + p.eps;
+    return vec2<f32>(inverseSqrt(ms_eps), sgx * inv_d / ms_eps);
+}
+
+@compute @workgroup_size(64, 1, 1)
+fn rms_backward_register(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                         @builtin(local_invocation_id) lid: vec3<u32>) {
+    let row = linear_id(wid, nwg, lid, 64u);
+    if (row >= p.rows) {
+        return;
+    }
+    let base = row * p.d;
+    var s2 = 0.0;
+    var sgx = 0.0;
+    for (var j = 0u; j < p.d; j = j + 1u) {
+        let v = x[base + j];
+        s2 = fma(v, v, s2);
+        sgx = fma(w[j] * dy[base + j], v, sgx);
+    }
+    let st = rms_backward_stats(s2, sgx);
+    for (var j = 0u; j < p.d; j = j + 1u) {
+        y[base + j] = st.x * fma(-x[base + j], st.y, w[j] * dy[base + j]);
+    }
+}
+
+@compute @workgroup_size(256, 1, 1)
+fn rms_backward_workgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                          @builtin(local_invocation_id) lid: vec3<u32>) {
+    // Workgroup-uniform row so every thread reaches the barriers.
+    let row = wid.x + wid.y * nwg.x;
+    if (row >= p.rows) {
+        return;
+    }
+    let t = lid.x;
+    let base = row * p.d;
+    var s2 = 0.0;
+    var sgx = 0.0;
+    for (var j = t; j < p.d; j = j + WG) {
+        let v = x[base + j];
+        s2 = fma(v, v, s2);
+        sgx = fma(w[j] * dy[base + j], v, sgx);
+    }
+    red1[t] = s2;
+    red2[t] = sgx;
+    workgroupBarrier();
+    for (var stride = WG / 2u; stride > 0u; stride = stride / 2u) {
+        if (t < stride) {
+            red1[t] = red1[t] + red1[t + stride];
+            red2[t] = red2[t] + red2[t + stride];
+        }
+        workgroupBarrier();
+    }
+    let st = rms_backward_stats(red1[0], red2[0]);
+    for (var j = t; j < p.d; j = j + WG) {
+        y[base + j] = st.x * fma(-x[base + j], st.y, w[j] * dy[base + j]);
+    }
+}

@@ -3,6 +3,8 @@
 //   mode 0, mean: out[b, c] = sum_r m_br x[b, r, c] / sum_r m_br, zeros when sum_r m_br == 0
 //   mode 1, max:  out[b, c] = max over kept rows of x[b, r, c], zeros when no row is kept
 // One invocation per (batch, column), or per (batch, 4 columns) with vec4 loads.
+// mean_pool_backward: dx[b, r, c] = m_br / sum_r m_br * dy[b, c] (zeros when sum_r m_br == 0),
+// with x bound to dy [batch, d] and out to dx [batch, rows, d]; one invocation per (b, c).
 struct Params {
     batch: u32, rows: u32, d: u32, mode: u32,
     has_mask: u32, mask_f32: u32, _pad0: u32, _pad1: u32,
@@ -91,5 +93,25 @@ fn pool_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
         out4[i] = best;
     } else {
         out4[i] = select(vec4<f32>(0.0), acc / total, total != 0.0);
+    }
+}
+
+@compute @workgroup_size(64, 1, 1)
+fn mean_pool_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                      @builtin(local_invocation_id) lid: vec3<u32>) {
+    let i = linear_id(wid, nwg, lid);
+    if (i >= p.batch * p.d) {
+        return;
+    }
+    let bz = i / p.d;
+    let col = i % p.d;
+    var total = 0.0;
+    for (var r = 0u; r < p.rows; r = r + 1u) {
+        total = total + weight(bz * p.rows + r);
+    }
+    // The forward's sum(m x) / sum(m), summed the same way, so its zero rule carries over.
+    let g = select(0.0, x[i] / total, total != 0.0);
+    for (var r = 0u; r < p.rows; r = r + 1u) {
+        out[(bz * p.rows + r) * p.d + col] = weight(bz * p.rows + r) * g;
     }
 }

@@ -6,6 +6,15 @@
 //   softmax_register       – one invocation per row, two passes (online max+sum, write); CPUs.
 //   softmax_register_vec4  – the same with vec4 loads (cols a multiple of 4).
 //   softmax_workgroup      – GPUs: 256 threads per row, tree reductions in workgroup memory.
+// Softmax cross-entropy at selected rows (x = logits [rows, cols], no scale or mask), one
+// workgroup per row with strided max/sum reductions: for target t and row weight w,
+//   loss[row] = w * ((m - x_t) + log(s)),  d[row, j] = w * (exp(x_j - m) / s - (j == t)),
+// m the row max and s = sum exp(x_j - m). (m - x_t) first: exact for nearby values, so a large
+// common offset of the logits costs nothing. A row of weight 0 writes zeros; a target >= cols
+// (only a device-side target can be) writes a NaN loss, so it is seen, and a zero gradient, so
+// it corrupts nothing.
+//   cross_entropy_register   – 64 threads per row; CPUs (fewer barrier rounds).
+//   cross_entropy_workgroup  – GPUs: 256 threads per row.
 struct Params {
     rows: u32, cols: u32, mask_rows: u32, mask_group: u32,
     has_mask: u32, causal: u32, causal_rows: u32, causal_offset: u32,
@@ -163,5 +172,71 @@ fn softmax_workgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgro
     for (var j = t; j < p.cols; j = j + WG) {
         let l = logit(x[base + j], mbase + j);
         y[base + j] = select(0.0, exp(l - row_m) * inv, j < n && l > MASKED);
+    }
+}
+
+// Cross-entropy bindings: logits x (1), targets (2), d_logits y (3), row_weight (4), loss (5).
+@group(0) @binding(2) var<storage, read> targets: array<u32>;
+@group(0) @binding(4) var<storage, read> row_weight: array<f32>;
+@group(0) @binding(5) var<storage, read_write> loss: array<f32>;
+
+// One row with `wg` threads of the workgroup (wg <= WG, a power of two).
+fn cross_entropy_row(row: u32, t: u32, wg: u32) {
+    let base = row * p.cols;
+    var m = MASKED;
+    var s = 0.0;
+    for (var j = t; j < p.cols; j = j + wg) {
+        let l = x[base + j];
+        let m_new = max(m, l);
+        s = s * exp(m - m_new) + exp(l - m_new);
+        m = m_new;
+    }
+    red_m[t] = m;
+    red_s[t] = s;
+    workgroupBarrier();
+    // Constant bounds keep the barriers in uniform control flow; strides >= wg merge nothing.
+    for (var stride = WG / 2u; stride > 0u; stride = stride / 2u) {
+        if (t < stride && stride < wg) {
+            let m1 = red_m[t];
+            let m2 = red_m[t + stride];
+            let mm = max(m1, m2);
+            red_s[t] = red_s[t] * exp(m1 - mm) + red_s[t + stride] * exp(m2 - mm);
+            red_m[t] = mm;
+        }
+        workgroupBarrier();
+    }
+    let row_m = red_m[0];
+    let row_s = red_s[0];
+    let tgt = targets[row];
+    let w = row_weight[row];
+    let live = tgt < p.cols && w != 0.0;
+    let inv = 1.0 / row_s;
+    for (var j = t; j < p.cols; j = j + wg) {
+        let q = exp(x[base + j] - row_m) * inv - select(0.0, 1.0, j == tgt);
+        y[base + j] = select(0.0, w * q, live);
+    }
+    if (t == 0u) {
+        let x_t = x[base + min(tgt, p.cols - 1u)];
+        let l = select(0.0, w * ((row_m - x_t) + log(row_s)), w != 0.0);
+        var nan_bits = 0x7fc00000u;
+        loss[row] = select(bitcast<f32>(nan_bits), l, tgt < p.cols);
+    }
+}
+
+@compute @workgroup_size(64, 1, 1)
+fn cross_entropy_register(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                          @builtin(local_invocation_id) lid: vec3<u32>) {
+    let row = wid.x + wid.y * nwg.x;
+    if (row < p.rows) {
+        cross_entropy_row(row, lid.x, 64u);
+    }
+}
+
+@compute @workgroup_size(256, 1, 1)
+fn cross_entropy_workgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                           @builtin(local_invocation_id) lid: vec3<u32>) {
+    let row = wid.x + wid.y * nwg.x;
+    if (row < p.rows) {
+        cross_entropy_row(row, lid.x, WG);
     }
 }

@@ -10,3 +10,4 @@ pub mod gpu;
 pub mod model;
 pub mod nav;
 pub mod rng;
+pub mod train;

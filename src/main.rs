@@ -33,6 +33,8 @@ enum Command {
     Generate(cli::generate::GenerateArgs),
     /// Extract the landmark phrases of a split's instructions with the LLM (VELMA format).
     Landmarks(cli::landmarks::LandmarksArgs),
+    /// LoRA-train the decision LLM on teacher-forced gold episodes (leak-free instances only).
+    Train(cli::train::TrainArgs),
 }
 
 fn main() {
@@ -49,6 +51,7 @@ fn main() {
         Command::Recognize(args) => cli::recognize::recognize(&args),
         Command::Generate(args) => cli::generate::generate(&args),
         Command::Landmarks(args) => cli::landmarks::landmarks(&args),
+        Command::Train(args) => cli::train::train(&args),
     };
     if let Err(err) = result {
         eprintln!("error: {err:#}");

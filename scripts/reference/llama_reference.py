@@ -147,7 +147,7 @@ def tiny():
         "architectures": ["LlamaForCausalLM"], "model_type": "llama", "vocab_size": 256,
         "hidden_size": hid, "intermediate_size": inter, "num_hidden_layers": cfg["layers"],
         "num_attention_heads": 4, "num_key_value_heads": 2, "head_dim": 16, "rms_norm_eps": 1e-5,
-        "rope_theta": 10000.0, "max_position_embeddings": 128, "tie_word_embeddings": False,
+        "rope_theta": 10000.0, "max_position_embeddings": 2048, "tie_word_embeddings": False,
         "bos_token_id": 1, "eos_token_id": 2, "torch_dtype": "float16"}, indent=1))
     # Byte-level tokenizer: the 256 byte symbols, no merges.
     b2u = bytes_to_unicode()

@@ -10,6 +10,7 @@
 pub mod choice;
 pub mod landmarks;
 pub mod prompt;
+pub mod teacher_forcing;
 pub mod vision;
 
 use std::collections::HashMap;

@@ -9,3 +9,4 @@ pub mod landmarks;
 pub mod navagent;
 pub mod recognize;
 pub mod run;
+pub mod train;

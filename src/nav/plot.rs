@@ -105,7 +105,7 @@ fn draw_path(
     }
 }
 
-fn line(img: &mut RgbImage, a: (f64, f64), b: (f64, f64), width: i64, c: Rgb<u8>) {
+pub(crate) fn line(img: &mut RgbImage, a: (f64, f64), b: (f64, f64), width: i64, c: Rgb<u8>) {
     let steps = ((b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil() as usize).max(1);
     for s in 0..=steps {
         let t = s as f64 / steps as f64;
@@ -118,7 +118,7 @@ fn line(img: &mut RgbImage, a: (f64, f64), b: (f64, f64), width: i64, c: Rgb<u8>
     }
 }
 
-fn dot(img: &mut RgbImage, p: (f64, f64), width: i64, c: Rgb<u8>) {
+pub(crate) fn dot(img: &mut RgbImage, p: (f64, f64), width: i64, c: Rgb<u8>) {
     let r = width / 2;
     let (x, y) = (p.0.round() as i64, p.1.round() as i64);
     for dy in -r..=r {

@@ -2,6 +2,8 @@
 //! and the comparison every test uses (relative Frobenius error, NaN never passes).
 #![allow(dead_code)]
 
+pub mod grad;
+
 use std::sync::{Arc, OnceLock};
 
 use navagent_gpu::gpu::{AdapterChoice, Gpu, Variant};

@@ -1,5 +1,6 @@
 //! Launcher for shaders/elementwise.wgsl: add, mul (same shape or a broadcast row), scale,
-//! activations and SwiGLU. All f32; each picks the vec4 entry when the sizes allow.
+//! activations and SwiGLU, SwiGLU's backward and the squared-error loss. All f32; each picks
+//! the vec4 entry when the sizes allow.
 use super::{u32_of, Activation, ACTIVATIONS_WGSL};
 use crate::gpu::error::{guard, GpuResult};
 use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor};
@@ -92,6 +93,80 @@ pub fn swiglu_fused(rec: &mut Recorder, gate_up: &Tensor) -> GpuResult<Tensor> {
     let mut shape = gate_up.shape().to_vec();
     *shape.last_mut().unwrap() = d;
     swiglu_rows(rec, gate_up, gate_up, &shape, d, two_d, d)
+}
+
+/// (d_gate, d_up) of [`swiglu`] for the upstream gradient dy: with s = sigmoid(gate),
+/// d_up = dy·gate·s and d_gate = dy·up·s·(1 + gate·(1 − s)). gate, up and dy f32 of one shape;
+/// both results have that shape.
+#[track_caller]
+pub fn swiglu_backward(
+    rec: &mut Recorder,
+    gate: &Tensor,
+    up: &Tensor,
+    dy: &Tensor,
+) -> GpuResult<(Tensor, Tensor)> {
+    check_f32("swiglu_backward", gate)?;
+    for (what, t) in [("up", up), ("dy", dy)] {
+        guard(
+            t.dtype() == DType::F32 && t.shape() == gate.shape(),
+            KERNEL,
+            || format!("swiglu_backward: {what} must be f32 of gate's shape {gate:?}, got {t:?}"),
+        )?;
+    }
+    let gpu = rec.gpu();
+    let d_gate = Tensor::empty(gpu, gate.shape(), DType::F32)?;
+    let d_up = Tensor::empty(gpu, gate.shape(), DType::F32)?;
+    let n = gate.numel();
+    let vec4 = n % 4 == 0;
+    let w = if vec4 { 4 } else { 1 };
+    let params = ElementwiseParams::new(u32_of(n / w, KERNEL, "elements")?);
+    let entry = if vec4 {
+        "swiglu_backward_vec4"
+    } else {
+        "swiglu_backward"
+    };
+    let defines = defines();
+    let mut spec = spec(entry, &defines);
+    // Binding order of the shader: gate, up, d_gate, d_up, dy.
+    spec.bindings = &[
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+        Access::ReadWrite,
+        Access::Read,
+    ];
+    let groups = grid_1d(gpu, params.n.div_ceil(64));
+    rec.dispatch(&spec, &params, &[gate, up, &d_gate, &d_up, dy], groups)?;
+    Ok((d_gate, d_up))
+}
+
+/// The map loss term 0.5·‖a − b‖² (paper) and its gradient d_a = a − b (d_b = −d_a is the
+/// caller's). a and b f32 of one shape; returns (loss f32 [1], d_a f32 of a's shape). The loss
+/// is reduced by one workgroup in a fixed order: deterministic, no atomics; meant for
+/// loss-sized tensors (one workgroup also writes d_a).
+#[track_caller]
+pub fn squared_error(rec: &mut Recorder, a: &Tensor, b: &Tensor) -> GpuResult<(Tensor, Tensor)> {
+    check_f32("squared_error", a)?;
+    guard(
+        b.dtype() == DType::F32 && b.shape() == a.shape(),
+        KERNEL,
+        || format!("squared_error: b must be f32 of a's shape {a:?}, got {b:?}"),
+    )?;
+    let gpu = rec.gpu();
+    let loss = Tensor::empty(gpu, &[1], DType::F32)?;
+    let d_a = Tensor::empty(gpu, a.shape(), DType::F32)?;
+    let params = ElementwiseParams::new(u32_of(a.numel(), KERNEL, "elements")?);
+    let defines = defines();
+    let mut spec = spec("squared_error", &defines);
+    // Binding order of the shader: a, b, d_a, loss.
+    spec.bindings = &[
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+        Access::ReadWrite,
+    ];
+    rec.dispatch(&spec, &params, &[a, b, &d_a, &loss], [1, 1, 1])?;
+    Ok((loss, d_a))
 }
 
 #[track_caller]

@@ -60,7 +60,7 @@ struct GcnParams {
 
 /// (graphs, n) of an adjacency, after checking its tensors.
 #[track_caller]
-fn graph_dims(adj: &Adjacency) -> GpuResult<(usize, usize)> {
+pub(crate) fn graph_dims(adj: &Adjacency) -> GpuResult<(usize, usize)> {
     match *adj {
         Adjacency::Dense(a) => {
             guard(a.dtype() == DType::F32, KERNEL, || {
@@ -103,7 +103,7 @@ fn graph_dims(adj: &Adjacency) -> GpuResult<(usize, usize)> {
 
 /// Checks that node features `h` fit the graph: [n, f] or [g, n, f]; returns f.
 #[track_caller]
-fn check_features(what: &str, h: &Tensor, graphs: usize, n: usize) -> GpuResult<usize> {
+pub(crate) fn check_features(what: &str, h: &Tensor, graphs: usize, n: usize) -> GpuResult<usize> {
     let ok = h.dtype() == DType::F32
         && match h.rank() {
             2 => graphs == 1 && h.dim(0) == n,
@@ -368,7 +368,7 @@ pub fn gcn_layer(
 }
 
 #[track_caller]
-fn check_weight(what: &str, w: &Tensor, f_in: usize, transpose: bool) -> GpuResult<()> {
+pub(crate) fn check_weight(what: &str, w: &Tensor, f_in: usize, transpose: bool) -> GpuResult<()> {
     let k = if transpose { w.dim(-1) } else { w.dim(0) };
     guard(w.rank() == 2 && k == f_in, KERNEL, || {
         format!("{what} {w:?} (transpose_w = {transpose}) must have f_in = {f_in} inputs to match the features, not {k}")

@@ -6,16 +6,21 @@
 //! - outputs are allocated with `Tensor::empty` (NaN-poisoned under test) and returned;
 //! - shape/dtype guards run before anything is recorded and name the caller's location.
 pub mod attention;
+pub mod attention_backward;
+pub mod columns;
 mod attention_wgsl;
 pub mod conv;
 pub mod elementwise;
 pub mod embedding;
 pub mod gcn;
+pub mod gcn_backward;
 pub mod gemv;
 pub mod kv_store;
 pub mod lora;
 pub mod matmul;
+pub mod matmul_backward;
 pub mod norm;
+pub mod optimizer;
 pub mod panorama;
 pub mod pool;
 pub mod qkv_rope;

@@ -1,4 +1,5 @@
-//! Launcher for shaders/norm.wgsl: RMSNorm (LLaMA) and LayerNorm (BERT) over the last dim.
+//! Launcher for shaders/norm.wgsl: RMSNorm (LLaMA) and LayerNorm (BERT) over the last dim,
+//! and RMSNorm's backward (dx only: the weight is frozen in training).
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
 use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor, Variant};
@@ -22,7 +23,27 @@ struct NormParams {
 #[track_caller]
 pub fn rms_norm(rec: &mut Recorder, x: &Tensor, weight: &Tensor, eps: f32) -> GpuResult<Tensor> {
     check(x, weight, "weight")?;
-    record(rec, x, weight, weight, eps, MODE_RMS)
+    record(rec, x, weight, weight, eps, MODE_RMS, false)
+}
+
+/// dx of [`rms_norm`] for the upstream gradient dy, with the weight frozen (no dweight):
+/// dx = r·(w·dy − x·r²·mean(w·dy·x)), r = 1/sqrt(mean(x²) + eps). x and dy f32 [.., d] of one
+/// shape, weight f32 [d]; returns f32 of x's shape.
+#[track_caller]
+pub fn rms_norm_backward(
+    rec: &mut Recorder,
+    x: &Tensor,
+    weight: &Tensor,
+    dy: &Tensor,
+    eps: f32,
+) -> GpuResult<Tensor> {
+    check(x, weight, "weight")?;
+    guard(
+        dy.dtype() == DType::F32 && dy.shape() == x.shape(),
+        KERNEL,
+        || format!("rms_norm_backward: dy must be f32 of x's shape {x:?}, got {dy:?}"),
+    )?;
+    record(rec, x, weight, dy, eps, MODE_RMS, true)
 }
 
 /// y = (x - mean) / sqrt(var + eps) · weight + bias over the last dim (biased variance, as
@@ -37,7 +58,7 @@ pub fn layer_norm(
 ) -> GpuResult<Tensor> {
     check(x, weight, "weight")?;
     check(x, bias, "bias")?;
-    record(rec, x, weight, bias, eps, MODE_LAYER)
+    record(rec, x, weight, bias, eps, MODE_LAYER, false)
 }
 
 #[track_caller]
@@ -52,13 +73,15 @@ fn check(x: &Tensor, v: &Tensor, what: &str) -> GpuResult<()> {
     })
 }
 
+/// `third` is the bias (forward) or dy (backward): binding 3 either way.
 fn record(
     rec: &mut Recorder,
     x: &Tensor,
     weight: &Tensor,
-    bias: &Tensor,
+    third: &Tensor,
     eps: f32,
     mode: u32,
+    backward: bool,
 ) -> GpuResult<Tensor> {
     let d = x.dim(-1);
     let rows = x.numel() / d;
@@ -70,10 +93,12 @@ fn record(
         eps,
         mode,
     };
-    let (entry, rows_per_group) = match gpu.registry.variant(KERNEL) {
-        Variant::Workgroup => ("norm_workgroup", 1),
-        Variant::Register if d % 4 == 0 => ("norm_register_vec4", 64),
-        Variant::Register => ("norm_register", 64),
+    let (entry, rows_per_group) = match (gpu.registry.variant(KERNEL), backward) {
+        (Variant::Workgroup, false) => ("norm_workgroup", 1),
+        (Variant::Workgroup, true) => ("rms_backward_workgroup", 1),
+        (Variant::Register, true) => ("rms_backward_register", 64),
+        (Variant::Register, false) if d % 4 == 0 => ("norm_register_vec4", 64),
+        (Variant::Register, false) => ("norm_register", 64),
     };
     let spec = KernelSpec {
         family: KERNEL,
@@ -83,6 +108,6 @@ fn record(
         bindings: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
     };
     let groups = grid_1d(gpu, rows.div_ceil(rows_per_group) as u32);
-    rec.dispatch(&spec, &params, &[x, weight, bias, &out], groups)?;
+    rec.dispatch(&spec, &params, &[x, weight, third, &out], groups)?;
     Ok(out)
 }

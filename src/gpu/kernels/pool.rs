@@ -5,6 +5,8 @@
 //! is sum(m·x) / sum(m), as sentence-transformers computes it). A batch entry whose mask is all
 //! zero gives zeros for mean and also zeros for max (not -inf, so nothing downstream sees an
 //! infinity). Without a mask every row is kept.
+//!
+//! [`mean_pool_backward`] gives dL/dx from dL/dout (the mask gets no gradient).
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
 use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor};
@@ -39,6 +41,59 @@ pub fn mean_pool(rec: &mut Recorder, x: &Tensor, mask: Option<&Tensor>) -> GpuRe
 pub fn max_pool(rec: &mut Recorder, x: &Tensor, mask: Option<&Tensor>) -> GpuResult<Tensor> {
     check(x, mask)?;
     record(rec, x, mask, MODE_MAX)
+}
+
+/// Backward of [`mean_pool`]: dx[b, r, c] = m_br / Σ_r m_br · d_output[b, c] (zeros where
+/// Σ_r m_br == 0), for d_output f32 [batch, d], the forward's `rows` and `mask` -> f32
+/// [batch, rows, d].
+#[track_caller]
+pub fn mean_pool_backward(
+    rec: &mut Recorder,
+    d_output: &Tensor,
+    rows: usize,
+    mask: Option<&Tensor>,
+) -> GpuResult<Tensor> {
+    guard(
+        d_output.dtype() == DType::F32 && d_output.rank() == 2,
+        KERNEL,
+        || format!("d_output must be f32 [batch, d], got {d_output:?}"),
+    )?;
+    let (batch, d) = (d_output.dim(0), d_output.dim(1));
+    if let Some(mask) = mask {
+        guard(
+            matches!(mask.dtype(), DType::U32 | DType::F32) && mask.shape() == [batch, rows],
+            KERNEL,
+            || {
+                format!(
+                    "mask must be u32 or f32 [{batch}, {rows}] to match d_output {d_output:?} \
+                     and rows = {rows}, got {mask:?}"
+                )
+            },
+        )?;
+    }
+    u32_of(batch * rows * d, KERNEL, "batch*rows*d")?;
+    let gpu = rec.gpu();
+    let out = Tensor::empty(gpu, &[batch, rows, d], DType::F32)?;
+    let params = PoolParams {
+        batch: batch as u32,
+        rows: rows as u32,
+        d: d as u32,
+        mode: MODE_MEAN,
+        has_mask: mask.is_some() as u32,
+        mask_f32: mask.is_some_and(|m| m.dtype() == DType::F32) as u32,
+        _pad: [0; 2],
+    };
+    let spec = KernelSpec {
+        family: KERNEL,
+        source: SOURCE,
+        entry: "mean_pool_backward",
+        defines: Defines::Given(&[]),
+        bindings: &[Access::Read, Access::Read, Access::ReadWrite],
+    };
+    let mask = mask.unwrap_or(d_output);
+    let groups = grid_1d(gpu, (batch * d).div_ceil(64) as u32);
+    rec.dispatch(&spec, &params, &[d_output, mask, &out], groups)?;
+    Ok(out)
 }
 
 #[track_caller]

@@ -1,5 +1,5 @@
 //! Launcher for shaders/rope.wgsl: rotary position embeddings with a position per token, so
-//! batched sequences at different KV-cache offsets share one dispatch.
+//! batched sequences at different KV-cache offsets share one dispatch; and its backward.
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
 use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor};
@@ -57,19 +57,46 @@ pub fn rope(
     positions: &Tensor,
     opts: RopeOptions,
 ) -> GpuResult<Tensor> {
+    record(rec, x, "x", positions, opts, "rope")
+}
+
+/// dx of [`rope`] for the upstream gradient dy, with the same positions and options (layout,
+/// theta, rotary_dim): each pair is rotated by −angle (a rotation's transpose), the dims from
+/// rotary_dim on pass dy through. dy f32 [tokens, heads, head_dim]; returns f32 of dy's shape.
+#[track_caller]
+pub fn rope_backward(
+    rec: &mut Recorder,
+    dy: &Tensor,
+    positions: &Tensor,
+    opts: RopeOptions,
+) -> GpuResult<Tensor> {
+    record(rec, dy, "dy", positions, opts, "rope_backward")
+}
+
+/// Guards and records one rotation of `x` (named `what` in errors) with the entry `entry`.
+#[track_caller]
+fn record(
+    rec: &mut Recorder,
+    x: &Tensor,
+    what: &str,
+    positions: &Tensor,
+    opts: RopeOptions,
+    entry: &'static str,
+) -> GpuResult<Tensor> {
     guard(x.dtype() == DType::F32 && x.rank() == 3, KERNEL, || {
-        format!("x must be f32 [tokens, heads, head_dim], got {x:?}")
+        format!("{what} must be f32 [tokens, heads, head_dim], got {x:?}")
     })?;
     let (tokens, heads, head_dim) = (x.dim(0), x.dim(1), x.dim(2));
     guard(head_dim % 2 == 0, KERNEL, || {
-        format!("head_dim must be even, got {head_dim} in x {x:?}")
+        format!("head_dim must be even, got {head_dim} in {what} {x:?}")
     })?;
     guard(
         positions.dtype() == DType::U32 && positions.numel() == tokens,
         KERNEL,
         || {
             format!(
-                "positions must be u32 [{tokens}] (one per token of x {x:?}), got {positions:?}"
+                "positions must be u32 [{tokens}] (one per token of {what} {x:?}), got \
+                 {positions:?}"
             )
         },
     )?;
@@ -102,7 +129,7 @@ pub fn rope(
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
-        entry: "rope",
+        entry,
         defines: Defines::Given(&[("ROPE_ANGLE", super::ROPE_ANGLE_WGSL.to_string())]),
         bindings: &[Access::Read, Access::Read, Access::ReadWrite],
     };

@@ -12,6 +12,8 @@
 //! `j > qi + causal_offset` (offset = the number of cached KV rows before the first query).
 //! A logit at or below -1e30 (-inf, f32::MIN) counts as masked; a row whose every element is
 //! masked comes out as zeros, never NaN.
+//!
+//! Also softmax cross-entropy for training ([`cross_entropy`]): loss and d_logits in one pass.
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
 use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor, Variant};
@@ -123,4 +125,143 @@ pub fn softmax(rec: &mut Recorder, x: &Tensor, opts: SoftmaxOptions) -> GpuResul
     let groups = grid_1d(gpu, rows.div_ceil(rows_per_group) as u32);
     rec.dispatch(&spec, &params, &[x, mask, &out], groups)?;
     Ok(out)
+}
+
+/// Softmax cross-entropy at selected rows. logits f32 [rows, vocab], targets u32 [rows],
+/// row_weight f32 [rows] (0 = the row carries no loss). Returns
+/// (loss f32 [rows] = w·(logsumexp(row) − row[target]),
+///  d_logits f32 [rows, vocab] = w·(softmax(row) − onehot(target))).
+/// One workgroup per row (any vocab: strided reductions, max-subtracted). Targets on the device
+/// cannot be checked here: a target ≥ vocab gives that row a NaN loss and a zero gradient; use
+/// [`cross_entropy_host_targets`] to have them checked.
+#[track_caller]
+pub fn cross_entropy(
+    rec: &mut Recorder,
+    logits: &Tensor,
+    targets: &Tensor,
+    row_weight: &Tensor,
+) -> GpuResult<(Tensor, Tensor)> {
+    let (rows, vocab) = check_logits(logits)?;
+    guard(
+        targets.dtype() == DType::U32 && targets.rank() == 1 && targets.numel() == rows,
+        KERNEL,
+        || {
+            format!(
+                "cross_entropy: targets must be u32 [{rows}] (one per row of logits {logits:?}), \
+                 got {targets:?}"
+            )
+        },
+    )?;
+    guard(
+        row_weight.dtype() == DType::F32 && row_weight.rank() == 1 && row_weight.numel() == rows,
+        KERNEL,
+        || {
+            format!(
+                "cross_entropy: row_weight must be f32 [{rows}] (one per row of logits \
+                 {logits:?}), got {row_weight:?}"
+            )
+        },
+    )?;
+    let gpu = rec.gpu();
+    let loss = Tensor::empty(gpu, &[rows], DType::F32)?;
+    let d_logits = Tensor::empty(gpu, logits.shape(), DType::F32)?;
+    let params = SoftmaxParams {
+        rows: u32_of(rows, KERNEL, "rows")?,
+        cols: u32_of(vocab, KERNEL, "vocab")?,
+        mask_rows: 1,
+        mask_group: 1,
+        has_mask: 0,
+        causal: 0,
+        causal_rows: 1,
+        causal_offset: 0,
+        scale: 1.0,
+        _pad: [0; 3],
+    };
+    let entry = match gpu.registry.variant(KERNEL) {
+        Variant::Workgroup => "cross_entropy_workgroup",
+        Variant::Register => "cross_entropy_register",
+    };
+    let spec = KernelSpec {
+        family: KERNEL,
+        source: SOURCE,
+        entry,
+        defines: Defines::Given(&[]),
+        // The shader's order: logits, targets, d_logits, row_weight, loss.
+        bindings: &[
+            Access::Read,
+            Access::Read,
+            Access::ReadWrite,
+            Access::Read,
+            Access::ReadWrite,
+        ],
+    };
+    let groups = grid_1d(gpu, params.rows);
+    rec.dispatch(
+        &spec,
+        &params,
+        &[logits, targets, &d_logits, row_weight, &loss],
+        groups,
+    )?;
+    Ok((loss, d_logits))
+}
+
+/// [`cross_entropy`] with targets and row weights from the host: checks that every target is
+/// below vocab and every weight finite (an Err naming the row otherwise), then uploads them.
+#[track_caller]
+pub fn cross_entropy_host_targets(
+    rec: &mut Recorder,
+    logits: &Tensor,
+    targets: &[u32],
+    row_weight: &[f32],
+) -> GpuResult<(Tensor, Tensor)> {
+    let (rows, vocab) = check_logits(logits)?;
+    guard(
+        targets.len() == rows && row_weight.len() == rows,
+        KERNEL,
+        || {
+            format!(
+            "cross_entropy: {} targets and {} row weights for the {rows} rows of logits {logits:?}",
+            targets.len(),
+            row_weight.len()
+        )
+        },
+    )?;
+    if let Some(row) = targets.iter().position(|&t| t as usize >= vocab) {
+        return Err(crate::gpu::error::shape_error(
+            KERNEL,
+            format!(
+                "cross_entropy: target {} of row {row} is not below vocab = {vocab} \
+                 (logits {logits:?})",
+                targets[row]
+            ),
+        ));
+    }
+    if let Some(row) = row_weight.iter().position(|w| !w.is_finite()) {
+        return Err(crate::gpu::error::shape_error(
+            KERNEL,
+            format!(
+                "cross_entropy: row_weight {} of row {row} is not finite",
+                row_weight[row]
+            ),
+        ));
+    }
+    let gpu = rec.gpu();
+    let targets = Tensor::from_u32(gpu, &[rows], targets)?;
+    let row_weight = Tensor::from_f32(gpu, &[rows], row_weight)?;
+    cross_entropy(rec, logits, &targets, &row_weight)
+}
+
+/// (rows, vocab) of f32 logits [rows, vocab].
+#[track_caller]
+fn check_logits(logits: &Tensor) -> GpuResult<(usize, usize)> {
+    guard(
+        logits.dtype() == DType::F32 && logits.rank() == 2 && logits.dim(1) > 0,
+        KERNEL,
+        || {
+            format!(
+                "cross_entropy: logits must be f32 [rows, vocab] with vocab > 0, got {logits:?}"
+            )
+        },
+    )?;
+    Ok((logits.dim(0), logits.dim(1)))
 }

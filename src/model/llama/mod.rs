@@ -18,6 +18,7 @@
 //! never quantized (llama.cpp quantizes them to 8 bits, which moves logits by 0.2-0.5).
 pub mod config;
 pub mod sampling;
+pub mod training;
 pub mod weights;
 
 use std::collections::BTreeMap;
@@ -182,6 +183,15 @@ impl<'a> SeqInput<'a> {
             prefix: None,
         }
     }
+}
+
+/// A step recorded up to some layer: its recorder (not yet submitted), the hidden states, and
+/// where each sequence's new rows start.
+struct RecordedLayers<'g> {
+    rec: Recorder<'g>,
+    x: Tensor,
+    n_rows: Vec<usize>,
+    starts: Vec<usize>,
 }
 
 /// Which rows' logits a forward pass reads back.
@@ -406,13 +416,15 @@ impl Llama {
     /// One step of every sequence of `cache` (`inputs[b]` are sequence b's new tokens, of any
     /// lengths, empty to skip): all dispatches in one Recorder, one submit, one readback of
     /// the logits. Returns per sequence the logits `rows` asks for.
-    pub fn forward(
+    /// Everything of a step up to the output of layer `layers - 1`: the inputs embedded, the
+    /// cache rows written, each layer recorded. None when no sequence has new tokens.
+    fn record_layers(
         &self,
         cache: &mut LlamaCache,
         inputs: &[SeqInput],
-        rows: LogitRows,
         adapter: Option<&str>,
-    ) -> ModelResult<Vec<Vec<f32>>> {
+        layers: usize,
+    ) -> ModelResult<Option<RecordedLayers<'_>>> {
         let c = &self.config;
         let gpu = &*self.gpu;
         let batch = cache.batch();
@@ -444,7 +456,7 @@ impl Llama {
             .collect();
         let total: usize = n_rows.iter().sum();
         if total == 0 {
-            return Ok(vec![Vec::new(); batch]);
+            return Ok(None);
         }
         let h = c.hidden;
         let mut x_host = vec![0.0f32; total * h];
@@ -500,7 +512,7 @@ impl Llama {
         // Per layer: QKV (RMSNorm fused) → RoPE + KV-cache scatter (fused into the QKV
         // projection for the interleaved layout) → attention → O + residual → gate/up/SwiGLU
         // (RMSNorm fused) → down + residual: five or six dispatches and attention's, without LoRA.
-        for (l, layer) in self.layers.iter().enumerate() {
+        for (l, layer) in self.layers.iter().enumerate().take(layers) {
             let ll = lora.map(|v| &v[l]);
             let qkv_lora = ll.and_then(|a| a.qkv.as_ref());
             let rope = QkvRope {
@@ -586,6 +598,51 @@ impl Llama {
             }
         }
         cache.lens = new_lens;
+        Ok(Some(RecordedLayers {
+            rec,
+            x,
+            n_rows,
+            starts,
+        }))
+    }
+
+    /// Hidden states [T, hidden] of one sequence after its first `layers` layers (no adapter),
+    /// through the fused inference path: what a trainer feeds the layers it trains.
+    pub fn hidden_states(&self, input: SeqInput, layers: usize) -> ModelResult<Vec<f32>> {
+        if layers > self.config.n_layers {
+            return Err(ModelError::Invalid(format!(
+                "hidden_states: {layers} layers of a {}-layer model",
+                self.config.n_layers
+            )));
+        }
+        let mut cache = self.new_cache(1, input.tokens.len().max(1))?;
+        let Some(step) = self.record_layers(&mut cache, &[input], None, layers)? else {
+            return Ok(Vec::new());
+        };
+        step.rec.submit();
+        Ok(step.x.read_f32(&self.gpu)?)
+    }
+
+    pub fn forward(
+        &self,
+        cache: &mut LlamaCache,
+        inputs: &[SeqInput],
+        rows: LogitRows,
+        adapter: Option<&str>,
+    ) -> ModelResult<Vec<Vec<f32>>> {
+        let c = &self.config;
+        let gpu = &*self.gpu;
+        let batch = cache.batch();
+        let Some(RecordedLayers {
+            mut rec,
+            x,
+            n_rows,
+            starts,
+        }) = self.record_layers(cache, inputs, adapter, c.n_layers)?
+        else {
+            return Ok(vec![Vec::new(); batch]);
+        };
+        let h = c.hidden;
         // Only the rows whose logits are wanted go through the final norm and LM head.
         let picked: Vec<(usize, usize)> = match rows {
             LogitRows::Last => (0..batch)

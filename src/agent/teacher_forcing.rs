@@ -1,0 +1,120 @@
+//! Teacher forcing: one token sequence per episode laid out exactly as NavAgent's prompt is at
+//! inference (the header, then per step the owed tail of the last action, a newline, the
+//! observation lines and the step number, then the action word), with the gold actions in
+//! place of the model's. Loss sits on the action words' tokens only.
+//!
+//! Text-only, like the default run: the observations are the intersection lines. Every piece
+//! is tokenized on its own, as [`super::NavAgent`] feeds it, so the training sequence and the
+//! inference cache hold the same token ids.
+use crate::model::error::{ModelError, ModelResult};
+use crate::model::tokenizer::TextTokenizer;
+use crate::nav::{gold_action, Action, DatasetName, Episode, Instance, StepRequest, StreetGraph};
+
+use super::prompt;
+
+/// One episode's training sequence.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TeacherSequence {
+    pub tokens: Vec<u32>,
+    /// Row `loss_rows[i]` predicts `targets[i]` (the next token, part of an action word).
+    pub loss_rows: Vec<u32>,
+    pub targets: Vec<u32>,
+    /// The gold actions the agent is taught, in order.
+    pub actions: Vec<Action>,
+    /// Where each step's map placeholder rows start (empty without a map).
+    pub map_slots: Vec<usize>,
+}
+
+/// Builds [`TeacherSequence`]s with the agent's tokenization.
+pub struct TeacherForcing<'t> {
+    tokenizer: &'t TextTokenizer,
+    /// " forward", " left", … as the agent's candidates tokenize.
+    action_tokens: Vec<(Action, Vec<u32>)>,
+    placeholder: u32,
+}
+
+impl<'t> TeacherForcing<'t> {
+    pub fn new(tokenizer: &'t TextTokenizer) -> ModelResult<Self> {
+        let mut me = Self {
+            tokenizer,
+            action_tokens: Vec::new(),
+            placeholder: 0,
+        };
+        me.action_tokens = Action::ALL
+            .iter()
+            .map(|&a| Ok((a, me.piece(&format!(" {}", a.as_str()))?)))
+            .collect::<ModelResult<_>>()?;
+        me.placeholder = me.piece(" ")?.first().copied().unwrap_or(0);
+        Ok(me)
+    }
+
+    fn piece(&self, text: &str) -> ModelResult<Vec<u32>> {
+        Ok(self
+            .tokenizer
+            .inner
+            .encode(text, false)
+            .map_err(|e| ModelError::Tokenizer(e.to_string()))?
+            .get_ids()
+            .to_vec())
+    }
+
+    /// The gold episode of `instance` as the agent would have seen and answered it;
+    /// `map_tokens` placeholder rows per step (0 = no map line).
+    pub fn sequence(
+        &self,
+        graph: &StreetGraph,
+        instance: &Instance,
+        dataset: DatasetName,
+        map_tokens: usize,
+    ) -> ModelResult<TeacherSequence> {
+        let mut seq = TeacherSequence {
+            tokens: self
+                .tokenizer
+                .encode(&prompt::episode_header(&instance.navigation_text, dataset))?,
+            loss_rows: Vec::new(),
+            targets: Vec::new(),
+            actions: Vec::new(),
+            map_slots: Vec::new(),
+        };
+        let mut ep = Episode::start(graph, instance, dataset);
+        let newline = self.piece("\n")?;
+        while ep.wants_action() {
+            let step = ep.agent_steps();
+            let req = StepRequest {
+                episode: 0,
+                instance,
+                dataset,
+                navigator: &ep.nav,
+                topology: None,
+                step,
+            };
+            if step > 0 {
+                seq.tokens.extend_from_slice(&newline);
+            }
+            let lines: Vec<String> = prompt::intersection_line(&req).into_iter().collect();
+            let (before, after) =
+                prompt::step_text(prompt::step_number(step, dataset), &lines, map_tokens > 0);
+            seq.tokens.extend(self.piece(&before)?);
+            if map_tokens > 0 {
+                seq.map_slots.push(seq.tokens.len());
+                seq.tokens
+                    .extend(std::iter::repeat_n(self.placeholder, map_tokens));
+            }
+            seq.tokens.extend(self.piece(&after)?);
+            let action = gold_action(&ep.nav, &instance.route);
+            let (_, word) = self
+                .action_tokens
+                .iter()
+                .find(|(a, _)| *a == action)
+                .expect("every action has tokens");
+            for &tok in word {
+                seq.loss_rows.push(seq.tokens.len() as u32 - 1);
+                seq.targets.push(tok);
+                seq.tokens.push(tok);
+            }
+            seq.actions.push(action);
+            ep.apply(action);
+        }
+        Ok(seq)
+    }
+}

@@ -1,0 +1,263 @@
+//! `navagent-gpu train`: LoRA fine-tuning of the decision LLM on teacher-forced gold episodes
+//! of the leak-free training instances.
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use navagent_gpu::agent::teacher_forcing::TeacherForcing;
+use navagent_gpu::gpu::Gpu;
+use navagent_gpu::model::llama::{Llama, LoadOptions};
+use navagent_gpu::nav::{DatasetName, Scenario};
+use navagent_gpu::train::loss_plot::plot_loss;
+use navagent_gpu::train::{
+    leak_free_instances, parse_targets, save_peft, AdapterSpec, Example, StepLog, TrainOptions,
+    Trainer,
+};
+
+const LOG_HEADER: &str = "step,epoch,loss,lr,grad_norm,tokens,tokens_per_s,elapsed_s";
+
+#[derive(clap::Args)]
+pub struct TrainArgs {
+    /// VELMA-layout datasets folder (e.g. ../shared/data).
+    #[arg(long, env = "NAVAGENT_DATA_DIR")]
+    pub data_dir: PathBuf,
+    #[arg(long, default_value = "map2seq")]
+    pub dataset: DatasetName,
+    #[arg(long, default_value = "seen")]
+    pub scenario: Scenario,
+    /// Comma-separated splits to train on.
+    #[arg(long, default_value = "dev,test")]
+    pub split: String,
+    /// Train on the first N kept instances only (counted after the leakage filter).
+    #[arg(long)]
+    pub limit: Option<usize>,
+    /// Output folder: lora/ (PEFT adapter), log.csv, loss.png, checkpoint/, hidden/.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The LLM (.gguf or Hugging Face folder); default SmolLM2-135M-Instruct Q4_1.
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// LoRA only in the top K layers; the layers below run once per sequence (cached).
+    #[arg(long, default_value_t = 2)]
+    pub train_layers: usize,
+    #[arg(long, default_value_t = 8)]
+    pub rank: usize,
+    #[arg(long, default_value_t = 16.0)]
+    pub alpha: f32,
+    /// Projections that get adapters: q,v (paper and VELMA), any of q,k,v,o,gate,up,down, or all.
+    #[arg(long, default_value = "q,v")]
+    pub targets: String,
+    #[arg(long, default_value_t = 1)]
+    pub epochs: usize,
+    #[arg(long)]
+    pub max_steps: Option<usize>,
+    /// Sequences per optimizer step (gradients accumulated over them).
+    #[arg(long, default_value_t = 4)]
+    pub batch_size: usize,
+    #[arg(long, default_value_t = 2e-4)]
+    pub lr: f32,
+    #[arg(long, default_value_t = 10)]
+    pub warmup: usize,
+    #[arg(long, default_value_t = 0.0)]
+    pub weight_decay: f32,
+    #[arg(long, default_value_t = 1.0)]
+    pub max_grad_norm: f32,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Write a checkpoint every N optimizer steps (and at the end).
+    #[arg(long, default_value_t = 25)]
+    pub checkpoint_every: usize,
+    /// Continue from OUT/checkpoint (same options), e.g. after a kill.
+    #[arg(long)]
+    pub resume: bool,
+    /// Sequences longer than this many tokens are left out (the agent's KV rows per episode).
+    #[arg(long, default_value_t = 1024)]
+    pub max_context: usize,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+    #[command(flatten)]
+    pub adapter: super::info::AdapterArgs,
+}
+
+fn options(args: &TrainArgs, n_layers: usize) -> anyhow::Result<TrainOptions> {
+    let targets = parse_targets(&args.targets).map_err(anyhow::Error::msg)?;
+    anyhow::ensure!(
+        (1..=n_layers).contains(&args.train_layers),
+        "--train-layers {} is not in 1..={n_layers} (the model's layers)",
+        args.train_layers
+    );
+    Ok(TrainOptions {
+        adapter: AdapterSpec {
+            rank: args.rank,
+            alpha: args.alpha,
+            targets,
+            layers: n_layers - args.train_layers..n_layers,
+        },
+        lr: args.lr,
+        min_lr: 0.0,
+        warmup_steps: args.warmup,
+        epochs: args.epochs,
+        max_steps: args.max_steps,
+        batch_size: args.batch_size,
+        weight_decay: args.weight_decay,
+        max_grad_norm: args.max_grad_norm,
+        seed: args.seed,
+    })
+}
+
+pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating the output folder {}", args.out.display()))?;
+    let model_path = match &args.model {
+        Some(p) => p.clone(),
+        None => super::navagent::default_model()?,
+    };
+    let gpu = Gpu::new(&args.adapter.choice())?;
+    let llm = Llama::load(gpu, &model_path, &LoadOptions::default())
+        .with_context(|| format!("loading {}", model_path.display()))?;
+    let opts = options(args, llm.config.n_layers)?;
+    opts.adapter
+        .check(&llm.config)
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+
+    let splits: Vec<String> = args.split.split(',').map(|s| s.trim().to_string()).collect();
+    let set = leak_free_instances(&args.data_dir, args.dataset, args.scenario, &splits)?;
+    eprintln!("{}", set.summary());
+    let tokenizer = llm
+        .tokenizer
+        .as_ref()
+        .context("the model has no tokenizer (a Hugging Face folder needs tokenizer.json)")?;
+    let teacher = TeacherForcing::new(tokenizer)?;
+    let mut examples = Vec::new();
+    let mut too_long = 0;
+    for inst in set.kept.iter().take(args.limit.unwrap_or(usize::MAX)) {
+        let sequence = teacher.sequence(&set.graph, inst, set.name, 0)?;
+        if sequence.tokens.len() > args.max_context {
+            too_long += 1;
+            continue;
+        }
+        examples.push(Example {
+            id: inst.id.clone(),
+            sequence,
+        });
+    }
+    let tokens: usize = examples.iter().map(|e| e.sequence.tokens.len()).sum();
+    eprintln!(
+        "training on {} sequences ({tokens} tokens, {} action tokens); {too_long} longer than --max-context {} left out",
+        examples.len(),
+        examples.iter().map(|e| e.sequence.targets.len()).sum::<usize>(),
+        args.max_context
+    );
+    anyhow::ensure!(!examples.is_empty(), "no training sequences are left");
+
+    let hidden_dir = args.out.join("hidden");
+    std::fs::create_dir_all(&hidden_dir)?;
+    let mut trainer = Trainer::new(&llm, opts, examples.len(), Some(hidden_dir))?;
+    let checkpoint = args.out.join("checkpoint");
+    let log_path = args.out.join("log.csv");
+    let mut losses = Vec::new();
+    if args.resume {
+        trainer
+            .resume(&checkpoint)
+            .with_context(|| format!("resuming from {}", checkpoint.display()))?;
+        losses = kept_log_rows(&log_path, trainer.step)?;
+        eprintln!("resumed at step {}", trainer.step);
+    } else {
+        std::fs::write(&log_path, format!("{LOG_HEADER}\n"))
+            .with_context(|| format!("writing {}", log_path.display()))?;
+    }
+    let mut log = std::fs::OpenOptions::new().append(true).open(&log_path)?;
+    let total = trainer.total_steps();
+    let bar = step_bar(total as u64, args.quiet);
+    let plain_log = !args.quiet && bar.is_hidden();
+    bar.set_position(trainer.step as u64);
+    let t0 = Instant::now();
+    let mut done_tokens = 0usize;
+    while !trainer.finished() {
+        let s: StepLog = trainer.train_step(&examples)?;
+        done_tokens += s.tokens;
+        let elapsed = t0.elapsed().as_secs_f64();
+        let tps = done_tokens as f64 / elapsed.max(1e-9);
+        writeln!(
+            log,
+            "{},{},{:.6},{:.6e},{:.6},{},{:.1},{:.1}",
+            s.step, s.epoch, s.loss, s.lr, s.grad_norm, s.tokens, tps, elapsed
+        )?;
+        log.flush()?;
+        losses.push(s.loss);
+        bar.set_message(format!("loss {:.4}  {tps:.0} tok/s", s.loss));
+        bar.set_position(s.step as u64);
+        if plain_log {
+            // Not a terminal (nohup, CI): one line a step instead of a bar.
+            eprintln!("step {}/{total} loss {:.4} lr {:.2e} {tps:.0} tok/s", s.step, s.loss, s.lr);
+        }
+        if s.step % args.checkpoint_every.max(1) == 0 || trainer.finished() {
+            trainer.save_checkpoint(&checkpoint)?;
+            plot_loss(&losses, &args.out.join("loss.png"))?;
+        }
+    }
+    bar.finish_and_clear();
+    if llm.gpu.is_profiling() {
+        eprintln!("{}", navagent_gpu::gpu::format_kernel_times(&llm.gpu.kernel_times(false)));
+    }
+    let lora_dir = args.out.join("lora");
+    save_peft(
+        &llm.gpu,
+        &llm.config,
+        &trainer.params,
+        &lora_dir,
+        &model_path.display().to_string(),
+    )?;
+    println!(
+        "{} steps; last loss {:.4}; adapter in {}, log in {}",
+        trainer.step,
+        losses.last().copied().unwrap_or(f64::NAN),
+        lora_dir.display(),
+        log_path.display()
+    );
+    Ok(())
+}
+
+/// Steps done, loss, tokens/s and ETA on stderr when it is a terminal.
+fn step_bar(total: u64, quiet: bool) -> indicatif::ProgressBar {
+    use std::io::IsTerminal;
+    let target = if !quiet && std::io::stderr().is_terminal() {
+        indicatif::ProgressDrawTarget::stderr()
+    } else {
+        indicatif::ProgressDrawTarget::hidden()
+    };
+    let bar = indicatif::ProgressBar::with_draw_target(Some(total), target);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} steps {msg} ETA {eta}")
+            .expect("static template"),
+    );
+    bar
+}
+
+/// Rows of an earlier run's log up to `step` (rewritten without the rows after it, which the
+/// resumed run repeats); returns their losses.
+fn kept_log_rows(path: &Path, step: usize) -> anyhow::Result<Vec<f64>> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("reading {} to resume", path.display()))?;
+    let mut kept = vec![LOG_HEADER.to_string()];
+    let mut losses = Vec::new();
+    for line in text.lines().skip(1) {
+        let mut f = line.split(',');
+        let (Some(s), _, Some(l)) = (f.next(), f.next(), f.next()) else {
+            continue;
+        };
+        match (s.parse::<usize>(), l.parse::<f64>()) {
+            (Ok(s), Ok(l)) if s <= step => {
+                kept.push(line.to_string());
+                losses.push(l);
+            }
+            _ => {}
+        }
+    }
+    let tmp = path.with_extension("partial");
+    std::fs::write(&tmp, kept.join("\n") + "\n")?;
+    std::fs::rename(&tmp, path)?;
+    Ok(losses)
+}

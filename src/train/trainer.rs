@@ -1,0 +1,349 @@
+//! The training loop: teacher-forced episodes, LoRA on the top layers of the LLM, AdamW on the
+//! device with clipping by global norm and a warmup + cosine schedule. Everything that decides
+//! the next step (parameters, Adam moments, step, data order) is a function of the seed and the
+//! checkpoint, so a resumed run repeats an uninterrupted one bit for bit on one adapter.
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use crate::agent::teacher_forcing::TeacherSequence;
+use crate::gpu::kernels::optimizer::{adamw_step, fill_zero, sum_of_squares, warmup_cosine_lr, AdamW};
+use crate::gpu::{Recorder, Tensor};
+use crate::model::error::{io_err, ModelError, ModelResult};
+use crate::model::llama::training::{LoraSet, LossTargets};
+use crate::model::llama::Llama;
+use crate::rng::SplitMix64;
+
+use super::adapter::{init_lora, zeros_like, AdapterSpec};
+use super::checkpoint;
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainOptions {
+    pub adapter: AdapterSpec,
+    pub lr: f32,
+    pub min_lr: f32,
+    pub warmup_steps: usize,
+    pub epochs: usize,
+    /// Stop after this many optimizer steps even if epochs remain.
+    pub max_steps: Option<usize>,
+    /// Sequences per optimizer step (their gradients summed: gradient accumulation).
+    pub batch_size: usize,
+    pub weight_decay: f32,
+    pub max_grad_norm: f32,
+    pub seed: u64,
+}
+
+impl Default for TrainOptions {
+    fn default() -> Self {
+        Self {
+            adapter: AdapterSpec {
+                rank: 8,
+                alpha: 16.0,
+                targets: vec![
+                    crate::model::llama::training::Projection::Q,
+                    crate::model::llama::training::Projection::V,
+                ],
+                layers: 0..1,
+            },
+            lr: 2e-4,
+            min_lr: 0.0,
+            warmup_steps: 10,
+            epochs: 1,
+            max_steps: None,
+            batch_size: 4,
+            weight_decay: 0.0,
+            max_grad_norm: 1.0,
+            seed: 0,
+        }
+    }
+}
+
+/// What one optimizer step did.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StepLog {
+    /// 1-based.
+    pub step: usize,
+    pub epoch: usize,
+    /// Mean cross-entropy per action token of the step's sequences.
+    pub loss: f64,
+    pub lr: f32,
+    /// Global gradient norm before clipping.
+    pub grad_norm: f64,
+    /// Tokens through the trained layers this step.
+    pub tokens: usize,
+}
+
+/// One training example: the teacher-forced sequence and its frozen hidden states.
+pub struct Example {
+    pub id: String,
+    pub sequence: TeacherSequence,
+}
+
+pub struct Trainer<'m> {
+    llm: &'m Llama,
+    pub opts: TrainOptions,
+    pub params: LoraSet,
+    grads: LoraSet,
+    pub(super) adam_m: LoraSet,
+    pub(super) adam_v: LoraSet,
+    adamw: AdamW,
+    /// Optimizer steps done.
+    pub step: usize,
+    n_examples: usize,
+    /// Hidden states entering the first trained layer, per example index.
+    hidden: HashMap<usize, Vec<f32>>,
+    hidden_dir: Option<PathBuf>,
+}
+
+/// The example indices of `epoch` in training order (a seeded Fisher-Yates shuffle).
+pub fn epoch_order(seed: u64, epoch: usize, n: usize) -> Vec<usize> {
+    let mut rng = SplitMix64::new(seed ^ (0x9e37_79b9_7f4a_7c15u64.wrapping_mul(epoch as u64 + 1)));
+    let mut order: Vec<usize> = (0..n).collect();
+    for i in (1..n).rev() {
+        order.swap(i, rng.below(i + 1));
+    }
+    order
+}
+
+impl<'m> Trainer<'m> {
+    /// Fresh adapters (B = 0: step 0 is the base model). `hidden_dir` caches the frozen
+    /// layers' output on disk across runs and resumes.
+    pub fn new(
+        llm: &'m Llama,
+        opts: TrainOptions,
+        n_examples: usize,
+        hidden_dir: Option<PathBuf>,
+    ) -> ModelResult<Self> {
+        opts.adapter
+            .check(&llm.config)
+            .map_err(|e| ModelError::Invalid(format!("train: {e}")))?;
+        if n_examples == 0 || opts.batch_size == 0 || opts.epochs == 0 {
+            return Err(ModelError::Invalid(format!(
+                "train: nothing to do ({n_examples} examples, batch size {}, {} epochs)",
+                opts.batch_size, opts.epochs
+            )));
+        }
+        let gpu = &llm.gpu;
+        let params = init_lora(gpu, &llm.config, &opts.adapter, opts.seed)?;
+        let grads = zeros_like(gpu, &params)?;
+        let adam_m = zeros_like(gpu, &params)?;
+        let adam_v = zeros_like(gpu, &params)?;
+        let adamw = AdamW {
+            lr: opts.lr,
+            weight_decay: opts.weight_decay,
+            ..AdamW::default()
+        };
+        Ok(Self {
+            llm,
+            opts,
+            params,
+            grads,
+            adam_m,
+            adam_v,
+            adamw,
+            step: 0,
+            n_examples,
+            hidden: HashMap::new(),
+            hidden_dir,
+        })
+    }
+
+    pub fn llm(&self) -> &'m Llama {
+        self.llm
+    }
+
+    /// Optimizer steps of the whole run.
+    pub fn total_steps(&self) -> usize {
+        let per_epoch = self.n_examples.div_ceil(self.opts.batch_size);
+        let all = per_epoch * self.opts.epochs;
+        self.opts.max_steps.map_or(all, |m| m.min(all))
+    }
+
+    pub fn finished(&self) -> bool {
+        self.step >= self.total_steps()
+    }
+
+    /// The example indices of optimizer step `step` (0-based): `batch_size` consecutive
+    /// entries of the epochs' orders, an epoch's last batch possibly shorter.
+    pub fn batch_of(&self, step: usize) -> (usize, Vec<usize>) {
+        let per_epoch = self.n_examples.div_ceil(self.opts.batch_size);
+        let epoch = step / per_epoch;
+        let start = (step % per_epoch) * self.opts.batch_size;
+        let order = epoch_order(self.opts.seed, epoch, self.n_examples);
+        let end = (start + self.opts.batch_size).min(self.n_examples);
+        (epoch, order[start..end].to_vec())
+    }
+
+    fn first_layer(&self) -> usize {
+        self.opts.adapter.layers.start
+    }
+
+    /// The frozen layers' output for example `index` (computed once, then from memory or disk).
+    fn hidden_of(&mut self, index: usize, ex: &Example) -> ModelResult<&[f32]> {
+        if !self.hidden.contains_key(&index) {
+            let h = self.llm.config.hidden * ex.sequence.tokens.len();
+            let file = self.hidden_dir.as_ref().map(|d| {
+                d.join(format!(
+                    "{}-L{}-{:016x}.f32",
+                    sanitize(&ex.id),
+                    self.first_layer(),
+                    token_digest(&ex.sequence.tokens)
+                ))
+            });
+            let cached = file
+                .as_ref()
+                .and_then(|f| std::fs::read(f).ok())
+                .filter(|b| b.len() == h * 4)
+                .map(|b| bytemuck::pod_collect_to_vec::<u8, f32>(&b));
+            let values = match cached {
+                Some(v) => v,
+                None => {
+                    let v = self
+                        .llm
+                        .frozen_hidden(&ex.sequence.tokens, None, self.first_layer())?;
+                    if let Some(f) = &file {
+                        write_atomically(f, bytemuck::cast_slice(&v))?;
+                    }
+                    v
+                }
+            };
+            self.hidden.insert(index, values);
+        }
+        Ok(&self.hidden[&index])
+    }
+
+    /// One optimizer step over the next batch of `examples` (the whole training set, indexed
+    /// as `batch_of` returns).
+    pub fn train_step(&mut self, examples: &[Example]) -> ModelResult<StepLog> {
+        if examples.len() != self.n_examples {
+            return Err(ModelError::Invalid(format!(
+                "train_step: {} examples for a trainer made for {}",
+                examples.len(),
+                self.n_examples
+            )));
+        }
+        let (epoch, batch) = self.batch_of(self.step);
+        let gpu = &*self.llm.gpu;
+        let mut rec = Recorder::new(gpu);
+        for t in grad_tensors(&self.grads) {
+            fill_zero(&mut rec, t)?;
+        }
+        rec.submit();
+        let n_targets: usize = batch
+            .iter()
+            .map(|&i| examples[i].sequence.targets.len())
+            .sum();
+        let weight = 1.0 / n_targets.max(1) as f32;
+        let mut loss = 0.0;
+        let mut tokens = 0;
+        for &i in &batch {
+            let ex = &examples[i];
+            let input = self.hidden_of(i, ex)?.to_vec();
+            let seq = &ex.sequence;
+            let weights = vec![weight; seq.targets.len()];
+            let out = self.llm.lora_loss_and_grads(
+                &input,
+                self.first_layer(),
+                &self.params,
+                &self.grads,
+                LossTargets {
+                    rows: &seq.loss_rows,
+                    tokens: &seq.targets,
+                    weights: &weights,
+                },
+            )?;
+            loss += out.loss;
+            tokens += seq.tokens.len();
+        }
+        let step = self.step + 1;
+        if !loss.is_finite() {
+            return Err(ModelError::Invalid(format!(
+                "train: the LM loss is {loss} at step {step} (examples {:?}); lower --lr or check the data",
+                batch.iter().map(|&i| &examples[i].id).collect::<Vec<_>>()
+            )));
+        }
+        let total = self.total_steps();
+        // 1-based, so the first step already moves (the schedule is 0 at its step 0).
+        let lr = warmup_cosine_lr(
+            step,
+            self.opts.warmup_steps,
+            total + 1,
+            self.opts.lr,
+            self.opts.min_lr,
+        );
+        let mut rec = Recorder::new(gpu);
+        let grads = grad_tensors(&self.grads);
+        let sumsq = sum_of_squares(&mut rec, &grads)?;
+        let params = grad_tensors(&self.params);
+        let (ms, vs) = (grad_tensors(&self.adam_m), grad_tensors(&self.adam_v));
+        for i in 0..params.len() {
+            adamw_step(
+                &mut rec,
+                params[i],
+                grads[i],
+                ms[i],
+                vs[i],
+                &self.adamw,
+                lr,
+                step as u32,
+                Some((&sumsq, self.opts.max_grad_norm)),
+            )?;
+        }
+        rec.submit();
+        let grad_norm = (sumsq.read_f32(gpu)?[0] as f64).sqrt();
+        if !grad_norm.is_finite() {
+            return Err(ModelError::Invalid(format!(
+                "train: the gradient norm is {grad_norm} at step {step}; lower --lr or check the data"
+            )));
+        }
+        self.step = step;
+        Ok(StepLog {
+            step,
+            epoch,
+            loss,
+            lr,
+            grad_norm,
+            tokens,
+        })
+    }
+
+    /// Write everything the next step depends on to `dir` (replaced whole, via a rename).
+    pub fn save_checkpoint(&self, dir: &Path) -> ModelResult<()> {
+        checkpoint::save(self, dir)
+    }
+
+    /// Continue from a checkpoint written by a run with the same options.
+    pub fn resume(&mut self, dir: &Path) -> ModelResult<()> {
+        checkpoint::load(self, dir)
+    }
+}
+
+/// Every A and B of a set, in key order (the order the optimizer and checkpoints use).
+pub fn grad_tensors(set: &LoraSet) -> Vec<&Tensor> {
+    set.pairs.values().flat_map(|p| [&p.a, &p.b]).collect()
+}
+
+fn sanitize(id: &str) -> String {
+    id.chars()
+        .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
+        .collect()
+}
+
+/// FNV-1a of the token ids: a cached hidden-state file is only reused for the same sequence.
+fn token_digest(tokens: &[u32]) -> u64 {
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    for &t in tokens {
+        for b in t.to_le_bytes() {
+            h ^= b as u64;
+            h = h.wrapping_mul(0x0100_0000_01b3);
+        }
+    }
+    h
+}
+
+/// Write `bytes` to `path` through a temporary name and a rename: a kill leaves the old file
+/// or the new one, never half of one.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> ModelResult<()> {
+    let tmp = path.with_extension("partial");
+    std::fs::write(&tmp, bytes).map_err(io_err(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io_err(path))
+}
