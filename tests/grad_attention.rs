@@ -13,8 +13,25 @@ use navagent_gpu::gpu::{Gpu, Tensor, Variant};
 /// f32 scores and softmax over <= 70 keys, head_dim <= 64, values in [-1, 1): the forward's
 /// out and lse carry ~1e-6 relative error, and ds = p (dp − D) subtracts sums of that size,
 /// which can cost a digit or two on small gradients; the f64 differences are exact to ~1e-10.
-/// Measured errors stay below 1e-5 (see the report printed with --nocapture).
-const TOL_GRAD: f64 = 1e-4;
+/// Measured on lavapipe: at most 5e-7 (printed with --nocapture); 10x headroom for adapters
+/// with other exp and fma rounding.
+const TOL_GRAD: f64 = 5e-6;
+/// A gradient that is exactly zero (one visible key: dq = dk = 0) has no relative error to
+/// take; the GPU's is f32 rounding of p (dp − D) with p = 1 and dp = D, ~1e-7 of |dO|·|v| ~ 1.
+const ZERO_GRAD_ABS: f64 = 1e-5;
+
+/// `assert_close`, or an absolute bound where the reference gradient is zero.
+#[track_caller]
+fn assert_grad(what: &str, got: &[f32], want: &[f64]) {
+    if want.iter().all(|&w| w.abs() < 1e-12) {
+        let worst = got.iter().fold(0.0f64, |m, &g| m.max((g as f64).abs()));
+        eprintln!("{what}: zero gradient, worst |got| {worst:.2e}");
+        assert!(worst <= ZERO_GRAD_ABS, "{what}: want 0, got |{worst:.3e}|");
+        return;
+    }
+    eprintln!("{what}: rel err {:.2e}", rel_frobenius(got, want));
+    assert_close(what, got, want, TOL_GRAD);
+}
 
 #[derive(Clone, Copy, Debug)]
 struct Shape {
@@ -88,14 +105,7 @@ fn options(c: &Case) -> AttentionOptions {
 }
 
 /// (dq, dk, dv) from the GPU: forward with lse, then the backward fed d_out = w.
-fn gpu_grads(
-    gpu: &Gpu,
-    c: &Case,
-    q: &[f32],
-    k: &[f32],
-    v: &[f32],
-    w: &[f32],
-) -> [Vec<f32>; 3] {
+fn gpu_grads(gpu: &Gpu, c: &Case, q: &[f32], k: &[f32], v: &[f32], w: &[f32]) -> [Vec<f32>; 3] {
     let s = &c.shape;
     let tq = Tensor::from_f32(gpu, &s.q_shape(), q).unwrap();
     let tk = Tensor::from_f32(gpu, &s.kv_shape(), k).unwrap();
@@ -121,20 +131,47 @@ fn gpu_grads(
 
 /// Both variants against central differences of L = Σ w · attention_f64(q, k, v).
 fn check_fd(c: &Case, seed: u64) {
+    check_fd_rows(c, seed, None);
+}
+
+/// [`check_fd`] for the elements of some rows only (`rows` = (query rows, key rows) of
+/// sequence 0, every head and dim), where differences of every element would be slow: the
+/// harness's differences of L as a function of just those elements.
+fn check_fd_rows(c: &Case, seed: u64, rows: Option<(&[usize], &[usize])>) {
     let s = &c.shape;
     let q = random(seed, s.q_shape().iter().product());
     let k = random(seed + 1, s.kv_shape().iter().product());
     let v = random(seed + 2, s.kv_shape().iter().product());
     let w = random(seed + 3, q.len());
     let (q64, k64, v64) = (to_f64(&q), to_f64(&k), to_f64(&v));
-    let loss_q = |x: &[f64]| weighted_sum(&attention_f64(c, x, &k64, &v64), &w);
-    let loss_k = |x: &[f64]| weighted_sum(&attention_f64(c, &q64, x, &v64), &w);
-    let loss_v = |x: &[f64]| weighted_sum(&attention_f64(c, &q64, &k64, x), &w);
-    let want = [
-        central_difference(&loss_q, &q64, FD_STEP),
-        central_difference(&loss_k, &k64, FD_STEP),
-        central_difference(&loss_v, &v64, FD_STEP),
-    ];
+    // Flat indices of the chosen rows' elements (all of them without `rows`).
+    let pick = |n: usize, row_len: usize, chosen: Option<&[usize]>| -> Vec<usize> {
+        match chosen {
+            None => (0..n).collect(),
+            Some(r) => r
+                .iter()
+                .flat_map(|&i| i * row_len..(i + 1) * row_len)
+                .collect(),
+        }
+    };
+    let q_idx = pick(q.len(), s.n_heads * s.head_dim, rows.map(|r| r.0));
+    let kv_idx = pick(k.len(), s.n_kv_heads * s.head_dim, rows.map(|r| r.1));
+    // ∂L/∂x at x[idx], x being input `which` (0 q, 1 k, 2 v) of the forward.
+    let fd = |which: usize, idx: &[usize]| -> Vec<f64> {
+        let base = [&q64, &k64, &v64][which];
+        let at: Vec<f64> = idx.iter().map(|&i| base[i]).collect();
+        let loss = |sub: &[f64]| {
+            let mut x = base.clone();
+            for (&i, &val) in idx.iter().zip(sub) {
+                x[i] = val;
+            }
+            let mut inputs = [&q64, &k64, &v64];
+            inputs[which] = &x;
+            weighted_sum(&attention_f64(c, inputs[0], inputs[1], inputs[2]), &w)
+        };
+        central_difference(&loss, &at, FD_STEP)
+    };
+    let want = [fd(0, &q_idx), fd(1, &kv_idx), fd(2, &kv_idx)];
     for variant in VARIANTS {
         let gpu = gpu_with(variant);
         let got = gpu_grads(&gpu, c, &q, &k, &v, &w);
@@ -145,9 +182,14 @@ fn check_fd(c: &Case, seed: u64) {
             c.causal,
             c.scale
         );
-        for ((name, g), want) in ["dq", "dk", "dv"].iter().zip(&got).zip(&want) {
-            eprintln!("{label} {name}: rel err {:.2e}", rel_frobenius(g, want));
-            assert_close(&format!("{label} {name}"), g, want, TOL_GRAD);
+        for (n, name) in ["dq", "dk", "dv"].iter().enumerate() {
+            let idx = if n == 0 { &q_idx } else { &kv_idx };
+            let g: Vec<f32> = idx.iter().map(|&i| got[n][i]).collect();
+            eprintln!(
+                "{label} {name}: rel err {:.2e}",
+                rel_frobenius(&g, &want[n])
+            );
+            assert_close(&format!("{label} {name}"), &g, &want[n], TOL_GRAD);
         }
     }
 }
@@ -186,7 +228,10 @@ fn causal_self_attention_gradients_match_finite_differences() {
     .iter()
     .enumerate()
     {
-        check_fd(&plain(shape(q_len, heads, kv_heads, d, q_len), true), 9100 + 10 * n as u64);
+        check_fd(
+            &plain(shape(q_len, heads, kv_heads, d, q_len), true),
+            9100 + 10 * n as u64,
+        );
     }
 }
 
@@ -209,6 +254,23 @@ fn gqa_gradients_match_finite_differences() {
     }
 }
 
+/// Past one 64-row block with head_dim 32 and 64 (the register variant's shared loads) and
+/// GQA: differences of the rows at the block edges, every head and dim.
+#[test]
+fn long_causal_gradients_at_block_edges_match_finite_differences() {
+    let rows: &[usize] = &[0, 63, 64, 69];
+    check_fd_rows(
+        &plain(shape(70, 2, 1, 32, 70), true),
+        9500,
+        Some((rows, rows)),
+    );
+    check_fd_rows(
+        &plain(shape(66, 3, 1, 64, 66), true),
+        9510,
+        Some((&[1, 65], &[0, 64])),
+    );
+}
+
 /// Cross-attention (3 queries over 17 keys, no mask) in a batch of 2, and with a given scale.
 #[test]
 fn cross_attention_gradients_match_finite_differences() {
@@ -225,13 +287,16 @@ fn cross_attention_gradients_match_finite_differences() {
 }
 
 /// Batches with seq (kv_len, q_offset): queries past a cached prefix, padded keys beyond
-/// kv_len (zero gradients), and a sequence that sees no key at all (zero everywhere).
+/// kv_len (zero gradients), and a sequence that sees no key at all (zero everywhere); head_dim
+/// 32 takes the register variant's subgroup-shared loads where the adapter has them.
 #[test]
 fn seq_offsets_and_padding_gradients_match_finite_differences() {
-    for (n, (seq, causal)) in [
-        (vec![(9, 5), (6, 2)], true),
-        (vec![(3, 0), (9, 0)], false),
-        (vec![(0, 0), (7, 3)], true),
+    for (n, (seq, causal, d)) in [
+        (vec![(9, 5), (6, 2)], true, 8),
+        (vec![(3, 0), (9, 0)], false, 8),
+        (vec![(0, 0), (7, 3)], true, 8),
+        (vec![(9, 5), (0, 0)], true, 32),
+        (vec![(3, 0), (9, 0)], false, 32),
     ]
     .into_iter()
     .enumerate()
@@ -239,7 +304,7 @@ fn seq_offsets_and_padding_gradients_match_finite_differences() {
         let c = Case {
             shape: Shape {
                 batch: 2,
-                ..shape(4, 4, 2, 8, 9)
+                ..shape(4, 4, 2, d, 9)
             },
             seq: Some(seq),
             causal,
@@ -281,8 +346,7 @@ fn attention_backward_matches_numpy_fixture_and_is_deterministic() {
             let label = format!("fixture {} [{}]", case["name"], variant.name());
             for (name, g) in ["dq", "dk", "dv"].iter().zip(&got) {
                 let want = json_f64(&case, name);
-                eprintln!("{label} {name}: rel err {:.2e}", rel_frobenius(g, &want));
-                assert_close(&format!("{label} {name}"), g, &want, TOL_GRAD);
+                assert_grad(&format!("{label} {name}"), g, &want);
             }
             let again = gpu_grads(&gpu, &c, &q, &k, &v, &w);
             assert!(got == again, "{label}: a second run differs");
@@ -304,7 +368,8 @@ fn attention_backward_rejects_a_wrong_lse_shape_naming_it() {
         .unwrap_err()
         .to_string();
     assert!(
-        err.contains("lse must be f32 [batch, q_len, n_heads] = [1, 3, 4]") && err.contains("[1, 4, 3]"),
+        err.contains("lse must be f32 [batch, q_len, n_heads] = [1, 3, 4]")
+            && err.contains("[1, 4, 3]"),
         "{err}"
     );
     assert!(err.contains("grad_attention.rs"), "{err}");
@@ -313,31 +378,4 @@ fn attention_backward_rejects_a_wrong_lse_shape_naming_it() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("d_out must be"), "{err}");
-}
-
-#[test]
-#[ignore]
-fn tmp_timing() {
-    let only: Option<usize> = std::env::var("L").ok().map(|x| x.parse().unwrap());
-    for variant in [Variant::Register] {
-    let gpu = gpu_with(variant);
-    gpu.set_profiling(true).unwrap();
-    for &l in &[256usize, 512] {
-        if only.is_some_and(|o| o != l) { continue; }
-        let c = plain(shape(l, 9, 3, 64, l), true);
-        let s = &c.shape;
-        let q = random(1, s.q_shape().iter().product());
-        let k = random(2, s.kv_shape().iter().product());
-        let tq = Tensor::from_f32(&gpu, &s.q_shape(), &q).unwrap();
-        let tk = Tensor::from_f32(&gpu, &s.kv_shape(), &k).unwrap();
-        let opts = options(&c);
-        for _ in 0..2 {
-            gpu.kernel_times(true);
-            let (out, lse) = gpu.record(|rec| attention_with_lse(rec, &tq, &tk, &tk, None, opts)).unwrap();
-            let _ = gpu.record(|rec| attention_backward(rec, &tq, &tk, &tk, &out, &lse, &tq, None, opts)).unwrap();
-            gpu.wait_idle().unwrap();
-        }
-        eprintln!("L {l}\n{}", navagent_gpu::gpu::format_kernel_times(&gpu.kernel_times(true)));
-    }
-    }
 }

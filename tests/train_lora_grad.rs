@@ -9,7 +9,7 @@ use std::path::PathBuf;
 use common::{assert_close, fixture_cases, gpu_with, json_f32, json_f64, json_usize};
 use navagent_gpu::gpu::{Tensor, Variant};
 use navagent_gpu::model::llama::training::{LoraPair, LoraSet, LossTargets, Projection};
-use navagent_gpu::model::llama::{LoadOptions, Llama};
+use navagent_gpu::model::llama::{Llama, LoadOptions};
 
 /// f32 arithmetic through two layers, softmax over 256 logits and the adapters' products
 /// against float64 differences (whose own error is ~1e-9 here): seen ~1e-5 relative.
@@ -25,8 +25,16 @@ fn check_case(m: &Llama, case: &serde_json::Value, label: &str) {
     let gpu = &m.gpu;
     let rank = case["rank"].as_u64().unwrap() as usize;
     let alpha = case["alpha"].as_f64().unwrap() as f32;
-    let mut lora = LoraSet { rank, alpha, pairs: BTreeMap::new() };
-    let mut grads = LoraSet { rank, alpha, pairs: BTreeMap::new() };
+    let mut lora = LoraSet {
+        rank,
+        alpha,
+        pairs: BTreeMap::new(),
+    };
+    let mut grads = LoraSet {
+        rank,
+        alpha,
+        pairs: BTreeMap::new(),
+    };
     let mut want = Vec::new();
     for ad in case["adapters"].as_array().unwrap() {
         let layer = ad["layer"].as_u64().unwrap() as usize;
@@ -44,9 +52,15 @@ fn check_case(m: &Llama, case: &serde_json::Value, label: &str) {
         grads.pairs.insert((layer, p), zero);
         want.push(((layer, p), json_f64(ad, "grad_a"), json_f64(ad, "grad_b")));
     }
-    let tokens: Vec<u32> = json_usize(case, "tokens").iter().map(|&t| t as u32).collect();
+    let tokens: Vec<u32> = json_usize(case, "tokens")
+        .iter()
+        .map(|&t| t as u32)
+        .collect();
     let rows: Vec<u32> = json_usize(case, "rows").iter().map(|&t| t as u32).collect();
-    let targets: Vec<u32> = json_usize(case, "targets").iter().map(|&t| t as u32).collect();
+    let targets: Vec<u32> = json_usize(case, "targets")
+        .iter()
+        .map(|&t| t as u32)
+        .collect();
     let weights = json_f32(case, "weights");
     let first = case["first_layer"].as_u64().unwrap() as usize;
     let input = m.frozen_hidden(&tokens, None, first).unwrap();
@@ -56,7 +70,11 @@ fn check_case(m: &Llama, case: &serde_json::Value, label: &str) {
             first,
             &lora,
             &grads,
-            LossTargets { rows: &rows, tokens: &targets, weights: &weights },
+            LossTargets {
+                rows: &rows,
+                tokens: &targets,
+                weights: &weights,
+            },
         )
         .unwrap();
     let want_loss = case["loss"].as_f64().unwrap();
@@ -68,8 +86,18 @@ fn check_case(m: &Llama, case: &serde_json::Value, label: &str) {
     for (key, ga, gb) in want {
         let g = &grads.pairs[&key];
         let what = format!("{label} layer {} {}", key.0, key.1.peft_name());
-        assert_close(&format!("{what} dA"), &g.a.read_f32(gpu).unwrap(), &ga, TOL_GRAD);
-        assert_close(&format!("{what} dB"), &g.b.read_f32(gpu).unwrap(), &gb, TOL_GRAD);
+        assert_close(
+            &format!("{what} dA"),
+            &g.a.read_f32(gpu).unwrap(),
+            &ga,
+            TOL_GRAD,
+        );
+        assert_close(
+            &format!("{what} dB"),
+            &g.b.read_f32(gpu).unwrap(),
+            &gb,
+            TOL_GRAD,
+        );
     }
 }
 

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use navagent_gpu::agent::teacher_forcing::TeacherForcing;
 use navagent_gpu::gpu::Variant;
 use navagent_gpu::model::llama::training::Projection;
-use navagent_gpu::model::llama::{LoadOptions, Llama, LogitRows, SeqInput};
+use navagent_gpu::model::llama::{Llama, LoadOptions, LogitRows, SeqInput};
 use navagent_gpu::nav::sample::map2seq_sample;
 use navagent_gpu::nav::{
     run_episodes, Dataset, DatasetName, GoldAgent, Instance, Scenario, SchedulerConfig, StreetGraph,
@@ -125,7 +125,10 @@ fn loss_falls_repeats_for_a_seed_and_resumes_bit_identically() {
         None,
     )
     .unwrap();
-    let err = other.resume(&dir.join("checkpoint")).unwrap_err().to_string();
+    let err = other
+        .resume(&dir.join("checkpoint"))
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("other options"), "{err}");
 }
 
@@ -138,7 +141,12 @@ fn step_zero_is_the_base_model_and_bad_specs_are_refused() {
     let seq = &ex[0].sequence;
     let mut cache = m.new_cache(1, seq.tokens.len()).unwrap();
     let logits = m
-        .forward(&mut cache, &[SeqInput::tokens(&seq.tokens)], LogitRows::All, None)
+        .forward(
+            &mut cache,
+            &[SeqInput::tokens(&seq.tokens)],
+            LogitRows::All,
+            None,
+        )
         .unwrap()
         .remove(0);
     let v = m.config.vocab;
@@ -156,17 +164,56 @@ fn step_zero_is_the_base_model_and_bad_specs_are_refused() {
         })
         .sum::<f64>()
         / seq.targets.len() as f64;
-    let mut t = Trainer::new(&m, TrainOptions { batch_size: 1, ..options() }, 1, None).unwrap();
+    let mut t = Trainer::new(
+        &m,
+        TrainOptions {
+            batch_size: 1,
+            ..options()
+        },
+        1,
+        None,
+    )
+    .unwrap();
     let got = t.train_step(&ex).unwrap().loss;
-    assert!((got - want).abs() < 1e-4 * want, "step-0 loss {got}, base model {want}");
+    assert!(
+        (got - want).abs() < 1e-4 * want,
+        "step-0 loss {got}, base model {want}"
+    );
 
     for (spec, needle) in [
-        (AdapterSpec { rank: 0, ..options().adapter }, "rank 0"),
-        (AdapterSpec { rank: 100, ..options().adapter }, "rank 100"),
-        (AdapterSpec { layers: 1..3, ..options().adapter }, "layers"),
-        (AdapterSpec { targets: vec![], ..options().adapter }, "target"),
+        (
+            AdapterSpec {
+                rank: 0,
+                ..options().adapter
+            },
+            "rank 0",
+        ),
+        (
+            AdapterSpec {
+                rank: 100,
+                ..options().adapter
+            },
+            "rank 100",
+        ),
+        (
+            AdapterSpec {
+                layers: 1..3,
+                ..options().adapter
+            },
+            "layers",
+        ),
+        (
+            AdapterSpec {
+                targets: vec![],
+                ..options().adapter
+            },
+            "target",
+        ),
     ] {
-        let opts = TrainOptions { adapter: spec, ..options() };
+        let opts = TrainOptions {
+            adapter: spec,
+            ..options()
+        };
         let err = Trainer::new(&m, opts, 1, None).err().unwrap().to_string();
         assert!(err.contains(needle), "{err}");
     }
@@ -193,18 +240,36 @@ fn teacher_sequence_is_the_agent_prompt_with_gold_actions() {
     )
     .unwrap();
     let gold = &summary.results[0];
-    assert_eq!(seq.actions, gold.actions, "teacher actions differ from the gold agent's");
+    assert_eq!(
+        seq.actions, gold.actions,
+        "teacher actions differ from the gold agent's"
+    );
     // The text: header, "1. forward" (Map2seq's automatic step), then numbered steps whose
     // last line is the action word the loss sits on.
     let text = tok.decode(&seq.tokens).unwrap();
-    assert!(text.starts_with("Navigate to the described target location!"), "{text}");
+    assert!(
+        text.starts_with("Navigate to the described target location!"),
+        "{text}"
+    );
     assert!(text.contains(inst.navigation_text.trim()));
     assert!(text.contains("\n1. forward\n2."), "{text}");
-    let taught: String = seq.targets.iter().map(|&t| tok.decode(&[t]).unwrap()).collect();
-    let words: String = seq.actions.iter().map(|a| format!(" {}", a.as_str())).collect();
+    let taught: String = seq
+        .targets
+        .iter()
+        .map(|&t| tok.decode(&[t]).unwrap())
+        .collect();
+    let words: String = seq
+        .actions
+        .iter()
+        .map(|a| format!(" {}", a.as_str()))
+        .collect();
     assert_eq!(taught, words);
     for (&r, &t) in seq.loss_rows.iter().zip(&seq.targets) {
-        assert_eq!(seq.tokens[r as usize + 1], t, "loss row {r} does not predict the next token");
+        assert_eq!(
+            seq.tokens[r as usize + 1],
+            t,
+            "loss row {r} does not predict the next token"
+        );
     }
 }
 
@@ -215,31 +280,63 @@ fn leak_free_selection_on_the_public_splits() {
         return;
     }
     let splits = ["dev".to_string(), "test".to_string()];
-    let set = leak_free_instances(Path::new(REAL), DatasetName::Map2seq, Scenario::Seen, &splits)
-        .unwrap();
-    let unseen_dev = Dataset::load(Path::new(REAL), DatasetName::Map2seq, Scenario::Unseen, "dev")
-        .unwrap();
+    let set = leak_free_instances(
+        Path::new(REAL),
+        DatasetName::Map2seq,
+        Scenario::Seen,
+        &splits,
+    )
+    .unwrap();
+    let unseen_dev = Dataset::load(
+        Path::new(REAL),
+        DatasetName::Map2seq,
+        Scenario::Unseen,
+        "dev",
+    )
+    .unwrap();
     let unseen_ids: std::collections::HashSet<&str> =
         unseen_dev.instances.iter().map(|i| i.id.as_str()).collect();
     // Independently of the filter: how many seen instances the unseen dev split shares.
     let mut shared = 0;
     let mut touching = 0;
     for split in &splits {
-        let ds = Dataset::load(Path::new(REAL), DatasetName::Map2seq, Scenario::Seen, split).unwrap();
-        shared += ds.instances.iter().filter(|i| unseen_ids.contains(i.id.as_str())).count();
-        touching += ds.instances.iter().filter(|i| touches_unseen(&ds.graph, i)).count();
+        let ds =
+            Dataset::load(Path::new(REAL), DatasetName::Map2seq, Scenario::Seen, split).unwrap();
+        shared += ds
+            .instances
+            .iter()
+            .filter(|i| unseen_ids.contains(i.id.as_str()))
+            .count();
+        touching += ds
+            .instances
+            .iter()
+            .filter(|i| touches_unseen(&ds.graph, i))
+            .count();
     }
     assert_eq!((set.read, shared, touching), (1600, 168, 428));
-    assert_eq!(set.kept.len(), 1600 - 428 - set.dropped_in_unseen_split - set.dropped_duplicate);
+    assert_eq!(
+        set.kept.len(),
+        1600 - 428 - set.dropped_in_unseen_split - set.dropped_duplicate
+    );
     for inst in &set.kept {
-        assert!(!touches_unseen(&set.graph, inst), "{} touches the unseen area", inst.id);
-        assert!(!unseen_ids.contains(inst.id.as_str()), "{} is in unseen dev", inst.id);
+        assert!(
+            !touches_unseen(&set.graph, inst),
+            "{} touches the unseen area",
+            inst.id
+        );
+        assert!(
+            !unseen_ids.contains(inst.id.as_str()),
+            "{} is in unseen dev",
+            inst.id
+        );
     }
     assert!(set.summary().contains("kept"));
 }
 
 fn touches_unseen(g: &StreetGraph, inst: &Instance) -> bool {
-    inst.route.iter().any(|&p| g.panorama(p).partition == "unseen")
+    inst.route
+        .iter()
+        .any(|&p| g.panorama(p).partition == "unseen")
 }
 
 fn tempdir(tag: &str) -> PathBuf {

@@ -5,10 +5,15 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
+use std::sync::Arc;
+
 use navagent_gpu::agent::teacher_forcing::TeacherForcing;
+use navagent_gpu::agent::{NavAgent, NavAgentConfig};
 use navagent_gpu::gpu::Gpu;
 use navagent_gpu::model::llama::{Llama, LoadOptions};
-use navagent_gpu::nav::{DatasetName, Scenario};
+use navagent_gpu::nav::{
+    run_episodes, AggregateMetrics, Dataset, DatasetName, Scenario, SchedulerConfig,
+};
 use navagent_gpu::train::loss_plot::plot_loss;
 use navagent_gpu::train::{
     leak_free_instances, parse_targets, save_peft, AdapterSpec, Example, StepLog, TrainOptions,
@@ -74,11 +79,121 @@ pub struct TrainArgs {
     /// Sequences longer than this many tokens are left out (the agent's KV rows per episode).
     #[arg(long, default_value_t = 1024)]
     pub max_context: usize,
+    /// Validation: TC/SPD/KPA of the agent with the adapter so far on the first N instances of
+    /// the validation split (0 = no validation); the best adapter is kept in OUT/best_lora.
+    #[arg(long, default_value_t = 0)]
+    pub val_limit: usize,
+    /// Validate every K optimizer steps (and at the end).
+    #[arg(long, default_value_t = 50)]
+    pub val_every: usize,
+    #[arg(long, default_value = "map2seq")]
+    pub val_dataset: DatasetName,
+    #[arg(long, default_value = "unseen")]
+    pub val_scenario: Scenario,
+    #[arg(long, default_value = "dev")]
+    pub val_split: String,
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
     #[command(flatten)]
     pub adapter: super::info::AdapterArgs,
+}
+
+/// The validation slice and where its results go.
+struct Validation {
+    dataset: Dataset,
+    log: std::fs::File,
+    best: Option<(f64, f64)>,
+}
+
+impl Validation {
+    fn open(args: &TrainArgs) -> anyhow::Result<Option<Validation>> {
+        if args.val_limit == 0 {
+            return Ok(None);
+        }
+        let mut dataset = Dataset::load(
+            &args.data_dir,
+            args.val_dataset,
+            args.val_scenario,
+            &args.val_split,
+        )
+        .with_context(|| format!("loading the validation split {}", args.val_split))?;
+        dataset.truncate(args.val_limit);
+        let path = args.out.join("val.csv");
+        let fresh = !(args.resume && path.exists());
+        let mut log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .with_context(|| format!("opening {}", path.display()))?;
+        let mut best = None;
+        if fresh {
+            log.set_len(0)?;
+            writeln!(log, "step,episodes,tc,spd,kpa")?;
+        } else {
+            // The best of the validations before the kill, so best_lora is only replaced by a
+            // better adapter.
+            for line in std::fs::read_to_string(&path)?.lines().skip(1) {
+                let f: Vec<f64> = line.split(',').filter_map(|v| v.parse().ok()).collect();
+                if let [_, _, tc, spd, _] = f[..] {
+                    if best.is_none_or(|(btc, bspd)| tc > btc || (tc == btc && spd < bspd)) {
+                        best = Some((tc, spd));
+                    }
+                }
+            }
+        }
+        Ok(Some(Validation { dataset, log, best }))
+    }
+
+    /// Runs the agent with the adapter in `lora` (loaded as `run --lora` loads it) and keeps it
+    /// as OUT/best_lora when its TC is the best so far (ties: the lower SPD).
+    fn run(
+        &mut self,
+        gpu: &Arc<Gpu>,
+        model: &Path,
+        lora: &Path,
+        step: usize,
+        out: &Path,
+    ) -> anyhow::Result<AggregateMetrics> {
+        let opts = LoadOptions {
+            adapters: vec![("val".into(), lora.to_path_buf())],
+            merge_lora: false,
+        };
+        let llm = Llama::load(gpu.clone(), model, &opts)?;
+        let config = NavAgentConfig {
+            adapter: Some("val".into()),
+            ..NavAgentConfig::default()
+        };
+        let batch = config.batch_capacity;
+        let mut agent = NavAgent::new(&llm, config)?;
+        let sched = SchedulerConfig {
+            batch_size: batch,
+            progress: false,
+        };
+        let m = run_episodes(&self.dataset, &mut agent, &sched)?.aggregate;
+        writeln!(
+            self.log,
+            "{step},{},{:.2},{:.3},{:.2}",
+            m.episodes, m.tc, m.spd, m.kpa
+        )?;
+        self.log.flush()?;
+        let better = match self.best {
+            None => true,
+            Some((tc, spd)) => m.tc > tc || (m.tc == tc && m.spd < spd),
+        };
+        if better {
+            self.best = Some((m.tc, m.spd));
+            let best = out.join("best_lora");
+            if best.exists() {
+                std::fs::remove_dir_all(&best)?;
+            }
+            std::fs::create_dir_all(&best)?;
+            for f in ["adapter_config.json", "adapter_model.safetensors"] {
+                std::fs::copy(lora.join(f), best.join(f))?;
+            }
+        }
+        Ok(m)
+    }
 }
 
 fn options(args: &TrainArgs, n_layers: usize) -> anyhow::Result<TrainOptions> {
@@ -122,7 +237,11 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         .check(&llm.config)
         .map_err(|e| anyhow::anyhow!("{e}"))?;
 
-    let splits: Vec<String> = args.split.split(',').map(|s| s.trim().to_string()).collect();
+    let splits: Vec<String> = args
+        .split
+        .split(',')
+        .map(|s| s.trim().to_string())
+        .collect();
     let set = leak_free_instances(&args.data_dir, args.dataset, args.scenario, &splits)?;
     eprintln!("{}", set.summary());
     let tokenizer = llm
@@ -169,6 +288,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
             .with_context(|| format!("writing {}", log_path.display()))?;
     }
     let mut log = std::fs::OpenOptions::new().append(true).open(&log_path)?;
+    let mut validation = Validation::open(args)?;
     let total = trainer.total_steps();
     let bar = step_bar(total as u64, args.quiet);
     let plain_log = !args.quiet && bar.is_hidden();
@@ -191,16 +311,45 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         bar.set_position(s.step as u64);
         if plain_log {
             // Not a terminal (nohup, CI): one line a step instead of a bar.
-            eprintln!("step {}/{total} loss {:.4} lr {:.2e} {tps:.0} tok/s", s.step, s.loss, s.lr);
+            eprintln!(
+                "step {}/{total} loss {:.4} lr {:.2e} {tps:.0} tok/s",
+                s.step, s.loss, s.lr
+            );
         }
         if s.step % args.checkpoint_every.max(1) == 0 || trainer.finished() {
             trainer.save_checkpoint(&checkpoint)?;
             plot_loss(&losses, &args.out.join("loss.png"))?;
         }
+        if let Some(v) = validation.as_mut() {
+            if s.step % args.val_every.max(1) == 0 || trainer.finished() {
+                let dir = args.out.join("val_lora");
+                save_peft(
+                    &llm.gpu,
+                    &llm.config,
+                    &trainer.params,
+                    &dir,
+                    &model_path.display().to_string(),
+                )?;
+                let m = v.run(&llm.gpu, &model_path, &dir, s.step, &args.out)?;
+                bar.println(format!(
+                    "step {}: validation on {} episodes TC {:.1} SPD {:.2} KPA {:.1}",
+                    s.step, m.episodes, m.tc, m.spd, m.kpa
+                ));
+                if plain_log {
+                    eprintln!(
+                        "step {}: validation TC {:.1} SPD {:.2} KPA {:.1}",
+                        s.step, m.tc, m.spd, m.kpa
+                    );
+                }
+            }
+        }
     }
     bar.finish_and_clear();
     if llm.gpu.is_profiling() {
-        eprintln!("{}", navagent_gpu::gpu::format_kernel_times(&llm.gpu.kernel_times(false)));
+        eprintln!(
+            "{}",
+            navagent_gpu::gpu::format_kernel_times(&llm.gpu.kernel_times(false))
+        );
     }
     let lora_dir = args.out.join("lora");
     save_peft(

@@ -10,10 +10,10 @@ use std::collections::{BTreeMap, HashMap};
 use std::ops::Range;
 use std::path::Path;
 
-use crate::gpu::kernels::rope::RopeLayout;
 use crate::gpu::{Gpu, Tensor};
 use crate::model::error::{io_err, ModelResult};
 use crate::model::llama::training::{LoraPair, LoraSet, Projection};
+use crate::model::llama::weights::{lora_rows_permuted, reorder_lora_rows};
 use crate::model::llama::LlamaConfig;
 use crate::model::named_weights;
 use crate::rng::SplitMix64;
@@ -82,7 +82,12 @@ pub fn parse_targets(text: &str) -> Result<Vec<Projection>, String> {
 }
 
 /// Fresh adapters: A ~ U(−1/√in, 1/√in) from `seed`, B = 0.
-pub fn init_lora(gpu: &Gpu, c: &LlamaConfig, spec: &AdapterSpec, seed: u64) -> ModelResult<LoraSet> {
+pub fn init_lora(
+    gpu: &Gpu,
+    c: &LlamaConfig,
+    spec: &AdapterSpec,
+    seed: u64,
+) -> ModelResult<LoraSet> {
     let mut rng = SplitMix64::new(seed);
     let mut pairs = BTreeMap::new();
     for l in spec.layers.clone() {
@@ -137,28 +142,6 @@ pub fn peft_key(layer: usize, p: Projection, which: &str) -> String {
     )
 }
 
-/// For a GGUF-ordered q/k projection: the Hugging Face row of each engine row.
-fn hf_row(engine_row: usize, head_dim: usize) -> usize {
-    let (h, r) = (engine_row / head_dim, engine_row % head_dim);
-    h * head_dim + (r % 2) * (head_dim / 2) + r / 2
-}
-
-/// Whether B's rows of `p` are stored permuted on the engine (q and k of a GGUF model).
-fn rows_permuted(c: &LlamaConfig, p: Projection) -> bool {
-    c.rope_layout == RopeLayout::Interleaved && matches!(p, Projection::Q | Projection::K)
-}
-
-/// B [out, r] rows moved from engine order to Hugging Face order (`to_hf`) or back.
-fn reorder_rows(b: &[f32], r: usize, head_dim: usize, to_hf: bool) -> Vec<f32> {
-    let mut out = vec![0.0; b.len()];
-    for e in 0..b.len() / r {
-        let h = hf_row(e, head_dim);
-        let (src, dst) = if to_hf { (e, h) } else { (h, e) };
-        out[dst * r..(dst + 1) * r].copy_from_slice(&b[src * r..(src + 1) * r]);
-    }
-    out
-}
-
 /// Write `set` as a PEFT adapter folder `dir` (replaced whole: written beside it, then renamed).
 pub fn save_peft(
     gpu: &Gpu,
@@ -175,8 +158,8 @@ pub fn save_peft(
     let mut tensors = BTreeMap::new();
     let mut targets: Vec<&str> = Vec::new();
     for (&(l, p), pair) in &set.pairs {
-        let b = if rows_permuted(c, p) {
-            let host = reorder_rows(&pair.b.read_f32(gpu)?, set.rank, c.head_dim, true);
+        let b = if lora_rows_permuted(c, p.peft_name()) {
+            let host = reorder_lora_rows(&pair.b.read_f32(gpu)?, set.rank, c.head_dim, true);
             Tensor::from_f32(gpu, pair.b.shape(), &host)?
         } else {
             pair.b.clone()
@@ -221,34 +204,9 @@ pub fn save_peft(
     std::fs::rename(&tmp, dir).map_err(io_err(dir))
 }
 
-/// Host values of a saved adapter in the engine's row order, by (layer, projection): the
-/// inverse of [`save_peft`]'s reordering, for loaders and checks.
-pub fn engine_order_b(c: &LlamaConfig, p: Projection, b_hf: &[f32], rank: usize) -> Vec<f32> {
-    if rows_permuted(c, p) {
-        reorder_rows(b_hf, rank, c.head_dim, false)
-    } else {
-        b_hf.to_vec()
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn gguf_row_order_round_trips_and_matches_llama_cpp_permute() {
-        // llama.cpp: w.reshape(n_head, 2, hd/2, ..).swapaxes(1, 2): engine row (h, 2i + j)
-        // holds HF row (h, j·hd/2 + i).
-        let hd = 8;
-        assert_eq!(hf_row(0, hd), 0);
-        assert_eq!(hf_row(1, hd), 4);
-        assert_eq!(hf_row(2, hd), 1);
-        assert_eq!(hf_row(9, hd), 12);
-        let b: Vec<f32> = (0..16 * 2).map(|v| v as f32).collect();
-        let there = reorder_rows(&b, 2, hd, true);
-        assert_ne!(there, b);
-        assert_eq!(reorder_rows(&there, 2, hd, false), b);
-    }
 
     #[test]
     fn targets_parse_short_and_peft_names() {

@@ -68,8 +68,7 @@ pub(super) fn load(t: &mut Trainer, dir: &Path) -> ModelResult<()> {
         format: "checkpoint state",
         message,
     };
-    let state: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+    let state: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
     let step = state["step"]
         .as_u64()
         .ok_or_else(|| bad("no step".into()))? as usize;

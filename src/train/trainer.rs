@@ -6,7 +6,9 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use crate::agent::teacher_forcing::TeacherSequence;
-use crate::gpu::kernels::optimizer::{adamw_step, fill_zero, sum_of_squares, warmup_cosine_lr, AdamW};
+use crate::gpu::kernels::optimizer::{
+    adamw_step, fill_zero, sum_of_squares, warmup_cosine_lr, AdamW,
+};
 use crate::gpu::{Recorder, Tensor};
 use crate::model::error::{io_err, ModelError, ModelResult};
 use crate::model::llama::training::{LoraSet, LossTargets};
@@ -197,9 +199,9 @@ impl<'m> Trainer<'m> {
             let values = match cached {
                 Some(v) => v,
                 None => {
-                    let v = self
-                        .llm
-                        .frozen_hidden(&ex.sequence.tokens, None, self.first_layer())?;
+                    let v =
+                        self.llm
+                            .frozen_hidden(&ex.sequence.tokens, None, self.first_layer())?;
                     if let Some(f) = &file {
                         write_atomically(f, bytemuck::cast_slice(&v))?;
                     }

@@ -69,7 +69,10 @@ pub fn attention_backward(
     })?;
     let (kv_cap, n_kv_heads) = (k.dim(1), k.dim(2));
     guard(k.dim(0) == batch, KERNEL, || {
-        format!("q {q:?} has batch {batch} but k {k:?} has batch {}", k.dim(0))
+        format!(
+            "q {q:?} has batch {batch} but k {k:?} has batch {}",
+            k.dim(0)
+        )
     })?;
     guard(k.dim(3) == head_dim && head_dim > 0, KERNEL, || {
         format!(
@@ -81,21 +84,33 @@ pub fn attention_backward(
         format!("n_heads = {n_heads} (q {q:?}) must be a multiple of n_kv_heads = {n_kv_heads} (k {k:?})")
     })?;
     for (name, t) in [("out", out), ("d_out", d_out)] {
-        guard(t.dtype() == DType::F32 && t.shape() == q.shape(), KERNEL, || {
-            format!("{name} must be f32 of q's shape {:?}, got {t:?}", q.shape())
-        })?;
+        guard(
+            t.dtype() == DType::F32 && t.shape() == q.shape(),
+            KERNEL,
+            || format!("{name} must be f32 of q's shape {:?}, got {t:?}", q.shape()),
+        )?;
     }
     let lse_shape = [batch, q_len, n_heads];
-    guard(lse.dtype() == DType::F32 && lse.shape() == lse_shape, KERNEL, || {
-        format!("lse must be f32 [batch, q_len, n_heads] = {lse_shape:?} (attention_with_lse's), got {lse:?}")
-    })?;
+    guard(
+        lse.dtype() == DType::F32 && lse.shape() == lse_shape,
+        KERNEL,
+        || {
+            format!("lse must be f32 [batch, q_len, n_heads] = {lse_shape:?} (attention_with_lse's), got {lse:?}")
+        },
+    )?;
     if let Some(s) = seq {
-        guard(s.dtype() == DType::U32 && s.shape() == [batch, 2], KERNEL, || {
-            format!("seq must be u32 [batch = {batch}, 2] (kv_len, q_offset), got {s:?}")
-        })?;
+        guard(
+            s.dtype() == DType::U32 && s.shape() == [batch, 2],
+            KERNEL,
+            || format!("seq must be u32 [batch = {batch}, 2] (kv_len, q_offset), got {s:?}"),
+        )?;
     }
     let rows = u32_of(batch * q_len * n_heads, KERNEL, "batch*q_len*n_heads")?;
-    let kv_rows = u32_of(batch * kv_cap * n_kv_heads, KERNEL, "batch*kv_len*n_kv_heads")?;
+    let kv_rows = u32_of(
+        batch * kv_cap * n_kv_heads,
+        KERNEL,
+        "batch*kv_len*n_kv_heads",
+    )?;
     u32_of(rows as usize * head_dim, KERNEL, "q elements")?;
     u32_of(kv_rows as usize * head_dim, KERNEL, "k elements")?;
     let gpu = rec.gpu();
@@ -167,7 +182,11 @@ pub fn attention_backward(
             "attention_backward_dq_register",
             "attention_backward_dkv_register",
             u32_of(batch * n_heads * q_len.div_ceil(BLOCK), KERNEL, "dq blocks")?,
-            u32_of(batch * n_kv_heads * kv_cap.div_ceil(BLOCK), KERNEL, "dk blocks")?,
+            u32_of(
+                batch * n_kv_heads * kv_cap.div_ceil(BLOCK),
+                KERNEL,
+                "dk blocks",
+            )?,
         ),
         Variant::Workgroup => (
             "attention_backward_dq_workgroup",
@@ -215,9 +234,8 @@ fn register_code(head_dim: usize, share: bool) -> Vec<(&'static str, String)> {
         let mut text = String::new();
         for t in 0..per * share as usize {
             for (name, load) in names {
-                text += &format!(
-                    "let {name}l{t} = {load}({base}, lane * {per}u + {t}u);\n        "
-                );
+                text +=
+                    &format!("let {name}l{t} = {load}({base}, lane * {per}u + {t}u);\n        ");
             }
         }
         text
@@ -282,8 +300,12 @@ fn register_code(head_dim: usize, share: bool) -> Vec<(&'static str, String)> {
 /// scalar loads) and `store_{dq,dk,dv}4(base, c, x)` writing the dims below head_dim.
 fn io_fns(head_dim: usize) -> String {
     let mut text = String::new();
-    for (name, array, binding) in [("q", "q", 3), ("k", "k", 4), ("v", "v", 5), ("do", "d_out", 1)]
-    {
+    for (name, array, binding) in [
+        ("q", "q", 3),
+        ("k", "k", 4),
+        ("v", "v", 5),
+        ("do", "d_out", 1),
+    ] {
         let body = if head_dim.is_multiple_of(4) {
             text += &format!(
                 "@group(0) @binding({binding}) var<storage, read> {array}4: array<vec4<f32>>;\n"

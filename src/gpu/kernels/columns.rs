@@ -41,9 +41,11 @@ struct ColumnsParams {
 
 #[track_caller]
 fn check(matrix: &Tensor, view: ColumnView) -> GpuResult<(usize, usize)> {
-    guard(matrix.dtype() == DType::F32 && matrix.rank() == 2, KERNEL, || {
-        format!("the matrix must be f32 [rows, cols], got {matrix:?}")
-    })?;
+    guard(
+        matrix.dtype() == DType::F32 && matrix.rank() == 2,
+        KERNEL,
+        || format!("the matrix must be f32 [rows, cols], got {matrix:?}"),
+    )?;
     let cols = matrix.dim(1);
     let last = view.first + view.step * view.width.saturating_sub(1);
     guard(

@@ -310,16 +310,10 @@ impl LinearKernel {
             }
             DType::F16 if self.dense_vec4 => (
                 format!("let h{u} = w4[(({ou}) * p.n + c0) >> 3u];\n"),
-                ["x, h{u}.y", "z, h{u}.w"]
-                    .iter()
-                    .map(|pair| {
-                        let (lo, hi) = pair.split_once(", ").unwrap();
-                        format!(
-                            "vec4<f32>(unpack2x16float(h{u}.{lo}), unpack2x16float({}))",
-                            hi.replace("{u}", &u.to_string())
-                        )
-                    })
-                    .collect(),
+                vec![
+                    format!("vec4<f32>(unpack2x16float(h{u}.x), unpack2x16float(h{u}.y))"),
+                    format!("vec4<f32>(unpack2x16float(h{u}.z), unpack2x16float(h{u}.w))"),
+                ],
             ),
             // The high half clamps to the row's last vec4 (its products are dropped).
             _ if self.dense_vec4 => (

@@ -334,7 +334,12 @@ impl Llama {
         let v = adapt(rec, Projection::V, &hn, v)?;
         let ro = self.rope_opts();
         let q = rope(rec, &q.reshape(&[t, c.n_heads, c.head_dim])?, positions, ro)?;
-        let k = rope(rec, &k.reshape(&[t, c.n_kv_heads, c.head_dim])?, positions, ro)?;
+        let k = rope(
+            rec,
+            &k.reshape(&[t, c.n_kv_heads, c.head_dim])?,
+            positions,
+            ro,
+        )?;
         let q = q.reshape(&[1, t, c.n_heads, c.head_dim])?;
         let k = k.reshape(&[1, t, c.n_kv_heads, c.head_dim])?;
         let v = v.reshape(&[1, t, c.n_kv_heads, c.head_dim])?;
@@ -437,9 +442,23 @@ impl Llama {
         )?;
         let positions = positions(self, t)?;
         let ro = self.rope_opts();
-        let dq = rope_backward(rec, &dq.reshape(&[t, c.n_heads, c.head_dim])?, &positions, ro)?;
-        let dk = rope_backward(rec, &dk.reshape(&[t, c.n_kv_heads, c.head_dim])?, &positions, ro)?;
-        let (dq, dk, dv) = (dq.reshape(&[t, qd])?, dk.reshape(&[t, kvd])?, dv.reshape(&[t, kvd])?);
+        let dq = rope_backward(
+            rec,
+            &dq.reshape(&[t, c.n_heads, c.head_dim])?,
+            &positions,
+            ro,
+        )?;
+        let dk = rope_backward(
+            rec,
+            &dk.reshape(&[t, c.n_kv_heads, c.head_dim])?,
+            &positions,
+            ro,
+        )?;
+        let (dq, dk, dv) = (
+            dq.reshape(&[t, qd])?,
+            dk.reshape(&[t, kvd])?,
+            dv.reshape(&[t, kvd])?,
+        );
         let d_qkv = Tensor::empty(rec.gpu(), &[t, qd + 2 * kvd], DType::F32)?;
         scatter_columns(rec, &dq, &d_qkv, ColumnView::range(0, qd))?;
         scatter_columns(rec, &dk, &d_qkv, ColumnView::range(qd, kvd))?;

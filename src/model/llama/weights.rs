@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use super::config::LlamaConfig;
 use crate::gpu::kernels::qmatmul::interleave_rows;
+use crate::gpu::kernels::rope::RopeLayout;
 use crate::gpu::{Gpu, Tensor};
 use crate::model::error::{io_err, ModelError, ModelResult};
 use crate::model::loaders::gguf::{dequantize_ggml, GgmlType, GgufFile};
@@ -221,6 +222,28 @@ pub fn module_shape(c: &LlamaConfig, module: &str) -> [usize; 2] {
     }
 }
 
+/// For a GGUF-ordered q/k projection: the Hugging Face row of each engine row.
+pub fn hf_row(engine_row: usize, head_dim: usize) -> usize {
+    let (h, r) = (engine_row / head_dim, engine_row % head_dim);
+    h * head_dim + (r % 2) * (head_dim / 2) + r / 2
+}
+
+/// Whether B's rows of `module` are stored permuted on the engine (q and k of a GGUF model).
+pub fn lora_rows_permuted(c: &LlamaConfig, module: &str) -> bool {
+    c.rope_layout == RopeLayout::Interleaved && matches!(module, "q_proj" | "k_proj")
+}
+
+/// B [out, r] rows moved from engine order to Hugging Face order (`to_hf`) or back.
+pub fn reorder_lora_rows(b: &[f32], r: usize, head_dim: usize, to_hf: bool) -> Vec<f32> {
+    let mut out = vec![0.0; b.len()];
+    for e in 0..b.len() / r {
+        let h = hf_row(e, head_dim);
+        let (src, dst) = if to_hf { (e, h) } else { (h, e) };
+        out[dst * r..(dst + 1) * r].copy_from_slice(&b[src * r..(src + 1) * r]);
+    }
+    out
+}
+
 /// A PEFT LoRA adapter on the host: `A [r, in]`, `B [out, r]` per (layer, module).
 pub struct LoraAdapterFile {
     pub r: usize,
@@ -277,7 +300,13 @@ impl LoraAdapterFile {
                 let [out, inp] = module_shape(c, m);
                 let a = st.get_shaped(&format!("{base}.lora_A.weight"), &[r, inp])?;
                 let b = st.get_shaped(&format!("{base}.lora_B.weight"), &[out, r])?;
-                weights.insert((layer, m.clone()), (a.data.clone(), b.data.clone()));
+                // PEFT files are in the Hugging Face row order; a GGUF model's q/k are not.
+                let b = if lora_rows_permuted(c, m) {
+                    reorder_lora_rows(&b.data, r, c.head_dim, false)
+                } else {
+                    b.data.clone()
+                };
+                weights.insert((layer, m.clone()), (a.data.clone(), b));
             }
         }
         Ok(LoraAdapterFile {
@@ -376,4 +405,24 @@ pub(crate) fn merge_into(
         alpha,
         true,
     );
+}
+
+#[cfg(test)]
+mod lora_row_order_tests {
+    use super::*;
+
+    #[test]
+    fn gguf_row_order_round_trips_and_matches_llama_cpp_permute() {
+        // llama.cpp's converter: w.reshape(n_head, 2, hd/2, ..).swapaxes(1, 2), so engine row
+        // (h, 2i + j) holds HF row (h, j·hd/2 + i).
+        let hd = 8;
+        assert_eq!(hf_row(0, hd), 0);
+        assert_eq!(hf_row(1, hd), 4);
+        assert_eq!(hf_row(2, hd), 1);
+        assert_eq!(hf_row(9, hd), 12);
+        let b: Vec<f32> = (0..16 * 2).map(|v| v as f32).collect();
+        let there = reorder_lora_rows(&b, 2, hd, true);
+        assert_ne!(there, b);
+        assert_eq!(reorder_lora_rows(&there, 2, hd, false), b);
+    }
 }
