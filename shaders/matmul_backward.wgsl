@@ -226,7 +226,7 @@ fn reduce_splits(
         return;
     }
     var s = 0.0;
-    if (p.accumulate != 0u) {
+    if (false) {
         s = sum_out[i];
     }
     for (var z = 0u; z < p.splits; z = z + 1u) {

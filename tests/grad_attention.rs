@@ -185,11 +185,7 @@ fn check_fd_rows(c: &Case, seed: u64, rows: Option<(&[usize], &[usize])>) {
         for (n, name) in ["dq", "dk", "dv"].iter().enumerate() {
             let idx = if n == 0 { &q_idx } else { &kv_idx };
             let g: Vec<f32> = idx.iter().map(|&i| got[n][i]).collect();
-            eprintln!(
-                "{label} {name}: rel err {:.2e}",
-                rel_frobenius(&g, &want[n])
-            );
-            assert_close(&format!("{label} {name}"), &g, &want[n], TOL_GRAD);
+            assert_grad(&format!("{label} {name}"), &g, &want[n]);
         }
     }
 }

@@ -99,8 +99,15 @@ fn upload(gpu: &Gpu, shape: &[usize], v: &[f32]) -> Tensor {
     Tensor::from_f32(gpu, shape, v).unwrap()
 }
 
+/// `t` read back is within TOL of `want`.
+#[track_caller]
+fn check(gpu: &Gpu, what: &str, t: &Tensor, want: &[f64]) {
+    assert_close(what, &t.read_f32(gpu).unwrap(), want, TOL);
+}
+
 /// op(A)·op(B) (+ C0) for all four transpose combinations, f32 and f16 B, with shapes that
-/// leave partial register and workgroup tiles and reductions long enough to be split.
+/// leave partial register and workgroup tiles, take the skinny (m ≤ 16) paths, and have
+/// reductions long enough to be split (k 130, 200, 300).
 #[test]
 fn products_match_f64_for_every_transpose_and_accumulate() {
     let shapes = [
@@ -108,7 +115,8 @@ fn products_match_f64_for_every_transpose_and_accumulate() {
         (3, 130, 17),
         (17, 70, 33),
         (65, 9, 70),
-        (5, 300, 66),
+        (5, 300, 64),
+        (33, 200, 20),
     ];
     for variant in VARIANTS {
         let gpu = gpu_with(variant);
@@ -143,7 +151,7 @@ fn products_match_f64_for_every_transpose_and_accumulate() {
                         .record(|rec| matmul_product(rec, &at, &bt, opts, None))
                         .unwrap();
                     assert_eq!(got.shape(), [m, n], "{what}");
-                    assert_close(&what, &got.read_f32(&gpu).unwrap(), &exact, TOL);
+                    check(&gpu, &what, &got, &exact);
                     let ct = upload(&gpu, &[m, n], &c0);
                     let back = gpu
                         .record(|rec| matmul_product(rec, &at, &bt, opts, Some(&ct)))
@@ -151,12 +159,7 @@ fn products_match_f64_for_every_transpose_and_accumulate() {
                     let want: Vec<f64> =
                         exact.iter().zip(&c0).map(|(e, &c)| e + c as f64).collect();
                     // The target itself holds the sum; the returned handle is the same tensor.
-                    assert_close(
-                        &format!("{what} += C0"),
-                        &ct.read_f32(&gpu).unwrap(),
-                        &want,
-                        TOL,
-                    );
+                    check(&gpu, &format!("{what} += C0"), &ct, &want);
                     assert_eq!(back.read_f32(&gpu).unwrap(), ct.read_f32(&gpu).unwrap());
                 }
             }
@@ -211,28 +214,23 @@ fn linear_layer_gradients_match_central_differences() {
                     Ok((dx, dw, acc))
                 })
                 .unwrap();
-            assert_close(
-                &format!("{what} dX"),
-                &dx.read_f32(&gpu).unwrap(),
-                &want_dx,
-                TOL,
+            check(&gpu, &format!("{what} dX"), &dx, &want_dx);
+            check(&gpu, &format!("{what} dW"), &dw, &want_dw);
+            check(
+                &gpu,
+                &format!("{what} dW accumulated"),
+                &dw_sum,
+                &want_dw_sum,
             );
-            assert_close(
-                &format!("{what} dW"),
-                &dw.read_f32(&gpu).unwrap(),
-                &want_dw,
-                TOL,
-            );
-            let got = dw_sum.read_f32(&gpu).unwrap();
-            assert_close(&format!("{what} dW accumulated"), &got, &want_dw_sum, TOL);
         }
     }
 }
 
 /// dX = dY·W through a frozen weight of every dtype qmatmul takes against central differences
 /// of y = x·Wᵀ with the host-dequantized W; rows 1, 3, 17 (partial row groups), out 5, 70, 130
-/// (within and past one 64-row tile of the quant plane, with and without a split reduction),
-/// in 300 for the dense dtypes (not a multiple of the 8 columns an invocation owns), and the
+/// and 68, 132 (multiples of 4: dY and scales read four at a time), within and past the
+/// 64-row tiles of the quant plane, with and without a split reduction; dense in 37 (read
+/// element by element), 300 (16-byte reads, a partial 8-column group) and 64, 96; the
 /// accumulate path on the 17-row case.
 #[test]
 fn linear_input_grad_matches_central_differences_for_every_dtype() {
@@ -245,9 +243,21 @@ fn linear_input_grad_matches_central_differences_for_every_dtype() {
     ];
     for (ti, ty) in dtypes.into_iter().enumerate() {
         let shapes = if ty.is_quantized() {
-            [(1, 64, 5), (3, 96, 130), (17, 64, 70)]
+            [
+                (1, 64, 5),
+                (3, 96, 132),
+                (17, 64, 70),
+                (2, 32, 68),
+                (3, 96, 130),
+            ]
         } else {
-            [(1, 64, 5), (3, 300, 130), (17, 96, 70)]
+            [
+                (1, 37, 5),
+                (3, 300, 132),
+                (17, 96, 70),
+                (2, 64, 68),
+                (3, 300, 130),
+            ]
         };
         for (ci, &(rows, n_in, n_out)) in shapes.iter().enumerate() {
             let seed = 5000 + 100 * ti as u64 + 10 * ci as u64;
@@ -308,24 +318,11 @@ fn lm_head_input_grad_at_full_size() {
         for rows in [1, 16] {
             let g = random(78 + rows as u64, rows * n_out);
             let gt = upload(&gpu, &[rows, n_out], &g);
-            let dh = gpu.record(|rec| linear_input_grad(rec, &gt, &et, None)).unwrap();
+            let start = std::time::Instant::now();
+            let dh = gpu
+                .record(|rec| linear_input_grad(rec, &gt, &et, None))
+                .unwrap();
             let got = dh.read_f32(&gpu).unwrap();
-            for _ in 0..3 {
-            let start = std::time::Instant::now();
-            let dh2 = gpu.record(|rec| linear_input_grad(rec, &gt, &et, None)).unwrap();
-            let _ = dh2.read_f32(&gpu).unwrap();
-            eprintln!("warm {:?}", start.elapsed());
-            }
-            let h = upload(&gpu, &[rows, n_in], &random(5, rows * n_in));
-            let f = gpu.record(|rec| navagent_gpu::gpu::kernels::qmatmul::qmatmul(rec, &h, &et, Default::default())).unwrap();
-            let _ = f.read_f32(&gpu).unwrap();
-            for _ in 0..3 {
-            let start2 = std::time::Instant::now();
-            let f = gpu.record(|rec| navagent_gpu::gpu::kernels::qmatmul::qmatmul(rec, &h, &et, Default::default())).unwrap();
-            let _ = f.read_f32(&gpu).unwrap();
-            eprintln!("forward warm {:?}", start2.elapsed());
-            }
-            let start = std::time::Instant::now();
             eprintln!(
                 "{variant:?} rows {rows}: dH of the LM head in {:?}",
                 start.elapsed()
@@ -379,12 +376,7 @@ fn backward_matches_numpy_fixture() {
                 .record(|rec| matmul_product(rec, &at, &bt, opts, acc))
                 .unwrap();
             let what = format!("{variant:?} fixture {}", c["name"]);
-            assert_close(
-                &what,
-                &got.read_f32(&gpu).unwrap(),
-                &common::json_f64(&c, "out"),
-                TOL,
-            );
+            check(&gpu, &what, &got, &common::json_f64(&c, "out"));
         }
         for c in common::fixture_cases(file, "linear_grad") {
             let (rows, n_in, n_out) = (field(&c, "rows"), field(&c, "in"), field(&c, "out"));
@@ -404,20 +396,13 @@ fn backward_matches_numpy_fixture() {
                 .unwrap();
             let what = format!("{variant:?} fixture {}", c["name"]);
             let want_dx = common::json_f64(&c, "dx");
-            assert_close(
-                &format!("{what} dX"),
-                &dx.read_f32(&gpu).unwrap(),
-                &want_dx,
-                TOL,
-            );
-            let got = dx_linear.read_f32(&gpu).unwrap();
-            assert_close(&format!("{what} dX (linear)"), &got, &want_dx, TOL);
-            let want_dw = common::json_f64(&c, "dw");
-            assert_close(
+            check(&gpu, &format!("{what} dX"), &dx, &want_dx);
+            check(&gpu, &format!("{what} dX (linear)"), &dx_linear, &want_dx);
+            check(
+                &gpu,
                 &format!("{what} dW"),
-                &dw.read_f32(&gpu).unwrap(),
-                &want_dw,
-                TOL,
+                &dw,
+                &common::json_f64(&c, "dw"),
             );
         }
         for c in common::fixture_cases(file, "linear_input_grad") {
@@ -444,12 +429,7 @@ fn backward_matches_numpy_fixture() {
                 .record(|rec| linear_input_grad(rec, &gt, &wt, None))
                 .unwrap();
             let what = format!("{variant:?} fixture {}", c["name"]);
-            assert_close(
-                &what,
-                &dx.read_f32(&gpu).unwrap(),
-                &common::json_f64(&c, "dx"),
-                TOL,
-            );
+            check(&gpu, &what, &dx, &common::json_f64(&c, "dx"));
         }
     }
 }
@@ -472,78 +452,32 @@ fn mismatched_operands_are_errors_naming_both_tensors() {
                 transpose_b: true,
                 ..nn
             };
-            let errs = vec![
-                (
-                    matmul_product(rec, &a, &b, nn, None).unwrap_err(),
-                    vec!["[3, 5]", "[6, 4]"],
-                ),
-                (
-                    matmul_product(rec, &a, &b, tb, None).unwrap_err(),
-                    vec!["[3, 5]", "[6, 4]"],
-                ),
-                (
-                    linear_input_grad(rec, &dy, &w, None).unwrap_err(),
-                    vec!["[2, 7]", "[5, 64]"],
-                ),
-                (
-                    matmul_product(rec, &a_half, &b, nn, None).unwrap_err(),
-                    vec!["f16"],
-                ),
-                (
-                    matmul_product(rec, &a, &t(&[5, 4]), nn, Some(&c_bad)).unwrap_err(),
-                    vec!["[3, 3]", "[3, 4]"],
-                ),
-                (
-                    matmul_product(rec, &sq, &sq, nn, Some(&sq)).unwrap_err(),
-                    vec!["also A"],
-                ),
-                (
-                    linear_input_grad(rec, &t(&[2, 5]), &w, Some(&c_bad)).unwrap_err(),
-                    vec!["[2, 64]"],
-                ),
-            ];
-            assert_eq!(
-                rec.dispatch_count(),
-                0,
-                "a guard recorded work before failing"
-            );
+            // Each failing call with what its message must mention, '|'-separated.
+            let mut errs = vec![];
+            errs.push((matmul_product(rec, &a, &b, nn, None), "[3, 5]|[6, 4]"));
+            errs.push((matmul_product(rec, &a, &b, tb, None), "[3, 5]|[6, 4]"));
+            errs.push((linear_input_grad(rec, &dy, &w, None), "[2, 7]|[5, 64]"));
+            errs.push((matmul_product(rec, &a_half, &b, nn, None), "f16"));
+            let b54 = t(&[5, 4]);
+            errs.push((
+                matmul_product(rec, &a, &b54, nn, Some(&c_bad)),
+                "[3, 3]|[3, 4]",
+            ));
+            errs.push((matmul_product(rec, &sq, &sq, nn, Some(&sq)), "also A"));
+            let dy25 = t(&[2, 5]);
+            errs.push((linear_input_grad(rec, &dy25, &w, Some(&c_bad)), "[2, 64]"));
+            let count = rec.dispatch_count();
+            assert_eq!(count, 0, "a guard recorded work before failing");
             Ok(errs)
         })
         .unwrap();
-    for (err, needles) in errors {
-        let text = err.to_string();
-        for needle in needles.iter().chain(&["grad_matmul.rs"]) {
+    for (result, needles) in errors {
+        let text = result.unwrap_err().to_string();
+        for needle in needles.split('|').chain(["grad_matmul.rs"]) {
             assert!(
                 text.contains(needle),
                 "{text:?} does not mention {needle:?}"
             );
-        }
-    }
-}
-
-#[test]
-fn tmp_dense_timing() {
-    let (n_out, n_in) = (49152, 576);
-    let wv = random(3, n_out * n_in);
-    for variant in VARIANTS {
-        let gpu = gpu_with(variant);
-        let wt = upload(&gpu, &[n_out, n_in], &wv);
-        let wh = Tensor::from_f32_as_f16(&gpu, &[n_out, n_in], &wv).unwrap();
-        for rows in [1usize, 16] {
-            let g = random(4, rows * n_out);
-            let gt = upload(&gpu, &[rows, n_out], &g);
-            for (name, w) in [("f32", &wt), ("f16", &wh)] {
-                for lin in [true, false] {
-                    let run = || {
-                        let t = gpu.record(|rec| if lin { linear_input_grad(rec, &gt, w, None) } else { matmul_product(rec, &gt, w, ProductOptions::default(), None) }).unwrap();
-                        t.read_f32(&gpu).unwrap()
-                    };
-                    run();
-                    let s = std::time::Instant::now();
-                    run();
-                    eprintln!("{variant:?} {name} rows {rows} linear {lin}: {:?}", s.elapsed());
-                }
-            }
         }
     }
 }

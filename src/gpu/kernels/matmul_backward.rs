@@ -232,10 +232,8 @@ pub fn matmul_product(
         a_sp: a_sp as u32,
         b_sk: b_sk as u32,
         b_sn: b_sn as u32,
-        nb: 0,
-        scale_base: 0,
         splits: splits as u32,
-        accumulate: 0,
+        ..bytemuck::Zeroable::zeroed()
     };
     let defs = defines(b.dtype(), String::new());
     let groups = [
@@ -283,7 +281,7 @@ impl LinearKernel {
         const C: [&str; 4] = ["x", "y", "z", "w"];
         let ou = format!("o + {u}u");
         let (pre, e): (String, Vec<String>) = match self.dtype {
-            DType::Q8_0 | DType::Q4_0 | DType::Q4_1 => {
+            _ if self.dtype.is_quantized() => {
                 let qv = self.dtype.quant_words() / 4;
                 let mut pre: String = (0..qv)
                     .map(|v| format!("let q{u}_{v} = w4[(slot + {u}u) * {qv}u + {v}u];\n"))
@@ -376,18 +374,11 @@ impl LinearKernel {
             };
         }
         for u in 0..step {
-            let sw = if self.o4 {
-                format!("sv.{}", C[u])
-            } else {
-                "sv".into()
-            };
-            s += &self.values(u, &sw);
+            // Component u of a vec4 of four values of o, or the one value.
+            let at = |v: String| if self.o4 { format!("{v}.{}", C[u]) } else { v };
+            s += &self.values(u, &at("sv".into()));
             for r in 0..rows {
-                let y = if self.o4 {
-                    format!("y{r}.{}", C[u])
-                } else {
-                    format!("y{r}")
-                };
+                let y = at(format!("y{r}"));
                 for g in 0..groups {
                     s += &format!("acc{r}_{g} = fma(vec4<f32>({y}), e{u}_{g}, acc{r}_{g});\n");
                 }
@@ -463,35 +454,23 @@ fn record_linear(
     };
     let col_groups = n_in.div_ceil(kernel.columns());
     let row_groups = rows.div_ceil(kernel.rows);
-    let align = if kernel.o4 { 4 } else { 1 };
-    let (splits, chunk) = split_reduction(
-        rec,
-        n_out,
-        col_groups * row_groups,
-        TARGET_INVOCATIONS,
-        rows * n_in,
-        align,
-    );
+    let (parallel, align) = (col_groups * row_groups, if kernel.o4 { 4 } else { 1 });
+    let (splits, chunk) =
+        split_reduction(rec, n_out, parallel, TARGET_INVOCATIONS, rows * n_in, align);
+    let quant_words = n_out * n_in / QUANT_BLOCK * dtype.quant_words();
     let params = ProductParams {
         m: u32_of(rows, KERNEL, "rows")?,
         n: u32_of(n_in, KERNEL, "in")?,
         k: u32_of(n_out, KERNEL, "out")?,
         chunk: u32_of(chunk, KERNEL, "chunk")?,
         nb: u32_of(col_groups, KERNEL, "column groups")?,
-        scale_base: u32_of(
-            n_out * n_in / QUANT_BLOCK * dtype.quant_words(),
-            KERNEL,
-            "quant words",
-        )?,
+        scale_base: u32_of(quant_words, KERNEL, "quant words")?,
         splits: splits as u32,
         ..bytemuck::Zeroable::zeroed()
     };
+    let x = (col_groups * splits).div_ceil(64);
     let groups = [
-        u32_of(
-            (col_groups * splits).div_ceil(64),
-            KERNEL,
-            "column groups * splits",
-        )?,
+        u32_of(x, KERNEL, "column groups * splits")?,
         u32_of(row_groups, KERNEL, "row groups")?,
         1,
     ];

@@ -288,8 +288,26 @@ impl LoraAdapterFile {
             }
         }
         let st = SafetensorsFiles::open(dir.join("adapter_model.safetensors"))?;
+        // PEFT's layers_to_transform (an index or a list) limits the adapted layers.
+        let layers: Vec<usize> = match &json["layers_to_transform"] {
+            serde_json::Value::Null => (0..c.n_layers).collect(),
+            serde_json::Value::Number(n) => n.as_u64().map(|v| v as usize).into_iter().collect(),
+            serde_json::Value::Array(a) => a
+                .iter()
+                .map(|v| v.as_u64().map(|v| v as usize))
+                .collect::<Option<Vec<usize>>>()
+                .ok_or_else(|| meta("layers_to_transform"))?,
+            _ => return Err(meta("layers_to_transform")),
+        };
+        if let Some(&bad) = layers.iter().find(|&&l| l >= c.n_layers) {
+            return Err(ModelError::Metadata {
+                path: cfg_path.clone(),
+                key: "layers_to_transform".into(),
+                message: format!("layer {bad} is past the model's {} layers", c.n_layers),
+            });
+        }
         let mut weights = BTreeMap::new();
-        for layer in 0..c.n_layers {
+        for layer in layers {
             for m in &target_modules {
                 let part = if matches!(m.as_str(), "gate_proj" | "up_proj" | "down_proj") {
                     "mlp"
