@@ -226,7 +226,7 @@ fn reduce_splits(
         return;
     }
     var s = 0.0;
-    if (false) {
+    if (p.accumulate != 0u) {
         s = sum_out[i];
     }
     for (var z = 0u; z < p.splits; z = z + 1u) {

@@ -13,10 +13,11 @@ use navagent_gpu::gpu::kernels::matmul_backward::{
 use navagent_gpu::gpu::{DType, Gpu, Tensor};
 use navagent_gpu::rng::SplitMix64;
 
-/// f32 products of k ≤ 700 terms of order 1 (split ranges included) are within ~sqrt(k)·6e-8
-/// of the exact value relative to the result; central differences of a function linear in the
-/// probed input have no truncation error and ~1e-16·|L|/h ≈ 1e-10 rounding error. 1e-5
-/// leaves headroom over both and still catches any wrong, missing or doubled term.
+/// f32 sums of k sign-mixed terms (split ranges included) err by ~sqrt(k)·6e-8 relative to
+/// the result at worst (measured: ≤ 2.1e-7 for k ≤ 700, 4.3e-7 for the LM head's 49,152);
+/// central differences of a function linear in the probed input have no truncation error and
+/// ~1e-16·|L|/h ≈ 1e-10 rounding error. 1e-5 leaves headroom over both, yet one wrong,
+/// missing or doubled term of even 49,152 moves the result by ~1/sqrt(k) ≥ 4e-3.
 const TOL: f64 = 1e-5;
 
 /// y[r, o] = Σ_i x[r, i] · w[o, i]: the Linear forward in f64.

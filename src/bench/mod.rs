@@ -3,6 +3,7 @@
 //! process so the two never compete for the cores. Used by `navagent-gpu bench` and
 //! `cargo bench --bench kernels`.
 mod cases;
+pub mod train;
 
 use std::process::Command;
 use std::time::Instant;

@@ -11,6 +11,9 @@ use navagent_gpu::model::llama::{Llama, LoadOptions};
 use navagent_gpu::model::recognizer::{Calibration, ZeroShotScorer};
 use navagent_gpu::model::topo_encoder::{TopoEncoder, TopoEncoderConfig};
 
+/// The LoRA adapter `navagent-gpu train` made for the default model (weights/README.md).
+const SHIPPED_LORA: &str = "weights/navagent-lora";
+
 /// Where weights/fetch_smollm2.sh puts the default model.
 const DEFAULT_MODEL: &str = "weights/cache/SmolLM2-135M-Instruct-Q4_1.gguf";
 const FETCH_SCRIPT: &str = "weights/fetch_smollm2.sh";
@@ -21,9 +24,13 @@ pub struct NavAgentArgs {
     /// Q4_1 from weights/fetch_smollm2.sh (fetched on first use).
     #[arg(long)]
     pub model: Option<PathBuf>,
-    /// A PEFT LoRA adapter folder for the decisions.
+    /// A PEFT LoRA adapter folder for the decisions. Default: the adapter trained for the
+    /// default model and shipped in weights/navagent-lora (see weights/README.md), when present.
     #[arg(long)]
     pub lora: Option<PathBuf>,
+    /// The paper's zero-shot setting: the base model without the shipped adapter.
+    #[arg(long, conflicts_with = "lora")]
+    pub zero_shot: bool,
     /// Trained topology-map encoder weights (safetensors). Without them the map is off: an
     /// untrained encoder's output is zero by construction and would only cost time.
     #[arg(long)]
@@ -144,6 +151,21 @@ pub(crate) fn default_model() -> anyhow::Result<PathBuf> {
     anyhow::bail!("the default model {DEFAULT_MODEL} is missing: run `bash {FETCH_SCRIPT}` in the repository, or pass --model PATH")
 }
 
+/// The decisions' adapter: --lora, else the shipped one when the model is the default (an
+/// adapter only fits the model it was trained on), unless --zero-shot.
+pub fn decision_lora(args: &NavAgentArgs) -> Option<PathBuf> {
+    if args.lora.is_some() || args.zero_shot {
+        return args.lora.clone();
+    }
+    if args.model.is_some() {
+        return None;
+    }
+    [PathBuf::from("."), PathBuf::from(env!("CARGO_MANIFEST_DIR"))]
+        .iter()
+        .map(|root| root.join(SHIPPED_LORA))
+        .find(|p| p.join("adapter_config.json").exists())
+}
+
 impl Models {
     pub fn load(args: &NavAgentArgs) -> anyhow::Result<Models> {
         let gpu = Gpu::new(&args.adapter.choice())?;
@@ -152,8 +174,12 @@ impl Models {
             None => default_model()?,
         };
         let mut opts = LoadOptions::default();
-        if let Some(dir) = &args.lora {
-            opts.adapters.push(("decisions".into(), dir.clone()));
+        match decision_lora(args) {
+            Some(dir) => {
+                eprintln!("decisions: LoRA adapter {}", dir.display());
+                opts.adapters.push(("decisions".into(), dir));
+            }
+            None => eprintln!("decisions: the base model (zero-shot)"),
         }
         let llm = Llama::load(gpu.clone(), &model, &opts)
             .with_context(|| format!("loading {}", model.display()))?;
@@ -197,7 +223,7 @@ impl Models {
         let config = NavAgentConfig {
             batch_capacity: batch,
             max_context: args.max_context,
-            adapter: args.lora.as_ref().map(|_| "decisions".to_string()),
+            adapter: decision_lora(args).map(|_| "decisions".to_string()),
         };
         let mut agent = NavAgent::new(&self.llm, config)?;
         if let Some(map) = &self.map {

@@ -216,6 +216,7 @@ pub fn matmul_product(
     let (b_sk, b_sn) = if tb { (1, k) } else { (n, 1) };
     u32_of(m * k, KERNEL, "m * k")?;
     u32_of(k * n, KERNEL, "k * n")?;
+    u32_of(m * n, KERNEL, "m * n")?;
     let variant = rec.gpu().registry.variant(VARIANT_FAMILY);
     let (entry, tile, align) = match variant {
         Variant::Workgroup if m > SKINNY_ROWS => ("product_workgroup", 64, TILE_K),
@@ -442,6 +443,7 @@ fn record_linear(
     let (dtype, n_out, n_in) = (w.dtype(), w.dim(0), w.dim(1));
     u32_of(rows * n_out, KERNEL, "rows * out")?;
     u32_of(n_out * n_in, KERNEL, "out * in")?;
+    u32_of(rows * n_in, KERNEL, "rows * in")?;
     let kernel = LinearKernel {
         dtype,
         rows: rows.clamp(1, MAX_LINEAR_ROWS),
