@@ -4,52 +4,17 @@
 //! One JSON object per line. Wall time and process CPU time are both given: on a shared
 //! machine the CPU time is the steadier figure. With NAVAGENT_PROFILE=1 each decode case also
 //! prints device time per kernel to stderr (timed dispatches are slower: read the split).
-use std::path::Path;
 use std::time::Instant;
 
-use navagent_gpu::gpu::{core_keeper, format_kernel_times, AdapterChoice, Gpu};
-use navagent_gpu::model::llama::{GenerateOptions, Llama, LoadOptions, LogitRows, SeqInput};
+use navagent_gpu::bench::{load_bench_smollm2, process_cpu_secs};
+use navagent_gpu::gpu::format_kernel_times;
+use navagent_gpu::model::llama::{GenerateOptions, LogitRows, SeqInput};
 
 const PROMPT_TOKENS: usize = 344;
 const DECODE_STEPS: usize = 32;
 
-/// CPU seconds of this process's threads so far, leaving out gpu::core_keeper's spinning
-/// threads (they only use cores the device's workers leave idle).
-fn cpu_secs() -> f64 {
-    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
-        return 0.0;
-    };
-    let mut ticks = 0.0;
-    for task in tasks.flatten() {
-        let comm = std::fs::read_to_string(task.path().join("comm")).unwrap_or_default();
-        if comm.starts_with(core_keeper::THREAD_PREFIX) {
-            continue;
-        }
-        let s = std::fs::read_to_string(task.path().join("stat")).unwrap_or_default();
-        let f: Vec<&str> = s
-            .rsplit(')')
-            .next()
-            .unwrap_or("")
-            .split_whitespace()
-            .collect();
-        let tick = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
-        ticks += tick(11) + tick(12);
-    }
-    ticks / 100.0
-}
-
 fn main() {
-    let path =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/cache/SmolLM2-135M-Instruct-Q4_1.gguf");
-    if !path.exists() {
-        panic!(
-            "{} is missing: run weights/fetch_smollm2.sh first",
-            path.display()
-        );
-    }
-    let gpu = Gpu::new(&AdapterChoice::from_env()).unwrap_or_else(|e| panic!("{e}"));
-    let model =
-        Llama::load(gpu.clone(), &path, &LoadOptions::default()).unwrap_or_else(|e| panic!("{e}"));
+    let (gpu, model) = load_bench_smollm2();
     let adapter = format!("{} ({:?})", gpu.info.name, gpu.info.backend);
     let tok = model.tokenizer.as_ref().unwrap();
     let text =
@@ -71,11 +36,11 @@ fn main() {
     let mut best = (f64::INFINITY, 0.0);
     for rep in 0..3 {
         let mut cache = model.new_cache(1, PROMPT_TOKENS).unwrap();
-        let (t, c0) = (Instant::now(), cpu_secs());
+        let (t, c0) = (Instant::now(), process_cpu_secs());
         model
             .forward(&mut cache, &[SeqInput::tokens(&ids)], LogitRows::Last, None)
             .unwrap();
-        let (wall, cpu) = (t.elapsed().as_secs_f64(), cpu_secs() - c0);
+        let (wall, cpu) = (t.elapsed().as_secs_f64(), process_cpu_secs() - c0);
         if rep > 0 && wall < best.0 {
             best = (wall, cpu);
         }
@@ -103,9 +68,9 @@ fn main() {
             )
             .unwrap();
         gpu.kernel_times(true);
-        let c0 = cpu_secs();
+        let c0 = process_cpu_secs();
         let outs = model.generate_batch(&prompts, &opts).unwrap();
-        let cpu = cpu_secs() - c0 - 0.0;
+        let cpu = process_cpu_secs() - c0 - 0.0;
         if gpu.is_profiling() {
             eprintln!("decode batch {batch}, device time per kernel (NAVAGENT_PROFILE=1):");
             eprint!("{}", format_kernel_times(&gpu.kernel_times(true)));

@@ -3,11 +3,8 @@
 //! tokens, then each backward kernel beside its forward (src/bench/train.rs). Trains all
 //! layers unless NAVAGENT_BENCH_TRAIN_LAYERS=K names the top K; NAVAGENT_BENCH_TRAIN_REPEATS
 //! sets the timed steps (default 3, median reported).
-use std::path::Path;
-
+use navagent_gpu::bench::load_bench_smollm2;
 use navagent_gpu::bench::train::{self, TrainBenchOptions, TRAIN_LAYERS_ENV};
-use navagent_gpu::gpu::{AdapterChoice, Gpu};
-use navagent_gpu::model::llama::{Llama, LoadOptions};
 
 fn env_usize(name: &str) -> Option<usize> {
     let v = std::env::var(name).ok()?;
@@ -20,17 +17,7 @@ fn env_usize(name: &str) -> Option<usize> {
 
 fn main() {
     let json = std::env::args().any(|a| a == "--json");
-    let path =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/cache/SmolLM2-135M-Instruct-Q4_1.gguf");
-    if !path.exists() {
-        panic!(
-            "{} is missing: run weights/fetch_smollm2.sh first",
-            path.display()
-        );
-    }
-    let gpu = Gpu::new(&AdapterChoice::from_env()).unwrap_or_else(|e| panic!("{e}"));
-    let llm =
-        Llama::load(gpu.clone(), &path, &LoadOptions::default()).unwrap_or_else(|e| panic!("{e}"));
+    let (gpu, llm) = load_bench_smollm2();
     let mut opts = TrainBenchOptions {
         train_layers: env_usize(TRAIN_LAYERS_ENV),
         ..Default::default()
@@ -40,12 +27,14 @@ fn main() {
     }
     if !json {
         println!(
-            "adapter: {} ({:?}); train step: median of {} after 1 warm-up; kernel pairs: {} warm-up, median of {}",
-            gpu.info.name, gpu.info.backend, opts.step_repeats, opts.kernels.warmup, opts.kernels.repeats
+            "adapter: {} ({:?}); train step and prefill: median of {} after warm-up; \
+             kernel pairs: {} warm-up, median of {}",
+            gpu.info.name,
+            gpu.info.backend,
+            opts.step_repeats,
+            opts.kernels.warmup,
+            opts.kernels.repeats
         );
     }
-    train::run(&llm, &opts, |row| {
-        println!("{}", if json { row.json() } else { row.line() })
-    })
-    .unwrap_or_else(|e| panic!("{e:#}"));
+    train::run(&llm, &opts, json, |row| println!("{row}")).unwrap_or_else(|e| panic!("{e:#}"));
 }

@@ -233,3 +233,39 @@ pub fn run(
     }
     Ok(results)
 }
+
+/// CPU seconds of this process's threads so far, leaving out core_keeper's spinning threads
+/// (they only use cores the device's workers leave idle): on a shared machine the steadier figure beside wall time.
+pub fn process_cpu_secs() -> f64 {
+    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
+        return 0.0;
+    };
+    let mut ticks = 0.0;
+    for task in tasks.flatten() {
+        let comm = std::fs::read_to_string(task.path().join("comm")).unwrap_or_default();
+        if comm.starts_with(crate::gpu::core_keeper::THREAD_PREFIX) {
+            continue;
+        }
+        let s = std::fs::read_to_string(task.path().join("stat")).unwrap_or_default();
+        // utime and stime: fields 14 and 15, counted after the parenthesised command name.
+        let after = s.rsplit(')').next().unwrap_or("");
+        let f: Vec<&str> = after.split_whitespace().collect();
+        let tick = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+        ticks += tick(11) + tick(12);
+    }
+    ticks / 100.0
+}
+
+/// SmolLM2-135M-Instruct Q4_1 from weights/fetch_smollm2.sh on the environment's adapter, for
+/// the model benchmarks; panics naming the fetch script when the file is missing.
+pub fn load_bench_smollm2() -> (std::sync::Arc<Gpu>, crate::model::llama::Llama) {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("weights/cache/SmolLM2-135M-Instruct-Q4_1.gguf");
+    if !path.exists() {
+        panic!("{} is missing: run weights/fetch_smollm2.sh first", path.display());
+    }
+    let gpu = Gpu::new(&crate::gpu::AdapterChoice::from_env()).unwrap_or_else(|e| panic!("{e}"));
+    let llm = crate::model::llama::Llama::load(gpu.clone(), &path, &Default::default())
+        .unwrap_or_else(|e| panic!("{e}"));
+    (gpu, llm)
+}

@@ -22,7 +22,7 @@ use crate::gpu::kernels::matmul_backward::{linear_input_grad, matmul_product, Pr
 use crate::gpu::kernels::norm::{rms_norm, rms_norm_backward};
 use crate::gpu::kernels::qmatmul::{qmatmul, QMatmulOptions};
 use crate::gpu::kernels::softmax::{cross_entropy, softmax, SoftmaxOptions};
-use crate::gpu::{core_keeper, DType, Gpu, GpuResult, Recorder, Tensor};
+use crate::gpu::{DType, Gpu, GpuResult, Recorder, Tensor};
 use crate::model::llama::training::Projection;
 use crate::model::llama::{Llama, LlamaConfig, LogitRows, SeqInput};
 use crate::rng::SplitMix64;
@@ -45,7 +45,7 @@ const TEXT: &str = "Go straight to the intersection with the red awning, turn le
 pub struct TrainBenchOptions {
     /// Train the top K layers (None: all).
     pub train_layers: Option<usize>,
-    /// Timed optimizer steps (and prefills) after one warm-up each; the median is reported.
+    /// Timed optimizer steps (and prefills), after warm-up; the median is reported.
     pub step_repeats: usize,
     /// Warm-up and repeats of the kernel pairs.
     pub kernels: BenchOptions,
@@ -56,9 +56,10 @@ impl Default for TrainBenchOptions {
         Self {
             train_layers: None,
             step_repeats: 3,
+            // Fewer than the kernel table's 7: the whole bench should stay near 5 minutes here.
             kernels: BenchOptions {
-                warmup: 2,
-                repeats: 5,
+                repeats: 3,
+                ..Default::default()
             },
         }
     }
@@ -67,9 +68,8 @@ impl Default for TrainBenchOptions {
 /// The throughput row: a BenchResult (train step vs prefill) plus the per-token figures.
 #[derive(Clone, Debug)]
 pub struct TrainThroughput {
+    /// Its shape names the trained layers and the tokens: "smollm2 L30 r8 q,v T384".
     pub row: BenchResult,
-    pub tokens: usize,
-    pub train_layers: usize,
     pub repeats: usize,
     pub train_tokens_per_s: f64,
     pub prefill_tokens_per_s: f64,
@@ -84,8 +84,6 @@ impl TrainThroughput {
     pub fn json(&self) -> String {
         let mut v: serde_json::Value = serde_json::from_str(&self.row.json()).expect("own JSON");
         let extra = serde_json::json!({
-            "tokens": self.tokens,
-            "train_layers": self.train_layers,
             "repeats": self.repeats,
             "train_tokens_per_s": self.train_tokens_per_s,
             "prefill_tokens_per_s": self.prefill_tokens_per_s,
@@ -110,81 +108,55 @@ impl TrainThroughput {
     }
 }
 
-/// One benchmark row, for printing.
-pub enum TrainRow {
-    Throughput(TrainThroughput),
-    Pair(BenchResult),
-}
-
-impl TrainRow {
-    pub fn json(&self) -> String {
-        match self {
-            TrainRow::Throughput(t) => t.json(),
-            TrainRow::Pair(r) => r.json(),
-        }
-    }
-    pub fn line(&self) -> String {
-        match self {
-            TrainRow::Throughput(t) => t.line(),
-            TrainRow::Pair(r) => r.line(),
-        }
-    }
-}
-
-/// Both parts: the optimizer step first (the headline figure), then the kernel pairs.
+/// Both parts, each row printed as it comes (JSON or a table line): the optimizer step first
+/// (the headline figure), then the kernel pairs.
 pub fn run(
     llm: &Llama,
     opts: &TrainBenchOptions,
-    mut report: impl FnMut(&TrainRow),
+    json: bool,
+    mut print: impl FnMut(String),
 ) -> anyhow::Result<()> {
-    report(&TrainRow::Throughput(train_throughput(llm, opts)?));
+    let step = train_throughput(llm, opts)?;
+    print(if json { step.json() } else { step.line() });
     for case in pair_cases() {
-        report(&TrainRow::Pair(time_pair(&llm.gpu, &case, &opts.kernels)?));
+        let r = time_pair(&llm.gpu, &case, &opts.kernels)?;
+        print(if json { r.json() } else { r.line() });
     }
     Ok(())
 }
 
-/// The 384 token ids of the benchmark sequence.
-pub fn sequence_tokens(llm: &Llama) -> anyhow::Result<Vec<u32>> {
-    let tok = llm
-        .tokenizer
-        .as_ref()
-        .ok_or_else(|| anyhow::anyhow!("the training benchmark needs the model's tokenizer"))?;
+/// The SEQ_LEN token ids of the benchmark sequence.
+fn sequence_tokens(llm: &Llama) -> anyhow::Result<Vec<u32>> {
+    let tok = llm.tokenizer.as_ref();
+    let tok = tok.ok_or_else(|| anyhow::anyhow!("the training benchmark needs a tokenizer"))?;
     let mut ids = tok.encode(&TEXT.repeat(24))?;
-    anyhow::ensure!(
-        ids.len() >= SEQ_LEN,
-        "the benchmark text gave {} tokens, fewer than {SEQ_LEN}",
-        ids.len()
-    );
+    anyhow::ensure!(ids.len() >= SEQ_LEN, "{} tokens, want {SEQ_LEN}", ids.len());
     ids.truncate(SEQ_LEN);
     Ok(ids)
 }
 
-/// Median wall and CPU seconds of `step` over `repeats` calls, after one warm-up call.
+/// Median wall and CPU seconds of `step` over `repeats` calls (warm-up is the caller's).
 fn time_steps(
     repeats: usize,
     mut step: impl FnMut() -> anyhow::Result<()>,
 ) -> anyhow::Result<(f64, f64)> {
-    step()?;
     let (mut wall, mut cpu) = (Vec::new(), Vec::new());
     for _ in 0..repeats.max(1) {
-        let (t, c) = (Instant::now(), cpu_secs());
+        let (t, c) = (Instant::now(), super::process_cpu_secs());
         step()?;
         wall.push(t.elapsed().as_secs_f64());
-        cpu.push(cpu_secs() - c);
+        cpu.push(super::process_cpu_secs() - c);
     }
     Ok((median(wall), median(cpu)))
 }
 
 /// One optimizer step on the top `train_layers` layers vs a prefill of the same tokens.
 pub fn train_throughput(llm: &Llama, opts: &TrainBenchOptions) -> anyhow::Result<TrainThroughput> {
-    let c = &llm.config;
-    let k = opts.train_layers.unwrap_or(c.n_layers);
+    let (c, n) = (&llm.config, llm.config.n_layers);
+    let k = opts.train_layers.unwrap_or(n);
     anyhow::ensure!(
-        (1..=c.n_layers).contains(&k),
-        "--train-layers {k}: the model has {} layers (give 1..={})",
-        c.n_layers,
-        c.n_layers
+        (1..=n).contains(&k),
+        "train layers {k}: the model has {n} (give 1..={n})"
     );
     let ids = sequence_tokens(llm)?;
     let t = ids.len();
@@ -201,44 +173,50 @@ pub fn train_throughput(llm: &Llama, opts: &TrainBenchOptions) -> anyhow::Result
         id: "bench".into(),
         sequence,
     }];
-    let layers = c.n_layers - k..c.n_layers;
-    let train_opts = TrainOptions {
+    let train_opts = |layers: Range<usize>| TrainOptions {
         adapter: AdapterSpec {
             rank: RANK,
             alpha: ALPHA,
             targets: TARGETS.to_vec(),
-            layers: layers.clone(),
+            layers,
         },
         batch_size: 1,
         // One step per epoch: enough epochs that the schedule never runs past its end.
-        epochs: opts.step_repeats + 1,
+        epochs: opts.step_repeats + 2,
         ..TrainOptions::default()
     };
-    let mut trainer = Trainer::new(llm, train_opts, 1, None)?;
+    // Warm-up: one step of a trainer on layer 0 alone compiles every pipeline a step
+    // dispatches (all layers have the same shapes, and layer 0 needs no frozen forward),
+    // for a fraction of a whole step's cost: a 30-layer step takes about a minute here.
+    Trainer::new(llm, train_opts(0..1), 1, None)?.train_step(&examples)?;
+    let mut trainer = Trainer::new(llm, train_opts(n - k..n), 1, None)?;
+    if k < n {
+        // The first step also runs the frozen layers below (once, then kept): untimed.
+        trainer.train_step(&examples)?;
+    }
     let mut loss = f64::NAN;
-    // The warm-up step also computes (and keeps) the frozen layers' hidden states.
     let (train_s, train_cpu) = time_steps(opts.step_repeats, || {
         loss = trainer.train_step(&examples)?.loss;
         Ok(())
     })?;
     drop(trainer);
-    let (prefill_s, prefill_cpu) = time_steps(opts.step_repeats, || {
+    let prefill = || -> anyhow::Result<()> {
         let mut cache = llm.new_cache(1, t)?;
         llm.forward(&mut cache, &[SeqInput::tokens(&ids)], LogitRows::Last, None)?;
         Ok(())
-    })?;
+    };
+    // Warm-up first: the inference path's pipelines differ from the training blocks'.
+    prefill()?;
+    let (prefill_s, prefill_cpu) = time_steps(opts.step_repeats, prefill)?;
     let (train_flops, prefill_flops) = step_flops(c, k, t);
-    let names: Vec<&str> = TARGETS
-        .iter()
-        .map(|p| p.peft_name().trim_end_matches("_proj"))
-        .collect();
+    let names = TARGETS.map(|p| p.peft_name().trim_end_matches("_proj"));
     let row = BenchResult {
         kernel: "train",
         shape: format!("smollm2 L{k} r{RANK} {} T{t}", names.join(",")),
         adapter: llm.gpu.info.name.clone(),
         seconds: train_s,
         gflops: train_flops / train_s / 1e9,
-        gbps: 0.0,
+        gbps: 0.0, // not estimated for a whole step
         baseline: "prefill",
         baseline_seconds: prefill_s,
         baseline_gflops: prefill_flops / prefill_s / 1e9,
@@ -247,8 +225,6 @@ pub fn train_throughput(llm: &Llama, opts: &TrainBenchOptions) -> anyhow::Result
     };
     Ok(TrainThroughput {
         row,
-        tokens: t,
-        train_layers: k,
         repeats: opts.step_repeats,
         train_tokens_per_s: t as f64 / train_s,
         prefill_tokens_per_s: t as f64 / prefill_s,
@@ -258,15 +234,10 @@ pub fn train_throughput(llm: &Llama, opts: &TrainBenchOptions) -> anyhow::Result
     })
 }
 
-/// Causal (query, key) pairs of a T-row sequence.
-fn causal_pairs(t: usize) -> f64 {
-    (t * (t + 1) / 2) as f64
-}
-
-/// Attention flops, forward (QKᵀ and PV: 4 per pair and dim) and backward (the flash
-/// backward recomputes QKᵀ, then dV, dP, dQ, dK: 10 per pair and dim).
+/// Attention flops over the causal (query, key) pairs, forward (QKᵀ and PV: 4 per pair and
+/// dim) and backward (the flash backward recomputes QKᵀ, then dV, dP, dQ, dK: 10).
 fn attention_flops(t: usize, heads: usize, head_dim: usize) -> (f64, f64) {
-    let per_dim = causal_pairs(t) * (heads * head_dim) as f64;
+    let per_dim = (t * (t + 1) / 2 * heads * head_dim) as f64;
     (4.0 * per_dim, 10.0 * per_dim)
 }
 
@@ -277,12 +248,10 @@ fn step_flops(c: &LlamaConfig, k: usize, t: usize) -> (f64, f64) {
     let (h, q, kv, inter) = (c.hidden, c.q_dim(), c.kv_dim(), c.intermediate);
     let linear = 2.0 * t as f64 * (h * (q + 2 * kv) + q * h + 2 * h * inter + inter * h) as f64;
     let (att_f, att_b) = attention_flops(t, c.n_heads, c.head_dim);
+    let lora_shape = |p: &Projection| p.shape(c).0 + p.shape(c).1;
     let lora: f64 = TARGETS
         .iter()
-        .map(|p| {
-            let (out, inp) = p.shape(c);
-            2.0 * (t * RANK * (inp + out)) as f64
-        })
+        .map(|p| 2.0 * (t * RANK * lora_shape(p)) as f64)
         .sum();
     let head = 2.0 * (LOSS_ROWS * h * c.vocab) as f64;
     let train = k as f64 * (2.0 * linear + att_f + att_b + 3.0 * lora) + 2.0 * head;
@@ -290,43 +259,35 @@ fn step_flops(c: &LlamaConfig, k: usize, t: usize) -> (f64, f64) {
     (train, prefill)
 }
 
-/// CPU seconds of this process's threads so far, leaving out core_keeper's spinning threads
-/// (they only use cores the device's workers leave idle), as benches/llm.rs counts them.
-fn cpu_secs() -> f64 {
-    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
-        return 0.0;
-    };
-    let mut ticks = 0.0;
-    for task in tasks.flatten() {
-        let comm = std::fs::read_to_string(task.path().join("comm")).unwrap_or_default();
-        if comm.starts_with(core_keeper::THREAD_PREFIX) {
-            continue;
-        }
-        let s = std::fs::read_to_string(task.path().join("stat")).unwrap_or_default();
-        // utime and stime: fields 14 and 15, counted after the parenthesised command name.
-        let f: Vec<&str> = s
-            .rsplit(')')
-            .next()
-            .unwrap_or("")
-            .split_whitespace()
-            .collect();
-        let tick = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
-        ticks += tick(11) + tick(12);
-    }
-    ticks / 100.0
+/// One side of a pair: the launcher's name and the work of one call.
+#[derive(Clone, Copy, Debug)]
+pub struct Side {
+    pub name: &'static str,
+    pub flops: f64,
+    pub bytes: f64,
 }
 
-/// A forward launcher and its backward on one shape. Flops and bytes are per call.
+fn side(name: &'static str, flops: f64, bytes: f64) -> Side {
+    Side { name, flops, bytes }
+}
+
+/// Uploads a pair's operands once and returns its (forward, backward) work.
+pub type PairBuild = Box<dyn Fn(&Gpu) -> GpuResult<(DeviceWork, DeviceWork)>>;
+
+/// A forward launcher and its backward on one shape.
 pub struct PairCase {
-    pub backward: &'static str,
-    pub forward: &'static str,
+    pub forward: Side,
+    pub backward: Side,
     pub shape: String,
-    pub forward_flops: f64,
-    pub backward_flops: f64,
-    pub forward_bytes: f64,
-    pub backward_bytes: f64,
-    /// Uploads the operands once and returns (forward, backward) work.
-    pub build: Box<dyn Fn(&Gpu) -> GpuResult<(DeviceWork, DeviceWork)>>,
+    pub build: PairBuild,
+}
+
+/// Both sides' work, boxed.
+fn works(
+    f: impl FnMut(&mut Recorder) -> GpuResult<()> + 'static,
+    b: impl FnMut(&mut Recorder) -> GpuResult<()> + 'static,
+) -> GpuResult<(DeviceWork, DeviceWork)> {
+    Ok((Box::new(f), Box::new(b)))
 }
 
 /// Times both sides of `case` on the device, forward first.
@@ -334,96 +295,85 @@ pub fn time_pair(gpu: &Gpu, case: &PairCase, opts: &BenchOptions) -> GpuResult<B
     let (mut fwd, mut bwd) = (case.build)(gpu)?;
     let f = time_device(gpu, &mut fwd, opts)?;
     let b = time_device(gpu, &mut bwd, opts)?;
+    let (fw, bw) = (case.forward, case.backward);
     Ok(BenchResult {
-        kernel: case.backward,
+        kernel: bw.name,
         shape: case.shape.clone(),
         adapter: gpu.info.name.clone(),
         seconds: b,
-        gflops: case.backward_flops / b / 1e9,
-        gbps: case.backward_bytes / b / 1e9,
-        baseline: case.forward,
+        gflops: bw.flops / b / 1e9,
+        gbps: bw.bytes / b / 1e9,
+        baseline: fw.name,
         baseline_seconds: f,
-        baseline_gflops: case.forward_flops / f / 1e9,
+        baseline_gflops: fw.flops / f / 1e9,
         ratio: b / f,
     })
 }
 
-fn data(seed: u64, n: usize) -> Vec<f32> {
-    SplitMix64::new(seed).vec_f32(n)
-}
-
 fn f32_tensor(gpu: &Gpu, seed: u64, shape: &[usize]) -> GpuResult<Tensor> {
-    Tensor::from_f32(gpu, shape, &data(seed, shape.iter().product()))
+    let n = shape.iter().product();
+    Tensor::from_f32(gpu, shape, &SplitMix64::new(seed).vec_f32(n))
 }
 
 /// Random GGUF blocks (Q4_1 or Q8_0: SmolLM2's projections and its tied LM head), uploaded
 /// as the model loader does.
 fn ggml_weight(gpu: &Gpu, dtype: DType, out: usize, inp: usize) -> GpuResult<Tensor> {
     let mut rng = SplitMix64::new(3);
-    let blocks = out * inp / 32;
-    let mut bytes = Vec::with_capacity(blocks * dtype.ggml_block_bytes());
-    for _ in 0..blocks {
+    let mut bytes = Vec::new();
+    for _ in 0..out * inp / 32 {
         let d = half::f16::from_f32(rng.uniform(0.001, 0.05) as f32);
         bytes.extend_from_slice(&d.to_le_bytes());
-        let quants = if dtype == DType::Q4_1 {
+        let mut quants = 32;
+        if dtype == DType::Q4_1 {
             let min = half::f16::from_f32(rng.uniform(-0.2, 0.2) as f32);
             bytes.extend_from_slice(&min.to_le_bytes());
-            16
-        } else {
-            32
-        };
+            quants = 16;
+        }
         bytes.extend((0..quants).map(|_| (rng.next_u64() & 0xff) as u8));
     }
     Ok(Tensor::from_ggml_blocks(gpu, &[out, inp], dtype, &bytes)?.into_weight(gpu))
 }
 
-/// qmatmul x·Wᵀ vs linear_input_grad dY·W (dX only: the base weights are frozen).
+/// qmatmul x·Wᵀ vs linear_input_grad dY·W (dX only: the base weights are frozen, so the
+/// backward does as many flops as the forward).
 fn linear_pair(name: &str, dtype: DType, rows: usize, out: usize, inp: usize) -> PairCase {
     let flops = 2.0 * (rows * out * inp) as f64;
-    let w_bytes = (out * inp / 32 * dtype.ggml_block_bytes()) as f64;
-    let act = 4.0 * (rows * (out + inp)) as f64;
+    let bytes = (out * inp / 32 * dtype.ggml_block_bytes() + 4 * rows * (out + inp)) as f64;
     PairCase {
-        backward: "linear_input_grad",
-        forward: "qmatmul",
+        forward: side("qmatmul", flops, bytes),
+        backward: side("linear_input_grad", flops, bytes),
         shape: format!("{name} {rows}x{inp}->{out} {}", dtype.name()),
-        forward_flops: flops,
-        backward_flops: flops,
-        forward_bytes: w_bytes + act,
-        backward_bytes: w_bytes + act,
         build: Box::new(move |gpu| {
             let w = ggml_weight(gpu, dtype, out, inp)?;
             let x = f32_tensor(gpu, 1, &[rows, inp])?;
             let dy = f32_tensor(gpu, 2, &[rows, out])?;
             let w2 = w.clone();
-            Ok((
-                Box::new(move |rec: &mut Recorder| {
-                    qmatmul(rec, &x, &w, QMatmulOptions::default()).map(drop)
-                }) as DeviceWork,
-                Box::new(move |rec: &mut Recorder| linear_input_grad(rec, &dy, &w2, None).map(drop))
-                    as DeviceWork,
-            ))
+            works(
+                move |rec| qmatmul(rec, &x, &w, QMatmulOptions::default()).map(drop),
+                move |rec| linear_input_grad(rec, &dy, &w2, None).map(drop),
+            )
         }),
     }
 }
 
-/// A LoRA product: forward `matmul` a [m, k] · b [n, k]ᵀ vs its weight gradient
+/// A LoRA product: forward `matmul` a [m, k] · b [n, k]ᵀ vs a weight gradient
 /// `matmul_product` with transpose_a, accumulated in place as the trainer does
-/// (dA += duᵀ·x is [r, in] from [T, r] and [T, in]; dB += dYᵀ·u is [out, r]).
+/// (dA += duᵀ·x: [r, in] from [T, r] and [T, in]; dB += dYᵀ·u: [out, r]).
 fn lora_pair(name: &str, m: usize, k: usize, n: usize, grad: (usize, usize, usize)) -> PairCase {
     let (gm, gk, gn) = grad;
+    let fwd = (2 * m * k * n, 4 * (m * k + n * k + m * n));
+    // The accumulated gradient is read and written.
+    let bwd = (2 * gm * gk * gn, 4 * (gk * gm + gk * gn + 2 * gm * gn));
     PairCase {
-        backward: "matmul_product",
-        forward: "matmul",
+        forward: side("matmul", fwd.0 as f64, fwd.1 as f64),
+        backward: side("matmul_product", bwd.0 as f64, bwd.1 as f64),
         shape: format!("{name} {m}x{k}x{n} / Ta {gm}x{gk}x{gn}"),
-        forward_flops: 2.0 * (m * k * n) as f64,
-        backward_flops: 2.0 * (gm * gk * gn) as f64,
-        forward_bytes: 4.0 * (m * k + n * k + m * n) as f64,
-        backward_bytes: 4.0 * (gk * gm + gk * gn + 2 * gm * gn) as f64,
         build: Box::new(move |gpu| {
-            let a = f32_tensor(gpu, 1, &[m, k])?;
-            let b = f32_tensor(gpu, 2, &[n, k])?;
-            let ga = f32_tensor(gpu, 3, &[gk, gm])?;
-            let gb = f32_tensor(gpu, 4, &[gk, gn])?;
+            let (a, b) = (f32_tensor(gpu, 1, &[m, k])?, f32_tensor(gpu, 2, &[n, k])?);
+            let (ga, gb) = (
+                f32_tensor(gpu, 3, &[gk, gm])?,
+                f32_tensor(gpu, 4, &[gk, gn])?,
+            );
             let acc = Tensor::from_f32(gpu, &[gm, gn], &vec![0.0; gm * gn])?;
             let bt = MatmulOptions {
                 transpose_b: true,
@@ -433,36 +383,28 @@ fn lora_pair(name: &str, m: usize, k: usize, n: usize, grad: (usize, usize, usiz
                 transpose_a: true,
                 transpose_b: false,
             };
-            Ok((
-                Box::new(move |rec: &mut Recorder| matmul(rec, &a, &b, None, bt).map(drop))
-                    as DeviceWork,
-                Box::new(move |rec: &mut Recorder| {
-                    matmul_product(rec, &ga, &gb, ta, Some(&acc)).map(drop)
-                }) as DeviceWork,
-            ))
+            works(
+                move |rec| matmul(rec, &a, &b, None, bt).map(drop),
+                move |rec| matmul_product(rec, &ga, &gb, ta, Some(&acc)).map(drop),
+            )
         }),
     }
 }
 
 /// The pairs, on SmolLM2's shapes at T = 384 as the training dispatches them (fused q|k|v and
-/// gate|up projections, the LM head on the loss rows only).
+/// gate|up projections, the LM head on the loss rows only). Flops of the row kernels count
+/// exp and divide as one each.
 pub fn pair_cases() -> Vec<PairCase> {
-    let (t, h, inter, vocab) = (SEQ_LEN, 576, 1536, 49152);
+    let (t, h, inter, vocab, rows) = (SEQ_LEN, 576, 1536, 49152, LOSS_ROWS);
     let (heads, kv_heads, hd) = (9, 3, 64);
     let (q, kv) = (heads * hd, kv_heads * hd);
-    let mut cases = Vec::new();
-
     let (att_f, att_b) = attention_flops(t, heads, hd);
     let (qb, kvb) = (4.0 * (t * q) as f64, 4.0 * (t * kv) as f64);
-    cases.push(PairCase {
-        backward: "attention_backward",
-        forward: "attention_with_lse",
+    let attention = PairCase {
+        // Forward: q, k, v in, out out; backward: q, k, v, out, d_out in, dq, dk, dv out.
+        forward: side("attention_with_lse", att_f, 2.0 * qb + 2.0 * kvb),
+        backward: side("attention_backward", att_b, 4.0 * qb + 4.0 * kvb),
         shape: format!("T{t} h{heads}/{kv_heads} d{hd} causal"),
-        forward_flops: att_f,
-        backward_flops: att_b,
-        // Forward: q, k, v in, out and lse out; backward: those in, dq, dk, dv out.
-        forward_bytes: 2.0 * qb + 2.0 * kvb,
-        backward_bytes: 4.0 * qb + 4.0 * kvb,
         build: Box::new(move |gpu| {
             let qt = f32_tensor(gpu, 1, &[1, t, heads, hd])?;
             let kt = f32_tensor(gpu, 2, &[1, t, kv_heads, hd])?;
@@ -470,108 +412,85 @@ pub fn pair_cases() -> Vec<PairCase> {
             let d_out = f32_tensor(gpu, 4, &[1, t, heads, hd])?;
             let opts = AttentionOptions {
                 causal: true,
-                scale: None,
-                max_keys: None,
+                ..Default::default()
             };
             let mut rec = Recorder::new(gpu);
             let (out, lse) = attention_with_lse(&mut rec, &qt, &kt, &vt, None, opts)?;
             rec.submit();
             let (q2, k2, v2) = (qt.clone(), kt.clone(), vt.clone());
-            Ok((
-                Box::new(move |rec: &mut Recorder| {
-                    attention_with_lse(rec, &qt, &kt, &vt, None, opts).map(drop)
-                }) as DeviceWork,
-                Box::new(move |rec: &mut Recorder| {
+            works(
+                move |rec| attention_with_lse(rec, &qt, &kt, &vt, None, opts).map(drop),
+                move |rec| {
                     attention_backward(rec, &q2, &k2, &v2, &out, &lse, &d_out, None, opts).map(drop)
-                }) as DeviceWork,
-            ))
+                },
+            )
         }),
-    });
-
-    cases.push(linear_pair("q|k|v", DType::Q4_1, t, q + 2 * kv, h));
-    cases.push(linear_pair("o (q_proj shape)", DType::Q4_1, t, h, q));
-    cases.push(linear_pair("gate|up", DType::Q4_1, t, 2 * inter, h));
-    cases.push(linear_pair("down", DType::Q4_1, t, h, inter));
-    // SmolLM2's tied LM head is Q8_0 in the Q4_1 file; only the loss rows go through it.
-    cases.push(linear_pair("lm_head", DType::Q8_0, LOSS_ROWS, vocab, h));
-
-    let r = RANK;
-    cases.push(lora_pair("lora q dA", t, h, r, (r, t, h)));
-    cases.push(lora_pair("lora q dB", t, r, q, (q, t, r)));
-
+    };
     let n = (t * h) as f64;
-    cases.push(PairCase {
-        backward: "rms_norm_backward",
-        forward: "rms_norm",
-        shape: format!("{t}x{h}"),
+    let norm = PairCase {
         // Forward: x², sum, ·r, ·w; backward: r again, w·dy, its dot with x, the correction.
-        forward_flops: 4.0 * n,
-        backward_flops: 9.0 * n,
-        forward_bytes: 8.0 * n,
-        backward_bytes: 12.0 * n,
+        forward: side("rms_norm", 4.0 * n, 8.0 * n),
+        backward: side("rms_norm_backward", 9.0 * n, 12.0 * n),
+        shape: format!("{t}x{h}"),
         build: Box::new(move |gpu| {
-            let x = f32_tensor(gpu, 1, &[t, h])?;
-            let w = f32_tensor(gpu, 2, &[h])?;
+            let (x, w) = (f32_tensor(gpu, 1, &[t, h])?, f32_tensor(gpu, 2, &[h])?);
             let dy = f32_tensor(gpu, 3, &[t, h])?;
             let (x2, w2) = (x.clone(), w.clone());
-            Ok((
-                Box::new(move |rec: &mut Recorder| rms_norm(rec, &x, &w, 1e-5).map(drop))
-                    as DeviceWork,
-                Box::new(move |rec: &mut Recorder| {
-                    rms_norm_backward(rec, &x2, &w2, &dy, 1e-5).map(drop)
-                }) as DeviceWork,
-            ))
+            works(
+                move |rec| rms_norm(rec, &x, &w, 1e-5).map(drop),
+                move |rec| rms_norm_backward(rec, &x2, &w2, &dy, 1e-5).map(drop),
+            )
         }),
-    });
-
+    };
     let n = (t * inter) as f64;
-    cases.push(PairCase {
-        backward: "swiglu_backward",
-        forward: "swiglu",
+    let mlp = PairCase {
+        // Sigmoid 3 (exp, add, divide) and two products; the backward's chain rule adds six.
+        forward: side("swiglu", 5.0 * n, 12.0 * n),
+        backward: side("swiglu_backward", 11.0 * n, 20.0 * n),
         shape: format!("{t}x{inter}"),
-        // Sigmoid counted as 3 (exp, add, divide); backward adds both products' chain rules.
-        forward_flops: 5.0 * n,
-        backward_flops: 11.0 * n,
-        forward_bytes: 12.0 * n,
-        backward_bytes: 20.0 * n,
         build: Box::new(move |gpu| {
-            let g = f32_tensor(gpu, 1, &[t, inter])?;
-            let u = f32_tensor(gpu, 2, &[t, inter])?;
+            let (g, u) = (
+                f32_tensor(gpu, 1, &[t, inter])?,
+                f32_tensor(gpu, 2, &[t, inter])?,
+            );
             let dy = f32_tensor(gpu, 3, &[t, inter])?;
             let (g2, u2) = (g.clone(), u.clone());
-            Ok((
-                Box::new(move |rec: &mut Recorder| swiglu(rec, &g, &u).map(drop)) as DeviceWork,
-                Box::new(move |rec: &mut Recorder| swiglu_backward(rec, &g2, &u2, &dy).map(drop))
-                    as DeviceWork,
-            ))
+            works(
+                move |rec| swiglu(rec, &g, &u).map(drop),
+                move |rec| swiglu_backward(rec, &g2, &u2, &dy).map(drop),
+            )
         }),
-    });
-
-    let rows = LOSS_ROWS;
+    };
     let n = (rows * vocab) as f64;
-    cases.push(PairCase {
-        backward: "cross_entropy",
-        forward: "softmax",
+    let loss = PairCase {
+        // Max, subtract, exp, sum, divide; cross-entropy adds the one-hot and the row weight.
+        forward: side("softmax", 5.0 * n, 8.0 * n),
+        backward: side("cross_entropy", 7.0 * n, 8.0 * n),
         shape: format!("{rows}x{vocab}"),
-        // Softmax: max, subtract, exp, sum, divide; cross-entropy adds the one-hot and weight.
-        forward_flops: 5.0 * n,
-        backward_flops: 7.0 * n,
-        forward_bytes: 8.0 * n,
-        backward_bytes: 8.0 * n,
         build: Box::new(move |gpu| {
             let x = f32_tensor(gpu, 1, &[rows, vocab])?;
             let targets: Vec<u32> = (0..rows as u32).map(|i| i * 1531 % vocab as u32).collect();
             let tok = Tensor::from_u32(gpu, &[rows], &targets)?;
             let wt = Tensor::from_f32(gpu, &[rows], &vec![1.0 / rows as f32; rows])?;
             let x2 = x.clone();
-            Ok((
-                Box::new(move |rec: &mut Recorder| {
-                    softmax(rec, &x, SoftmaxOptions::default()).map(drop)
-                }) as DeviceWork,
-                Box::new(move |rec: &mut Recorder| cross_entropy(rec, &x2, &tok, &wt).map(drop))
-                    as DeviceWork,
-            ))
+            works(
+                move |rec| softmax(rec, &x, SoftmaxOptions::default()).map(drop),
+                move |rec| cross_entropy(rec, &x2, &tok, &wt).map(drop),
+            )
         }),
-    });
-    cases
+    };
+    vec![
+        attention,
+        linear_pair("q|k|v", DType::Q4_1, t, q + 2 * kv, h),
+        linear_pair("o (q_proj shape)", DType::Q4_1, t, h, q),
+        linear_pair("gate|up", DType::Q4_1, t, 2 * inter, h),
+        linear_pair("down", DType::Q4_1, t, h, inter),
+        // SmolLM2's tied LM head is Q8_0 in its Q4_1 file.
+        linear_pair("lm_head", DType::Q8_0, rows, vocab, h),
+        lora_pair("lora q dA", t, h, RANK, (RANK, t, h)),
+        lora_pair("lora q dB", t, RANK, q, (q, t, RANK)),
+        norm,
+        mlp,
+        loss,
+    ]
 }

@@ -81,9 +81,7 @@ pub fn bench(args: &BenchArgs) -> anyhow::Result<()> {
             step_repeats: args.train_repeats.max(1),
             kernels: opts,
         };
-        train::run(&llm, &train_opts, |row| {
-            println!("{}", if args.json { row.json() } else { row.line() })
-        })?;
+        train::run(&llm, &train_opts, args.json, |row| println!("{row}"))?;
     }
     Ok(())
 }
