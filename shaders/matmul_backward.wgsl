@@ -188,22 +188,6 @@ fn i8x4(q: u32) -> vec4<f32> {
     return vec4<f32>(bitcast<vec4<i32>>(vec4<u32>(q) << vec4<u32>(24u, 16u, 8u, 0u)) >> vec4<u32>(24u));
 }
 
-fn dense_at(e: u32) -> f32 {
-    if (W_DENSE == 1u) {
-        return unpack2x16float(w[e >> 1u])[e & 1u];
-    }
-    return bitcast<f32>(w[e]);
-}
-
-// Columns c0..c0+3 of row o of a dense W, read one element at a time (any `in`); past the
-// last column the last column's value, whose products the store drops.
-fn dense4(o: u32, c0: u32) -> vec4<f32> {
-    let base = o * p.n;
-    let last = p.n - 1u;
-    return vec4<f32>(dense_at(base + min(c0, last)), dense_at(base + min(c0 + 1u, last)),
-                     dense_at(base + min(c0 + 2u, last)), dense_at(base + min(c0 + 3u, last)));
-}
-
 // Quant-plane slot of block j of W's row o (gpu::tensor::quant_block_slot: rows in tiles of
 // 64, block-major inside a tile).
 fn quant_slot(o: u32, j: u32) -> u32 {

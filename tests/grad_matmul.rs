@@ -232,7 +232,9 @@ fn linear_layer_gradients_match_central_differences() {
 /// and 68, 132 (multiples of 4: dY and scales read four at a time), within and past the
 /// 64-row tiles of the quant plane, with and without a split reduction; dense in 37 (read
 /// element by element), 300 (16-byte reads, a partial 8-column group) and 64, 96; the
-/// accumulate path on the 17-row case.
+/// accumulate path on the 17-row case. On the register device W and dY are read through
+/// texture copies where they are whole texels (rows · out, out · in multiples of 4): dY by
+/// vec4 (out 68, 132) and by element (2x70, 4x70), a dense W by element (37x68).
 #[test]
 fn linear_input_grad_matches_central_differences_for_every_dtype() {
     let dtypes = [
@@ -250,6 +252,8 @@ fn linear_input_grad_matches_central_differences_for_every_dtype() {
                 (17, 64, 70),
                 (2, 32, 68),
                 (3, 96, 130),
+                (2, 64, 70),
+                (4, 32, 70),
             ]
         } else {
             [
@@ -258,6 +262,8 @@ fn linear_input_grad_matches_central_differences_for_every_dtype() {
                 (17, 96, 70),
                 (2, 64, 68),
                 (3, 300, 130),
+                (2, 37, 68),
+                (4, 37, 70),
             ]
         };
         for (ci, &(rows, n_in, n_out)) in shapes.iter().enumerate() {
@@ -425,12 +431,17 @@ fn backward_matches_numpy_fixture() {
                 }
             }
             .into_weight(&gpu);
-            let gt = upload(&gpu, &[rows, n_out], &common::json_f32(&c, "dy"));
-            let dx = gpu
-                .record(|rec| linear_input_grad(rec, &gt, &wt, None))
-                .unwrap();
-            let what = format!("{variant:?} fixture {}", c["name"]);
-            check(&gpu, &what, &dx, &common::json_f64(&c, "dx"));
+            // As given, and stacked four times: rows · out is then a multiple of 4, so on the
+            // register device dY is also read through a texture copy (whole texels only).
+            let (dy, want) = (common::json_f32(&c, "dy"), common::json_f64(&c, "dx"));
+            for copies in [1, 4] {
+                let gt = upload(&gpu, &[copies * rows, n_out], &dy.repeat(copies));
+                let dx = gpu
+                    .record(|rec| linear_input_grad(rec, &gt, &wt, None))
+                    .unwrap();
+                let what = format!("{variant:?} fixture {} x{copies}", c["name"]);
+                check(&gpu, &what, &dx, &want.repeat(copies));
+            }
         }
     }
 }

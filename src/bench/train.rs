@@ -108,6 +108,9 @@ impl TrainThroughput {
     }
 }
 
+/// Time only the kernel pairs (see [`run`]).
+pub const PAIRS_ONLY_ENV: &str = "NAVAGENT_BENCH_PAIRS_ONLY";
+
 /// Both parts, each row printed as it comes (JSON or a table line): the optimizer step first
 /// (the headline figure), then the kernel pairs.
 pub fn run(
@@ -116,9 +119,26 @@ pub fn run(
     json: bool,
     mut print: impl FnMut(String),
 ) -> anyhow::Result<()> {
-    let step = train_throughput(llm, opts)?;
-    print(if json { step.json() } else { step.line() });
-    for case in pair_cases() {
+    // NAVAGENT_BENCH_PAIRS_ONLY skips the minute-long optimizer step to time kernel pairs
+    // alone: "1" times them all, any other value only pairs whose backward kernel it names.
+    let pairs_only = std::env::var(PAIRS_ONLY_ENV).ok().filter(|v| v != "0");
+    if pairs_only.is_none() {
+        let step = train_throughput(llm, opts)?;
+        print(if json { step.json() } else { step.line() });
+    }
+    let wanted = pairs_only.filter(|v| v != "1");
+    let mut cases = pair_cases();
+    if wanted.is_some() {
+        // The q|k|v shape in linear_input_grad's other dtypes, to compare them with qmatmul.
+        let (t, h, qkv) = (SEQ_LEN, 576, 960);
+        for dtype in [DType::Q4_0, DType::F16, DType::F32] {
+            cases.push(linear_pair("q|k|v", dtype, t, qkv, h));
+        }
+    }
+    for case in cases {
+        if wanted.as_deref().is_some_and(|k| k != case.backward.name) {
+            continue;
+        }
         let r = time_pair(&llm.gpu, &case, &opts.kernels)?;
         print(if json { r.json() } else { r.line() });
     }
@@ -315,20 +335,28 @@ fn f32_tensor(gpu: &Gpu, seed: u64, shape: &[usize]) -> GpuResult<Tensor> {
     Tensor::from_f32(gpu, shape, &SplitMix64::new(seed).vec_f32(n))
 }
 
-/// Random GGUF blocks (Q4_1 or Q8_0: SmolLM2's projections and its tied LM head), uploaded
-/// as the model loader does.
+/// Random GGUF blocks (Q4_1, Q8_0: SmolLM2's projections and its tied LM head; Q4_0), or
+/// random f16 / f32 values, uploaded as the model loader does.
 fn ggml_weight(gpu: &Gpu, dtype: DType, out: usize, inp: usize) -> GpuResult<Tensor> {
     let mut rng = SplitMix64::new(3);
+    if !dtype.is_quantized() {
+        // Dense weights (the other dtypes linear_input_grad takes): values don't set the time.
+        let v = rng.vec_f32(out * inp);
+        let t = match dtype {
+            DType::F16 => Tensor::from_f32_as_f16(gpu, &[out, inp], &v)?,
+            _ => Tensor::from_f32(gpu, &[out, inp], &v)?,
+        };
+        return Ok(t.into_weight(gpu));
+    }
     let mut bytes = Vec::new();
     for _ in 0..out * inp / 32 {
         let d = half::f16::from_f32(rng.uniform(0.001, 0.05) as f32);
         bytes.extend_from_slice(&d.to_le_bytes());
-        let mut quants = 32;
         if dtype == DType::Q4_1 {
             let min = half::f16::from_f32(rng.uniform(-0.2, 0.2) as f32);
             bytes.extend_from_slice(&min.to_le_bytes());
-            quants = 16;
         }
+        let quants = if dtype == DType::Q8_0 { 32 } else { 16 };
         bytes.extend((0..quants).map(|_| (rng.next_u64() & 0xff) as u8));
     }
     Ok(Tensor::from_ggml_blocks(gpu, &[out, inp], dtype, &bytes)?.into_weight(gpu))
@@ -338,7 +366,11 @@ fn ggml_weight(gpu: &Gpu, dtype: DType, out: usize, inp: usize) -> GpuResult<Ten
 /// backward does as many flops as the forward).
 fn linear_pair(name: &str, dtype: DType, rows: usize, out: usize, inp: usize) -> PairCase {
     let flops = 2.0 * (rows * out * inp) as f64;
-    let bytes = (out * inp / 32 * dtype.ggml_block_bytes() + 4 * rows * (out + inp)) as f64;
+    let w_bytes = match dtype.is_quantized() {
+        true => out * inp / 32 * dtype.ggml_block_bytes(),
+        false => dtype.storage_bytes(out * inp) as usize,
+    };
+    let bytes = (w_bytes + 4 * rows * (out + inp)) as f64;
     PairCase {
         forward: side("qmatmul", flops, bytes),
         backward: side("linear_input_grad", flops, bytes),

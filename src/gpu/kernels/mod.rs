@@ -16,6 +16,7 @@ pub mod gcn;
 pub mod gcn_backward;
 pub mod gemv;
 pub mod kv_store;
+pub mod linear_input_grad;
 pub mod lora;
 pub mod matmul;
 pub mod matmul_backward;
