@@ -172,6 +172,9 @@ fn product_workgroup(
 // read four values of o per 16-byte load (lavapipe pays per load instruction, not per byte).
 // Invocation x is column group x % nb of split range x / nb, so a narrow W still fills
 // whole workgroups. W_DENSE (scalar dense reads): 0 f32, 1 f16.
+// The generated code reads W and dY through its own wl / wword / dyl / dya: from a4 and w4
+// below, or on CPU adapters from texture copies (one vector gather per load on lavapipe, not
+// a loop over the lanes: see gpu::kernels::linear_input_grad).
 const W_DENSE: u32 = {{W_DENSE}}u;
 
 @group(0) @binding(1) var<storage, read> a4: array<vec4<f32>>;

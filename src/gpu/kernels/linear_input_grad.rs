@@ -4,17 +4,19 @@
 //!
 //! On CPU adapters it reads W's texture copy and a texture copy of dY: lavapipe turns each
 //! storage-buffer load into a loop over the lanes but fetches a texel with one vector gather,
-//! which made the SmolLM2 training shapes 3.5-15x faster (`NAVAGENT_BENCH_PAIRS_ONLY=1
-//! navagent-gpu bench train`, BENCHMARKS.md).
+//! which (with fewer split ranges on the register variant) made the SmolLM2 training shapes
+//! 3-5.5x (Q4_1, Q4_0, Q8_0) and 9-17x (f16, f32) faster: 0.75-1.7x qmatmul's time on the
+//! same weights (2026-12-17, `NAVAGENT_BENCH_PAIRS_ONLY=linear_input_grad navagent-gpu
+//! bench train`, alternating with the previous build).
 use super::matmul_backward::{
     check_accumulate, defines, run_split, split_reduction, ProductParams, KERNEL, SOURCE,
-    TARGET_WORKGROUPS,
+    TARGET_WORKGROUPS, VARIANT_FAMILY,
 };
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
 use crate::gpu::tensor::QUANT_BLOCK;
 use crate::gpu::weight_texture::wgsl_texture_fn;
-use crate::gpu::{Access, Binding, DType, Defines, KernelSpec, Recorder, Tensor};
+use crate::gpu::{Access, Binding, DType, Defines, KernelSpec, Recorder, Tensor, Variant};
 
 /// Most rows of dY one linear_input_grad invocation owns (8 vec4 accumulators per row for a
 /// quantized W: 4 rows are what a GPU's registers hold; lavapipe spills them but still
@@ -22,6 +24,11 @@ use crate::gpu::{Access, Binding, DType, Defines, KernelSpec, Recorder, Tensor};
 const MAX_LINEAR_ROWS: usize = 4;
 /// linear_input_grad's invocations to aim for before splitting `out` (its workgroups hold 64).
 const TARGET_INVOCATIONS: usize = TARGET_WORKGROUPS * 64;
+/// The same for the register variant (CPU adapters): 32 workgroups keep 2-16 cores busy, and
+/// fewer split ranges write and re-read less partial sum. 2048 against 8192 on lavapipe, two
+/// alternating rounds: down 384x1536->576 Q4_1 62 vs 124-139 ms, LM head 32x576->49152 Q8_0
+/// 177-182 vs 290-339 ms, the other shapes within the noise.
+const TARGET_INVOCATIONS_REGISTER: usize = 2048;
 
 /// linear_input_grad's scalar reads of a dense W (W_DENSE: 0 f32, 1 f16), through the
 /// generated `wword(e)`: word e of W, from its buffer or its texture copy.
@@ -281,8 +288,11 @@ pub(super) fn record_linear(
     let col_groups = n_in.div_ceil(kernel.columns());
     let row_groups = rows.div_ceil(kernel.rows);
     let (parallel, align) = (col_groups * row_groups, if kernel.o4 { 4 } else { 1 });
-    let (splits, chunk) =
-        split_reduction(rec, n_out, parallel, TARGET_INVOCATIONS, rows * n_in, align);
+    let target = match rec.gpu().registry.variant(VARIANT_FAMILY) {
+        Variant::Register => TARGET_INVOCATIONS_REGISTER,
+        Variant::Workgroup => TARGET_INVOCATIONS,
+    };
+    let (splits, chunk) = split_reduction(rec, n_out, parallel, target, rows * n_in, align);
     let quant_words = n_out * n_in / QUANT_BLOCK * dtype.quant_words();
     let params = ProductParams {
         m: u32_of(rows, KERNEL, "rows")?,

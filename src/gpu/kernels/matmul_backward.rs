@@ -19,7 +19,7 @@ pub(super) const SOURCE: &str = include_str!("../../../shaders/matmul_backward.w
 pub(super) const KERNEL: &str = "matmul_backward";
 /// The forward's family: its variant (which the registry knows and tests force per device)
 /// picks this family's too.
-const VARIANT_FAMILY: &str = "matmul";
+pub(super) const VARIANT_FAMILY: &str = "matmul";
 /// Workgroups a product should spread over before its reduction is split: a few dozen keep
 /// a GPU's cores (and a CPU adapter's) busy; the partial sums cost one more small dispatch.
 pub(super) const TARGET_WORKGROUPS: usize = 128;
