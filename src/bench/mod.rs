@@ -262,7 +262,10 @@ pub fn load_bench_smollm2() -> (std::sync::Arc<Gpu>, crate::model::llama::Llama)
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("weights/cache/SmolLM2-135M-Instruct-Q4_1.gguf");
     if !path.exists() {
-        panic!("{} is missing: run weights/fetch_smollm2.sh first", path.display());
+        panic!(
+            "{} is missing: run weights/fetch_smollm2.sh first",
+            path.display()
+        );
     }
     let gpu = Gpu::new(&crate::gpu::AdapterChoice::from_env()).unwrap_or_else(|e| panic!("{e}"));
     let llm = crate::model::llama::Llama::load(gpu.clone(), &path, &Default::default())

@@ -160,10 +160,13 @@ pub fn decision_lora(args: &NavAgentArgs) -> Option<PathBuf> {
     if args.model.is_some() {
         return None;
     }
-    [PathBuf::from("."), PathBuf::from(env!("CARGO_MANIFEST_DIR"))]
-        .iter()
-        .map(|root| root.join(SHIPPED_LORA))
-        .find(|p| p.join("adapter_config.json").exists())
+    [
+        PathBuf::from("."),
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")),
+    ]
+    .iter()
+    .map(|root| root.join(SHIPPED_LORA))
+    .find(|p| p.join("adapter_config.json").exists())
 }
 
 impl Models {

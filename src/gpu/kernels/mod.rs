@@ -7,8 +7,8 @@
 //! - shape/dtype guards run before anything is recorded and name the caller's location.
 pub mod attention;
 pub mod attention_backward;
-pub mod columns;
 mod attention_wgsl;
+pub mod columns;
 pub mod conv;
 pub mod elementwise;
 pub mod embedding;
