@@ -113,24 +113,22 @@ fn dense_rows_residual_and_fused_swiglu_on(gpu: &navagent_gpu::gpu::Gpu) {
     let w = random(1, n * k);
     let x = random(2, m * k);
     let res = random(3, m * n);
-    let xt = Tensor::from_f32(&gpu, &[m, k], &x).unwrap();
+    let xt = Tensor::from_f32(gpu, &[m, k], &x).unwrap();
     let w64: Vec<f64> = w.iter().map(|&v| v as f64).collect();
     let mut want = reference(&x, &w64, m, n, k);
     for (a, r) in want.iter_mut().zip(&res) {
         *a += *r as f64;
     }
-    let rt = Tensor::from_f32(&gpu, &[m, n], &res).unwrap();
+    let rt = Tensor::from_f32(gpu, &[m, n], &res).unwrap();
     for (name, wt, tol) in [
         (
             "f32",
-            Tensor::from_f32(&gpu, &[n, k], &w)
-                .unwrap()
-                .into_weight(gpu),
+            Tensor::from_f32(gpu, &[n, k], &w).unwrap().into_weight(gpu),
             1e-6,
         ),
         (
             "f16",
-            Tensor::from_f32_as_f16(&gpu, &[n, k], &w)
+            Tensor::from_f32_as_f16(gpu, &[n, k], &w)
                 .unwrap()
                 .into_weight(gpu),
             2e-3,
@@ -151,7 +149,7 @@ fn dense_rows_residual_and_fused_swiglu_on(gpu: &navagent_gpu::gpu::Gpu) {
             .unwrap();
         assert_close(
             &format!("{name} + residual"),
-            &got.read_f32(&gpu).unwrap(),
+            &got.read_f32(gpu).unwrap(),
             &want,
             tol,
         );
@@ -162,7 +160,7 @@ fn dense_rows_residual_and_fused_swiglu_on(gpu: &navagent_gpu::gpu::Gpu) {
     let (ub, uv) = random_blocks(DType::Q4_1, inter, k, 8);
     let row_bytes = k / 32 * 20;
     let wt = Tensor::from_ggml_blocks(
-        &gpu,
+        gpu,
         &[2 * inter, k],
         DType::Q4_1,
         &interleave_rows(&gb, &ub, row_bytes),
@@ -192,7 +190,7 @@ fn dense_rows_residual_and_fused_swiglu_on(gpu: &navagent_gpu::gpu::Gpu) {
         })
         .unwrap();
     assert_eq!(got.shape(), [m, inter]);
-    assert_close("swiglu q4_1", &got.read_f32(&gpu).unwrap(), &want, 1e-5);
+    assert_close("swiglu q4_1", &got.read_f32(gpu).unwrap(), &want, 1e-5);
 }
 
 /// A tensor's texel copy (where the device keeps one) holds exactly its buffer's values.

@@ -148,7 +148,7 @@ fn missing_split_and_dataset_folder() {
         .err()
         .unwrap();
     assert!(
-        matches!(&e, NavError::Io { path, .. } if path == &PathBuf::from(ds_dir.join("graph/nodes.txt"))),
+        matches!(&e, NavError::Io { path, .. } if path == &ds_dir.join("graph/nodes.txt")),
         "{e}"
     );
     std::fs::remove_dir_all(&dir).unwrap();

@@ -270,7 +270,7 @@ fn an_episode_that_never_stops_ends_after_56_actions() {
     let g = graph(&node_refs, &links);
     let inst = instance(vec![0, 1], 0.0);
     for (ds, agent_actions) in [(DatasetName::Touchdown, 56), (DatasetName::Map2seq, 55)] {
-        let ep = replay(&g, &inst, ds, &vec![Action::Left; 100]);
+        let ep = replay(&g, &inst, ds, &[Action::Left; 100]);
         assert_eq!(ep.nav.actions().len(), MAX_STEPS + 1, "{ds}");
         assert_eq!(ep.agent_actions().len(), agent_actions, "{ds}");
         assert!(ep.agent_actions().iter().all(|&a| a == Action::Forward));

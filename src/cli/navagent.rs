@@ -272,6 +272,6 @@ impl Models {
 
 fn load_map(gpu: &std::sync::Arc<Gpu>, llm: &Llama, path: &Path) -> anyhow::Result<TopoEncoder> {
     let config = TopoEncoderConfig::for_llm(llm.config.hidden);
-    Ok(TopoEncoder::load(gpu, config, path)
-        .with_context(|| format!("loading map weights {}", path.display()))?)
+    TopoEncoder::load(gpu, config, path)
+        .with_context(|| format!("loading map weights {}", path.display()))
 }

@@ -316,12 +316,12 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
                 s.step, s.loss, s.lr
             );
         }
-        if s.step % args.checkpoint_every.max(1) == 0 || trainer.finished() {
+        if s.step.is_multiple_of(args.checkpoint_every.max(1)) || trainer.finished() {
             trainer.save_checkpoint(&checkpoint)?;
             plot_loss(&losses, &args.out.join("loss.png"))?;
         }
         if let Some(v) = validation.as_mut() {
-            if s.step % args.val_every.max(1) == 0 || trainer.finished() {
+            if s.step.is_multiple_of(args.val_every.max(1)) || trainer.finished() {
                 let dir = args.out.join("val_lora");
                 save_peft(
                     &llm.gpu,

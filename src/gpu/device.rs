@@ -227,7 +227,9 @@ impl Gpu {
 
     /// Largest buffer one storage binding may cover on this adapter.
     pub fn max_binding_bytes(&self) -> u64 {
-        (self.limits.max_storage_buffer_binding_size as u64).min(self.limits.max_buffer_size)
+        self.limits
+            .max_storage_buffer_binding_size
+            .min(self.limits.max_buffer_size)
     }
 
     /// Pipelines compiled so far (each kernel/variant/template once).

@@ -158,7 +158,7 @@ impl<'g> Navigator<'g> {
                 relative_angle(cur.heading_deg, a).total_cmp(&relative_angle(cur.heading_deg, b))
             });
             let m = sorted.len();
-            forward = if m % 2 == 0 {
+            forward = if m.is_multiple_of(2) {
                 closest_heading(cur.heading_deg, [sorted[m / 2 - 1], sorted[m / 2]])?
             } else {
                 sorted[m / 2]

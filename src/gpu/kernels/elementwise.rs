@@ -86,7 +86,7 @@ pub fn swiglu(rec: &mut Recorder, gate: &Tensor, up: &Tensor) -> GpuResult<Tenso
 pub fn swiglu_fused(rec: &mut Recorder, gate_up: &Tensor) -> GpuResult<Tensor> {
     check_f32("swiglu_fused", gate_up)?;
     let two_d = gate_up.dim(-1);
-    guard(two_d % 2 == 0, KERNEL, || {
+    guard(two_d.is_multiple_of(2), KERNEL, || {
         format!("swiglu_fused: the last dim holds gate then up and must be even, got {gate_up:?}")
     })?;
     let d = two_d / 2;
@@ -117,7 +117,7 @@ pub fn swiglu_backward(
     let d_gate = Tensor::empty(gpu, gate.shape(), DType::F32)?;
     let d_up = Tensor::empty(gpu, gate.shape(), DType::F32)?;
     let n = gate.numel();
-    let vec4 = n % 4 == 0;
+    let vec4 = n.is_multiple_of(4);
     let w = if vec4 { 4 } else { 1 };
     let params = ElementwiseParams::new(u32_of(n / w, KERNEL, "elements")?);
     let entry = if vec4 {
@@ -211,7 +211,7 @@ fn binary(rec: &mut Recorder, a: &Tensor, b: &Tensor, b_len: usize, op: u32) -> 
     let gpu = rec.gpu();
     let out = Tensor::empty(gpu, a.shape(), DType::F32)?;
     let n = a.numel();
-    let vec4 = n % 4 == 0 && b_len % 4 == 0;
+    let vec4 = n.is_multiple_of(4) && b_len.is_multiple_of(4);
     let w = if vec4 { 4 } else { 1 };
     let mut params = ElementwiseParams::new(u32_of(n / w, KERNEL, "elements")?);
     params.b_len = (b_len / w) as u32;
@@ -227,7 +227,7 @@ fn unary(rec: &mut Recorder, x: &Tensor, s: f32, act: Activation) -> GpuResult<T
     let gpu = rec.gpu();
     let out = Tensor::empty(gpu, x.shape(), DType::F32)?;
     let n = x.numel();
-    let vec4 = n % 4 == 0;
+    let vec4 = n.is_multiple_of(4);
     let w = if vec4 { 4 } else { 1 };
     let mut params = ElementwiseParams::new(u32_of(n / w, KERNEL, "elements")?);
     params.scale = s;
@@ -252,7 +252,7 @@ fn swiglu_rows(
     let gpu = rec.gpu();
     let out = Tensor::empty(gpu, out_shape, DType::F32)?;
     let n: usize = out_shape.iter().product();
-    let vec4 = d % 4 == 0;
+    let vec4 = d.is_multiple_of(4);
     let w = if vec4 { 4 } else { 1 };
     let mut params = ElementwiseParams::new(u32_of(n / w, KERNEL, "elements")?);
     params.d = (d / w).max(1) as u32;

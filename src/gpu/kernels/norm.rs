@@ -97,7 +97,7 @@ fn record(
         (Variant::Workgroup, false) => ("norm_workgroup", 1),
         (Variant::Workgroup, true) => ("rms_backward_workgroup", 1),
         (Variant::Register, true) => ("rms_backward_register", 64),
-        (Variant::Register, false) if d % 4 == 0 => ("norm_register_vec4", 64),
+        (Variant::Register, false) if d.is_multiple_of(4) => ("norm_register_vec4", 64),
         (Variant::Register, false) => ("norm_register", 64),
     };
     let spec = KernelSpec {

@@ -206,7 +206,7 @@ pub fn adamw_step(
         }
     }
     let n = param.numel();
-    let vec4 = n % 4 == 0;
+    let vec4 = n.is_multiple_of(4);
     let w = if vec4 { 4 } else { 1 };
     let mut params = OptimizerParams::new(u32_of(n / w, KERNEL, "adamw_step elements")?);
     // Scalars in f64 as torch computes them in Python floats, then rounded once.
@@ -253,7 +253,7 @@ pub fn fill_zero(rec: &mut Recorder, t: &Tensor) -> GpuResult<()> {
         format!("fill_zero: {t:?} must be f32")
     })?;
     let n = t.numel();
-    let vec4 = n % 4 == 0;
+    let vec4 = n.is_multiple_of(4);
     let w = if vec4 { 4 } else { 1 };
     let params = OptimizerParams::new(u32_of(n / w, KERNEL, "fill_zero elements")?);
     let entry = if vec4 { "fill_zero_vec4" } else { "fill_zero" };
@@ -273,7 +273,7 @@ pub fn add_scaled_in_place(rec: &mut Recorder, y: &Tensor, x: &Tensor, s: f32) -
         format!("add_scaled_in_place: y and x share one buffer {y:?}; use elementwise::scale")
     })?;
     let n = y.numel();
-    let vec4 = n % 4 == 0;
+    let vec4 = n.is_multiple_of(4);
     let w = if vec4 { 4 } else { 1 };
     let mut params = OptimizerParams::new(u32_of(n / w, KERNEL, "add_scaled_in_place elements")?);
     params.scale = s;

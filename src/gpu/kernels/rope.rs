@@ -102,7 +102,7 @@ fn record(
     )?;
     let rotary_dim = opts.rotary_dim.unwrap_or(head_dim);
     guard(
-        rotary_dim % 2 == 0 && rotary_dim <= head_dim,
+        rotary_dim.is_multiple_of(2) && rotary_dim <= head_dim,
         KERNEL,
         || format!("rotary_dim must be even and at most head_dim = {head_dim}, got {rotary_dim}"),
     )?;

@@ -80,7 +80,7 @@ pub fn softmax(rec: &mut Recorder, x: &Tensor, opts: SoftmaxOptions) -> GpuResul
             )?;
             let mask_rows = mask.numel() / cols;
             guard(
-                opts.mask_group >= 1 && rows % (mask_rows * opts.mask_group) == 0,
+                opts.mask_group >= 1 && rows.is_multiple_of(mask_rows * opts.mask_group),
                 KERNEL,
                 || {
                     format!(
@@ -110,7 +110,7 @@ pub fn softmax(rec: &mut Recorder, x: &Tensor, opts: SoftmaxOptions) -> GpuResul
     };
     let (entry, rows_per_group) = match gpu.registry.variant(KERNEL) {
         Variant::Workgroup => ("softmax_workgroup", 1),
-        Variant::Register if cols % 4 == 0 => ("softmax_register_vec4", 64),
+        Variant::Register if cols.is_multiple_of(4) => ("softmax_register_vec4", 64),
         Variant::Register => ("softmax_register", 64),
     };
     let spec = KernelSpec {

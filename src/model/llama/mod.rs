@@ -666,7 +666,7 @@ impl Llama {
                 }
                 // Keep the texel copy in step (the LM head reads x from it) or drop it.
                 match (x.texels(), xl.texels()) {
-                    (Some(src), Some(dst)) if h % 4 == 0 => {
+                    (Some(src), Some(dst)) if h.is_multiple_of(4) => {
                         for (i, &(_, r)) in picked.iter().enumerate() {
                             TexelTensor::record_copy(
                                 &mut rec,

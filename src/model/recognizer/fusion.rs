@@ -95,7 +95,7 @@ const LAYER_TENSORS: [&str; 16] = [
 impl FusionConfig {
     fn check(&self) -> ModelResult<()> {
         let c = self;
-        if c.hidden == 0 || c.heads == 0 || c.hidden % c.heads != 0 || c.rounds == 0 {
+        if c.hidden == 0 || c.heads == 0 || !c.hidden.is_multiple_of(c.heads) || c.rounds == 0 {
             return Err(ModelError::Invalid(format!(
                 "fusion config: hidden {} must be a nonzero multiple of heads {}, rounds {} >= 1",
                 c.hidden, c.heads, c.rounds
