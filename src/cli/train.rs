@@ -225,6 +225,13 @@ fn options(args: &TrainArgs, n_layers: usize) -> anyhow::Result<TrainOptions> {
 pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating the output folder {}", args.out.display()))?;
+    let state = args.out.join("checkpoint").join("state.json");
+    anyhow::ensure!(
+        !args.resume || state.exists(),
+        "--resume: {} does not exist (no checkpoint was written in --out {}); run without --resume to start",
+        state.display(),
+        args.out.display()
+    );
     let model_path = match &args.model {
         Some(p) => p.clone(),
         None => super::navagent::default_model()?,
