@@ -179,8 +179,9 @@ impl<'m> Trainer<'m> {
         self.opts.adapter.layers.start
     }
 
-    /// The frozen layers' output for example `index` (computed once, then from memory or disk).
-    fn hidden_of(&mut self, index: usize, ex: &Example) -> ModelResult<&[f32]> {
+    /// Makes sure the frozen layers' output for example `index` is in memory (computed once,
+    /// or read from the disk cache).
+    fn cache_hidden(&mut self, index: usize, ex: &Example) -> ModelResult<()> {
         if !self.hidden.contains_key(&index) {
             let h = self.llm.config.hidden * ex.sequence.tokens.len();
             let file = self.hidden_dir.as_ref().map(|d| {
@@ -210,7 +211,7 @@ impl<'m> Trainer<'m> {
             };
             self.hidden.insert(index, values);
         }
-        Ok(&self.hidden[&index])
+        Ok(())
     }
 
     /// One optimizer step over the next batch of `examples` (the whole training set, indexed
@@ -238,12 +239,15 @@ impl<'m> Trainer<'m> {
         let mut loss = 0.0;
         let mut tokens = 0;
         for &i in &batch {
+            self.cache_hidden(i, &examples[i])?;
+        }
+        for &i in &batch {
             let ex = &examples[i];
-            let input = self.hidden_of(i, ex)?.to_vec();
+            let input = &self.hidden[&i];
             let seq = &ex.sequence;
             let weights = vec![weight; seq.targets.len()];
             let out = self.llm.lora_loss_and_grads(
-                &input,
+                input,
                 self.first_layer(),
                 &self.params,
                 &self.grads,

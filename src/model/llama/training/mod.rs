@@ -195,7 +195,7 @@ impl Llama {
             rec.copy(&d_xs, i as u64 * row, &dx, r as u64 * row, row);
         }
         for (l, s) in (first_layer..c.n_layers).zip(&saved).rev() {
-            dx = self.block_backward(&mut rec, l, s, &dx, lora, grads)?;
+            dx = self.block_backward(&mut rec, l, s, &dx, &positions, lora, grads)?;
             rec.flush();
         }
         rec.submit();
@@ -299,6 +299,7 @@ impl Llama {
         l: usize,
         sv: &BlockSaved,
         dx2: &Tensor,
+        positions: &Tensor,
         lora: &LoraSet,
         grads: &LoraSet,
     ) -> ModelResult<Tensor> {
@@ -349,18 +350,17 @@ impl Llama {
             None,
             attention_opts(),
         )?;
-        let positions = positions(self, t)?;
         let ro = self.rope_opts();
         let dq = rope_backward(
             rec,
             &dq.reshape(&[t, c.n_heads, c.head_dim])?,
-            &positions,
+            positions,
             ro,
         )?;
         let dk = rope_backward(
             rec,
             &dk.reshape(&[t, c.n_kv_heads, c.head_dim])?,
-            &positions,
+            positions,
             ro,
         )?;
         let (dq, dk, dv) = (
