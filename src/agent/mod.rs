@@ -118,20 +118,9 @@ impl<'m> NavAgent<'m> {
             .tokenizer
             .as_ref()
             .ok_or_else(|| ModelError::Invalid("NavAgent needs a model with a tokenizer".into()))?;
-        let piece = |text: &str| -> ModelResult<Vec<u32>> {
-            Ok(tok
-                .inner
-                .encode(text, false)
-                .map_err(|e| ModelError::Tokenizer(e.to_string()))?
-                .get_ids()
-                .to_vec())
-        };
-        let candidates = Action::ALL
-            .iter()
-            .map(|&a| Ok((a, piece(&format!(" {}", a.as_str()))?)))
-            .collect::<ModelResult<Vec<_>>>()?;
-        let choices = ActionChoices::new(candidates).map_err(ModelError::Invalid)?;
-        let placeholder = piece(" ")?.first().copied().unwrap_or(0);
+        let choices =
+            ActionChoices::new(prompt::action_tokens(tok)?).map_err(ModelError::Invalid)?;
+        let placeholder = prompt::map_placeholder(tok)?;
         let cache = llm.new_cache(config.batch_capacity, config.max_context)?;
         Ok(Self {
             llm,
@@ -179,12 +168,7 @@ impl<'m> NavAgent<'m> {
 
     fn encode(&self, text: &str) -> ModelResult<Vec<u32>> {
         let tok = self.llm.tokenizer.as_ref().expect("checked in new");
-        Ok(tok
-            .inner
-            .encode(text, false)
-            .map_err(|e| ModelError::Tokenizer(e.to_string()))?
-            .get_ids()
-            .to_vec())
+        tok.encode_piece(text)
     }
 
     /// Tokens of an episode's header (`full`) still to feed after copying the shared header's

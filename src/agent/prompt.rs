@@ -1,7 +1,9 @@
 //! The decision prompt, in the style of VELMA's text-only agent: a header with the action
 //! space and the instruction, then one numbered line per step holding the observations at that
 //! step and the action taken. Each step only appends text, so the KV cache is never rebuilt.
-use crate::nav::{DatasetName, StepRequest};
+use crate::model::error::ModelResult;
+use crate::model::tokenizer::TextTokenizer;
+use crate::nav::{Action, DatasetName, StepRequest};
 
 /// The start of every episode's prompt, up to the instruction: its KV rows are computed once
 /// and copied into each new episode's cache.
@@ -21,6 +23,19 @@ pub fn episode_header(instruction: &str, dataset: DatasetName) -> String {
         s.push_str("1. forward\n");
     }
     s
+}
+
+/// Each action word as it follows the step number (" forward", …), tokenized on its own.
+pub fn action_tokens(tok: &TextTokenizer) -> ModelResult<Vec<(Action, Vec<u32>)>> {
+    Action::ALL
+        .iter()
+        .map(|&a| Ok((a, tok.encode_piece(&format!(" {}", a.as_str()))?)))
+        .collect()
+}
+
+/// The token whose rows the map embeddings replace (a space).
+pub fn map_placeholder(tok: &TextTokenizer) -> ModelResult<u32> {
+    Ok(tok.encode_piece(" ")?.first().copied().unwrap_or(0))
 }
 
 /// The number of the agent's `step`-th decision in the action sequence.

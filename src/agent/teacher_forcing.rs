@@ -6,7 +6,7 @@
 //! Text-only, like the default run: the observations are the intersection lines. Every piece
 //! is tokenized on its own, as [`super::NavAgent`] feeds it, so the training sequence and the
 //! inference cache hold the same token ids.
-use crate::model::error::{ModelError, ModelResult};
+use crate::model::error::ModelResult;
 use crate::model::tokenizer::TextTokenizer;
 use crate::nav::{gold_action, Action, DatasetName, Episode, Instance, StepRequest, StreetGraph};
 
@@ -35,27 +35,15 @@ pub struct TeacherForcing<'t> {
 
 impl<'t> TeacherForcing<'t> {
     pub fn new(tokenizer: &'t TextTokenizer) -> ModelResult<Self> {
-        let mut me = Self {
+        Ok(Self {
             tokenizer,
-            action_tokens: Vec::new(),
-            placeholder: 0,
-        };
-        me.action_tokens = Action::ALL
-            .iter()
-            .map(|&a| Ok((a, me.piece(&format!(" {}", a.as_str()))?)))
-            .collect::<ModelResult<_>>()?;
-        me.placeholder = me.piece(" ")?.first().copied().unwrap_or(0);
-        Ok(me)
+            action_tokens: prompt::action_tokens(tokenizer)?,
+            placeholder: prompt::map_placeholder(tokenizer)?,
+        })
     }
 
     fn piece(&self, text: &str) -> ModelResult<Vec<u32>> {
-        Ok(self
-            .tokenizer
-            .inner
-            .encode(text, false)
-            .map_err(|e| ModelError::Tokenizer(e.to_string()))?
-            .get_ids()
-            .to_vec())
+        self.tokenizer.encode_piece(text)
     }
 
     /// The gold episode of `instance` as the agent would have seen and answered it;

@@ -135,6 +135,16 @@ impl TextTokenizer {
         Ok(ids)
     }
 
+    /// Ids of `text` alone, never with BOS: a piece of a prompt that is fed after its start.
+    pub fn encode_piece(&self, text: &str) -> ModelResult<Vec<u32>> {
+        Ok(self
+            .inner
+            .encode(text, false)
+            .map_err(tok_err)?
+            .get_ids()
+            .to_vec())
+    }
+
     /// Text of `ids`, special tokens left out.
     pub fn decode(&self, ids: &[u32]) -> ModelResult<String> {
         self.inner.decode(ids, true).map_err(tok_err)
