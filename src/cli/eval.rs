@@ -23,6 +23,10 @@ pub struct EvalArgs {
     /// automatic first forward) or {"id", "path": [panoid, ...]}.
     #[arg(long)]
     pub predictions: PathBuf,
+    /// Read an action word that is no action as forward (as VELMA's agent does) instead of
+    /// refusing the predictions; the output says how many were read so.
+    #[arg(long)]
+    pub lenient: bool,
     /// Per-instance scores, JSON Lines of {"id", "path", "tc", "spd", "kpa"}.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -53,7 +57,10 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         args.scenario,
         &args.split,
     )?;
-    let preds = predictions::read_predictions(&dataset, &args.predictions)
+    let options = predictions::ParseOptions {
+        lenient: args.lenient,
+    };
+    let preds = predictions::read_predictions_with(&dataset, &args.predictions, options)
         .with_context(|| format!("reading predictions {}", args.predictions.display()))?;
     let scored = predictions::evaluate_predictions(&dataset, &preds)?;
     let aggregate = AggregateMetrics::from_instances(scored.iter().map(|s| &s.2));
@@ -61,6 +68,16 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     println!("{}: {} predictions", dataset.label(), scored.len());
     if missing > 0 {
         println!("note: {missing} instances of the split have no prediction and are not scored");
+    }
+    if args.lenient {
+        let words: usize = preds.iter().map(|p| p.unknown_actions).sum();
+        let lines = preds.iter().filter(|p| p.unknown_actions > 0).count();
+        println!(
+            "--lenient: {words} unknown action word{} in {lines} prediction{} read as forward \
+             (as VELMA's agent does)",
+            if words == 1 { "" } else { "s" },
+            if lines == 1 { "" } else { "s" }
+        );
     }
     println!("{}", aggregate.table());
     if let Some(out) = &args.out {
