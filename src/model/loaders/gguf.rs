@@ -128,6 +128,13 @@ impl GgmlType {
 
 const SUPPORTED: &str = "F32, F16, BF16, Q8_0, Q4_0, Q4_1";
 
+/// Deepest nesting of metadata arrays read (real files nest none; ggml's reader refuses any):
+/// the reader recurses once per level, so a crafted file must not choose the depth.
+pub const MAX_ARRAY_DEPTH: usize = 8;
+
+/// Bytes of a tensor info without its name: dims count, one dim, type, offset.
+const MIN_TENSOR_INFO_BYTES: usize = 8 + 4 + 8 + 4 + 8;
+
 fn ggml_type_name(code: u32) -> String {
     let known = [
         "F32", "F16", "Q4_0", "Q4_1", "Q4_2", "Q4_3", "Q5_0", "Q5_1", "Q8_0", "Q8_1", "Q2_K",
@@ -226,7 +233,15 @@ impl<'a> Cursor<'a> {
         let raw = self.take(n, what)?;
         Ok(String::from_utf8_lossy(raw).into_owned())
     }
-    fn value(&mut self, ty: u32, what: &str) -> ModelResult<GgufValue> {
+    fn format_error(&self, message: String) -> ModelError {
+        ModelError::Format {
+            path: self.path.to_path_buf(),
+            format: "GGUF",
+            message,
+        }
+    }
+    /// A value of type `ty`; `depth` counts the arrays it sits in.
+    fn value(&mut self, ty: u32, what: &str, depth: usize) -> ModelResult<GgufValue> {
         Ok(match ty {
             0 => GgufValue::U8(self.u8(what)?),
             1 => GgufValue::I8(self.u8(what)? as i8),
@@ -238,11 +253,18 @@ impl<'a> Cursor<'a> {
             7 => GgufValue::Bool(self.u8(what)? != 0),
             8 => GgufValue::String(self.string(what)?),
             9 => {
+                if depth >= MAX_ARRAY_DEPTH {
+                    return Err(self.format_error(format!(
+                        "{what}: metadata arrays nested deeper than {MAX_ARRAY_DEPTH} levels \
+                         (at byte {}); the file is corrupt or crafted",
+                        self.pos
+                    )));
+                }
                 let item_ty = self.u32(what)?;
                 let n = self.len(what)?;
                 let mut items = Vec::with_capacity(n.min(1 << 20));
                 for _ in 0..n {
-                    items.push(self.value(item_ty, what)?);
+                    items.push(self.value(item_ty, what, depth + 1)?);
                 }
                 GgufValue::Array(items)
             }
@@ -250,11 +272,9 @@ impl<'a> Cursor<'a> {
             11 => GgufValue::I64(self.u64(what)? as i64),
             12 => GgufValue::F64(f64::from_bits(self.u64(what)?)),
             other => {
-                return Err(ModelError::Format {
-                    path: self.path.to_path_buf(),
-                    format: "GGUF",
-                    message: format!("{what}: unknown metadata value type {other}"),
-                })
+                return Err(
+                    self.format_error(format!("{what}: unknown metadata value type {other}"))
+                )
             }
         })
     }
@@ -295,10 +315,11 @@ impl GgufFile {
         for i in 0..n_kv {
             let key = c.string(&format!("metadata key {i}"))?;
             let ty = c.u32(&key)?;
-            let value = c.value(ty, &key)?;
+            let value = c.value(ty, &key, 0)?;
             metadata.insert(key, value);
         }
-        let mut tensors = Vec::with_capacity(n_tensors);
+        let mut tensors =
+            Vec::with_capacity(n_tensors.min((bytes.len() - c.pos) / MIN_TENSOR_INFO_BYTES));
         for i in 0..n_tensors {
             let name = c.string(&format!("tensor info {i}"))?;
             let n_dims = c.u32(&name)? as usize;
@@ -327,8 +348,21 @@ impl GgufFile {
                 ggml_type,
                 offset,
             };
-            let (be, _) = ggml_type.block();
-            if !info.numel().is_multiple_of(be) || (be > 1 && !info.dims[0].is_multiple_of(be)) {
+            let (be, bb) = ggml_type.block();
+            // Checked: dims come straight from the file (a release build would wrap).
+            let numel = info
+                .dims
+                .iter()
+                .try_fold(1usize, |n, &d| n.checked_mul(d))
+                .filter(|&n| (n / be).checked_mul(bb).is_some());
+            let Some(numel) = numel else {
+                return Err(c.format_error(format!(
+                    "tensor {:?} dims {:?}: the element count overflows",
+                    info.name, info.dims
+                )));
+            };
+            let row = info.dims.first().copied().unwrap_or(1);
+            if !numel.is_multiple_of(be) || (be > 1 && !row.is_multiple_of(be)) {
                 return Err(ModelError::Format {
                     path: path.to_path_buf(),
                     format: "GGUF",
@@ -345,15 +379,35 @@ impl GgufFile {
             .and_then(GgufValue::as_u64)
             .unwrap_or(32)
             .max(1);
-        let data_offset = (c.pos as u64).div_ceil(alignment) * alignment;
+        let file_len = bytes.len() as u64;
+        let data_offset = (c.pos as u64)
+            .div_ceil(alignment)
+            .checked_mul(alignment)
+            .ok_or_else(|| {
+                c.format_error(format!(
+                    "general.alignment {alignment} puts the data section beyond 2^64 bytes"
+                ))
+            })?;
         for t in &tensors {
-            let end = data_offset + t.offset + t.byte_len() as u64;
-            if end > bytes.len() as u64 {
+            // Checked: an offset near 2^64 would wrap to the header in a release build.
+            let end = data_offset
+                .checked_add(t.offset)
+                .and_then(|e| e.checked_add(t.byte_len() as u64));
+            let Some(end) = end else {
+                return Err(c.format_error(format!(
+                    "tensor {:?}: offset {} + {} bytes after the data section at {data_offset} \
+                     overflows 64 bits",
+                    t.name,
+                    t.offset,
+                    t.byte_len()
+                )));
+            };
+            if end > file_len {
                 return Err(ModelError::Truncated {
                     path: path.to_path_buf(),
-                    what: format!("tensor {:?}", t.name),
+                    what: format!("tensor {:?} (offset {})", t.name, t.offset),
                     needed: end,
-                    len: bytes.len() as u64,
+                    len: file_len,
                 });
             }
         }

@@ -123,6 +123,51 @@ struct TensorRef {
     stride: Vec<usize>,
 }
 
+/// Deepest nesting of containers a pickle may build (a state dict nests 3-4 levels): values
+/// are dropped, printed and walked recursively, so a crafted file must not choose the depth.
+const MAX_PICKLE_DEPTH: usize = 64;
+
+/// Containers around `v`'s innermost value (0 for a scalar). Recursion is bounded: every
+/// container is checked against [`MAX_PICKLE_DEPTH`] when it is built.
+fn depth(v: &Value) -> usize {
+    match v {
+        Value::Tuple(items) | Value::List(items) => 1 + items.iter().map(depth).max().unwrap_or(0),
+        Value::Dict(items) => {
+            1 + items
+                .iter()
+                .map(|(k, v)| depth(k).max(depth(v)))
+                .max()
+                .unwrap_or(0)
+        }
+        _ => 0,
+    }
+}
+
+/// Values in `v`, itself included: what cloning it costs.
+fn nodes(v: &Value) -> usize {
+    match v {
+        Value::Tuple(items) | Value::List(items) => 1 + items.iter().map(nodes).sum::<usize>(),
+        Value::Dict(items) => {
+            1 + items
+                .iter()
+                .map(|(k, v)| nodes(k) + nodes(v))
+                .sum::<usize>()
+        }
+        _ => 1,
+    }
+}
+
+/// `items` are to go into one more container: refuse a nesting beyond the limit.
+fn check_nesting<'v>(items: impl IntoIterator<Item = &'v Value>) -> Result<(), String> {
+    if items.into_iter().any(|v| depth(v) >= MAX_PICKLE_DEPTH) {
+        return Err(format!(
+            "pickle containers nested deeper than {MAX_PICKLE_DEPTH} levels; the file is \
+             corrupt or crafted"
+        ));
+    }
+    Ok(())
+}
+
 struct Reader<'a> {
     bytes: &'a [u8],
     pos: usize,
@@ -199,13 +244,14 @@ fn reduce(callable: Value, args: Value) -> Result<Value, String> {
             let Value::Storage(storage_key, storage_type) = &a[0] else {
                 return Err(format!("tensor rebuild from {:?}, not a storage", a[0]));
             };
-            let Value::Int(offset) = a[1] else {
-                return Err("tensor storage offset is not an int".into());
+            let offset = match a[1] {
+                Value::Int(o) if o >= 0 => o as usize,
+                _ => return Err("tensor storage offset is not a non-negative int".into()),
             };
             Ok(Value::Tensor(TensorRef {
                 storage_key: storage_key.clone(),
                 storage_type: storage_type.clone(),
-                offset: offset as usize,
+                offset,
                 shape: as_usize_list(&a[2], "tensor size")?,
                 stride: as_usize_list(&a[3], "tensor stride")?,
             }))
@@ -220,6 +266,21 @@ fn unpickle(r: &mut Reader) -> Result<Value, String> {
     let mut stack: Vec<Value> = Vec::new();
     let mut marks: Vec<usize> = Vec::new();
     let mut memo: HashMap<u32, Value> = HashMap::new();
+    // Memo gets and puts copy values; a pickle that doubles an object per get would grow
+    // exponentially. A state dict copies about its own size; refuse far more.
+    let budget = r.bytes.len().saturating_mul(16).saturating_add(1 << 16);
+    let mut copied = 0usize;
+    let mut copy = |v: &Value| -> Result<Value, String> {
+        copied = copied.saturating_add(nodes(v));
+        if copied > budget {
+            return Err(format!(
+                "pickle memo copies exceed {budget} values, far more than its {} bytes hold; \
+                 the file is corrupt or crafted",
+                r.bytes.len()
+            ));
+        }
+        Ok(v.clone())
+    };
     fn pop(stack: &mut Vec<Value>) -> Result<Value, String> {
         stack
             .pop()
@@ -247,21 +308,19 @@ fn unpickle(r: &mut Reader) -> Result<Value, String> {
                 let name = r.line()?;
                 stack.push(Value::Global(module, name));
             }
-            b'q' => {
-                let i = r.u8()? as u32;
-                memo.insert(i, stack.last().cloned().ok_or("BINPUT on empty stack")?);
-            }
-            b'r' => {
-                let i = r.u32()?;
-                memo.insert(i, stack.last().cloned().ok_or("BINPUT on empty stack")?);
-            }
-            0x94 => {
-                let i = memo.len() as u32;
-                memo.insert(i, stack.last().cloned().ok_or("MEMOIZE on empty stack")?);
+            b'q' | b'r' | 0x94 => {
+                let i = match op {
+                    b'q' => r.u8()? as u32,
+                    b'r' => r.u32()?,
+                    _ => memo.len() as u32,
+                };
+                let top = stack.last().ok_or("BINPUT/MEMOIZE on empty stack")?;
+                memo.insert(i, copy(top)?);
             }
             b'h' | b'j' => {
                 let i = if op == b'h' { r.u8()? as u32 } else { r.u32()? };
-                stack.push(memo.get(&i).cloned().ok_or(format!("memo {i} unset"))?);
+                let v = memo.get(&i).ok_or(format!("memo {i} unset"))?;
+                stack.push(copy(v)?);
             }
             b')' => stack.push(Value::Tuple(Vec::new())),
             b'}' => stack.push(Value::Dict(Vec::new())),
@@ -269,6 +328,7 @@ fn unpickle(r: &mut Reader) -> Result<Value, String> {
             b'(' => marks.push(stack.len()),
             b't' => {
                 let items = pop_mark(&mut stack, &mut marks)?;
+                check_nesting(&items)?;
                 stack.push(Value::Tuple(items));
             }
             0x85..=0x87 => {
@@ -277,6 +337,7 @@ fn unpickle(r: &mut Reader) -> Result<Value, String> {
                     return Err("pickle stack underflow in TUPLEn".into());
                 }
                 let items = stack.split_off(stack.len() - n);
+                check_nesting(&items)?;
                 stack.push(Value::Tuple(items));
             }
             b'X' => {
@@ -345,12 +406,14 @@ fn unpickle(r: &mut Reader) -> Result<Value, String> {
             b's' => {
                 let v = pop(&mut stack)?;
                 let k = pop(&mut stack)?;
+                check_nesting([&k, &v])?;
                 if let Some(Value::Dict(d)) = stack.last_mut() {
                     d.push((k, v));
                 }
             }
             b'u' => {
                 let items = pop_mark(&mut stack, &mut marks)?;
+                check_nesting(&items)?;
                 if let Some(Value::Dict(d)) = stack.last_mut() {
                     let mut it = items.into_iter();
                     while let (Some(k), Some(v)) = (it.next(), it.next()) {
@@ -360,12 +423,14 @@ fn unpickle(r: &mut Reader) -> Result<Value, String> {
             }
             b'a' => {
                 let v = pop(&mut stack)?;
+                check_nesting([&v])?;
                 if let Some(Value::List(l)) = stack.last_mut() {
                     l.push(v);
                 }
             }
             b'e' => {
                 let items = pop_mark(&mut stack, &mut marks)?;
+                check_nesting(&items)?;
                 if let Some(Value::List(l)) = stack.last_mut() {
                     l.extend(items);
                 }
@@ -429,21 +494,49 @@ fn materialize(
         t.storage_key
     ))?;
     let esize = element_size(&t.storage_type)?;
-    let numel: usize = t.shape.iter().product();
     if t.stride.len() != t.shape.len() {
         return Err(format!("tensor {name:?}: stride and shape ranks differ"));
     }
-    let last = t.offset
-        + t.shape
-            .iter()
-            .zip(&t.stride)
-            .map(|(&s, &st)| s.saturating_sub(1) * st)
-            .sum::<usize>();
-    if numel > 0 && (last + 1) * esize > raw.len() {
+    // Checked: sizes and strides come straight from the file (a release build would wrap).
+    let overflow = || {
+        format!(
+            "tensor {name:?} {:?} strides {:?}: sizes overflow",
+            t.shape, t.stride
+        )
+    };
+    let numel = t
+        .shape
+        .iter()
+        .try_fold(1usize, |n, &s| n.checked_mul(s))
+        .ok_or_else(overflow)?;
+    let stored = raw.len() / esize;
+    if numel == 0 {
+        return Ok(TorchTensor {
+            shape: t.shape.clone(),
+            data: Vec::new(),
+        });
+    }
+    let last = t
+        .shape
+        .iter()
+        .zip(&t.stride)
+        .try_fold(t.offset, |acc, (&s, &st)| {
+            (s - 1).checked_mul(st).and_then(|d| acc.checked_add(d))
+        })
+        .ok_or_else(overflow)?;
+    if last >= stored {
         return Err(format!(
-            "tensor {name:?} {:?} reaches element {last} of a storage holding {}",
-            t.shape,
-            raw.len() / esize
+            "tensor {name:?} {:?} reaches element {last} of a storage holding {stored}",
+            t.shape
+        ));
+    }
+    // The values are allocated only when the storage backs them: a view that repeats
+    // elements (stride 0, overlapping strides) could ask for far more than the file holds.
+    if numel > stored {
+        return Err(format!(
+            "tensor {name:?} {:?} has {numel} elements but its storage holds {stored}: views \
+             that repeat elements (stride 0) are not read; save the tensor with .contiguous()",
+            t.shape
         ));
     }
     let mut data = Vec::with_capacity(numel);
@@ -497,7 +590,10 @@ fn read_legacy_format(bytes: &[u8]) -> Result<BTreeMap<String, TorchTensor>, Str
         let numel = r.i64()?;
         let ty = types.get(key.as_str()).copied().unwrap_or("FloatStorage");
         let n = usize::try_from(numel).map_err(|_| format!("storage {key}: size {numel}"))?;
-        let raw = r.take(n * element_size(ty)?)?;
+        let bytes = n
+            .checked_mul(element_size(ty)?)
+            .ok_or(format!("storage {key}: {numel} elements overflow"))?;
+        let raw = r.take(bytes)?;
         storages.insert(key, raw);
     }
     entries
@@ -508,34 +604,50 @@ fn read_legacy_format(bytes: &[u8]) -> Result<BTreeMap<String, TorchTensor>, Str
 
 /// Entries of a zip archive that are stored uncompressed (torch.save writes them that way).
 fn zip_entries(bytes: &[u8]) -> Result<HashMap<String, &[u8]>, String> {
-    let le16 = |at: usize| u16::from_le_bytes([bytes[at], bytes[at + 1]]) as usize;
-    let le32 = |at: usize| u32::from_le_bytes(bytes[at..at + 4].try_into().unwrap()) as usize;
+    // Every field is read through `get`: sizes and offsets come straight from the file.
+    let field = |at: usize, n: usize, what: &str| -> Result<usize, String> {
+        let b = at
+            .checked_add(n)
+            .and_then(|end| bytes.get(at..end))
+            .ok_or(format!(
+                "zip: {what} at byte {at} lies beyond the end (truncated?)"
+            ))?;
+        Ok(b.iter().rev().fold(0usize, |v, &x| (v << 8) | x as usize))
+    };
     let eocd = (0..bytes.len().saturating_sub(21))
         .rev()
         .find(|&i| bytes[i..].starts_with(b"PK\x05\x06"))
         .ok_or("zip: no end-of-central-directory record (truncated?)")?;
-    let count = le16(eocd + 10);
-    let mut at = le32(eocd + 16);
+    let count = field(eocd + 10, 2, "entry count")?;
+    let mut at = field(eocd + 16, 4, "central directory offset")?;
     let mut out = HashMap::new();
     for _ in 0..count {
-        if at + 46 > bytes.len() || !bytes[at..].starts_with(b"PK\x01\x02") {
+        if !bytes
+            .get(at..)
+            .is_some_and(|b| b.starts_with(b"PK\x01\x02"))
+        {
             return Err("zip: bad central directory (zip64 archives are not supported)".into());
         }
-        let method = le16(at + 10);
-        let size = le32(at + 20);
-        let (name_len, extra_len, comment_len) = (le16(at + 28), le16(at + 30), le16(at + 32));
-        let local = le32(at + 42);
-        let name = String::from_utf8_lossy(&bytes[at + 46..at + 46 + name_len]).into_owned();
+        let method = field(at + 10, 2, "compression method")?;
+        let size = field(at + 20, 4, "entry size")?;
+        let name_len = field(at + 28, 2, "name length")?;
+        let extra_len = field(at + 30, 2, "extra field length")?;
+        let comment_len = field(at + 32, 2, "comment length")?;
+        let local = field(at + 42, 4, "local header offset")?;
+        let name = bytes.get(at + 46..at + 46 + name_len).ok_or(format!(
+            "zip: an entry name of {name_len} bytes at byte {} runs past the end (truncated?)",
+            at + 46
+        ))?;
+        let name = String::from_utf8_lossy(name).into_owned();
         at += 46 + name_len + extra_len + comment_len;
         if method != 0 {
             return Err(format!("zip: entry {name} is compressed (method {method})"));
         }
-        if local + 30 > bytes.len() {
-            return Err(format!(
-                "zip: entry {name} lies beyond the end (truncated?)"
-            ));
-        }
-        let start = local + 30 + le16(local + 26) + le16(local + 28);
+        let local_name =
+            field(local + 26, 2, "local name length").map_err(|e| format!("{e}: entry {name}"))?;
+        let local_extra =
+            field(local + 28, 2, "local extra length").map_err(|e| format!("{e}: entry {name}"))?;
+        let start = local + 30 + local_name + local_extra;
         let data = bytes
             .get(start..start + size)
             .ok_or(format!("zip: entry {name} is truncated"))?;
