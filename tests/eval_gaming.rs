@@ -25,23 +25,27 @@ fn a_path_that_jumps_from_start_to_goal_is_refused() {
     let ds = map2seq_sample();
     let inst = &ds.instances[0];
     let route = route_ids(&ds, 0);
-    assert!(route.len() > 2, "the first sample route has more than two panoramas");
+    assert!(
+        route.len() > 2,
+        "the first sample route has more than two panoramas"
+    );
     let jump = vec![route[0].clone(), route.last().unwrap().clone()];
     let e = parse_predictions(&ds, "p.jsonl", &path_line(&inst.id, &jump))
-        .err()
-        .expect("[start, goal] is not a walkable path");
+        .expect_err("[start, goal] is not a walkable path");
     let msg = e.to_string();
     assert!(matches!(e, NavError::Malformed { line: 1, .. }), "{msg}");
     assert!(msg.contains(&format!("instance {}", inst.id)), "{msg}");
     assert!(msg.contains("path[1]"), "{msg}");
-    assert!(msg.contains(&route[0]) && msg.contains(route.last().unwrap()), "{msg}");
+    assert!(
+        msg.contains(&route[0]) && msg.contains(route.last().unwrap()),
+        "{msg}"
+    );
 
     // A gap in the middle: the gold route with one panorama left out.
     let mut gap = route.clone();
     gap.remove(2);
     let e = parse_predictions(&ds, "p.jsonl", &path_line(&inst.id, &gap))
-        .err()
-        .expect("a path with a gap is not walkable");
+        .expect_err("a path with a gap is not walkable");
     assert!(e.to_string().contains("path[2]"), "{e}");
 
     // The gold route itself is walkable and scores TC 1.
@@ -61,8 +65,7 @@ fn a_path_that_does_not_start_at_the_start_is_refused() {
         "p.jsonl",
         &path_line(&inst.id, &[route.last().unwrap().clone()]),
     )
-    .err()
-    .expect("a path that starts at the goal was never walked");
+    .expect_err("a path that starts at the goal was never walked");
     let msg = e.to_string();
     assert!(msg.contains(&format!("instance {}", inst.id)), "{msg}");
     assert!(msg.contains("path[0]"), "{msg}");
@@ -76,14 +79,18 @@ fn an_unknown_action_word_is_refused_unless_lenient() {
     let text = serde_json::json!({"id": id, "actions": ["forward", "Turn Left", "fly", "stop"]})
         .to_string()
         + "\n";
-    let e = parse_predictions(&ds, "p.jsonl", &text)
-        .err()
-        .expect("\"fly\" is no action");
+    let e = parse_predictions(&ds, "p.jsonl", &text).expect_err("\"fly\" is no action");
     let msg = e.to_string();
     assert!(matches!(e, NavError::Malformed { line: 1, .. }), "{msg}");
     assert!(msg.contains(&format!("instance {id}")), "{msg}");
-    assert!(msg.contains("actions[2]") && msg.contains("\"fly\""), "{msg}");
-    assert!(msg.contains("--lenient"), "the error names the way out: {msg}");
+    assert!(
+        msg.contains("actions[2]") && msg.contains("\"fly\""),
+        "{msg}"
+    );
+    assert!(
+        msg.contains("--lenient"),
+        "the error names the way out: {msg}"
+    );
 
     let lenient = ParseOptions { lenient: true };
     let preds =
@@ -94,7 +101,10 @@ fn an_unknown_action_word_is_refused_unless_lenient() {
         .to_string()
         + "\n";
     let same = parse_predictions(&ds, "p.jsonl", &forward).unwrap();
-    assert_eq!(preds[0].prediction, same[0].prediction, "fly read as forward");
+    assert_eq!(
+        preds[0].prediction, same[0].prediction,
+        "fly read as forward"
+    );
     assert_eq!(same[0].unknown_actions, 0);
 }
 
@@ -120,7 +130,11 @@ fn eval_cli_refuses_and_lenient_says_what_it_mapped() {
     let out = eval_cli(&text, &[]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "strict eval must fail: {stderr}");
-    assert_eq!(out.status.code(), Some(1), "an error, not a panic: {stderr}");
+    assert_eq!(
+        out.status.code(),
+        Some(1),
+        "an error, not a panic: {stderr}"
+    );
     assert!(stderr.contains("actions[1]") && stderr.contains(&format!("instance {id}")));
 
     let out = eval_cli(&text, &["--lenient"]);

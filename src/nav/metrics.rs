@@ -105,8 +105,8 @@ pub fn edit_distance(a: &[PanoIdx], b: &[PanoIdx]) -> usize {
     for i in 0..=n {
         d[i * w] = i;
     }
-    for j in 0..=m {
-        d[j] = j;
+    for (j, first_row) in d.iter_mut().enumerate().take(w) {
+        *first_row = j;
     }
     for i in 1..=n {
         for j in 1..=m {

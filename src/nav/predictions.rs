@@ -70,7 +70,11 @@ fn known_action(word: &str) -> Option<Action> {
 }
 
 /// Where `path` stops being a walk from `start`: (position, why).
-fn first_unwalkable(dataset: &Dataset, start: PanoIdx, path: &[PanoIdx]) -> Option<(usize, String)> {
+fn first_unwalkable(
+    dataset: &Dataset,
+    start: PanoIdx,
+    path: &[PanoIdx],
+) -> Option<(usize, String)> {
     let g = &dataset.graph;
     if path[0] != start {
         return Some((
@@ -82,16 +86,18 @@ fn first_unwalkable(dataset: &Dataset, start: PanoIdx, path: &[PanoIdx]) -> Opti
             ),
         ));
     }
-    path.windows(2).position(|w| g.heading_to(w[0], w[1]).is_none()).map(|i| {
-        (
-            i + 1,
-            format!(
-                "{} is not linked from {} (path[{i}]): no edge of the graph joins them",
-                g.panoid(path[i + 1]),
-                g.panoid(path[i])
-            ),
-        )
-    })
+    path.windows(2)
+        .position(|w| g.heading_to(w[0], w[1]).is_none())
+        .map(|i| {
+            (
+                i + 1,
+                format!(
+                    "{} is not linked from {} (path[{i}]): no edge of the graph joins them",
+                    g.panoid(path[i + 1]),
+                    g.panoid(path[i])
+                ),
+            )
+        })
 }
 
 pub fn parse_predictions_with(
