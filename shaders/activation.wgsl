@@ -33,3 +33,27 @@ fn activate(x: f32, act: u32) -> f32 {
         default: { return x; }
     }
 }
+
+// d activate(x) / dx, for the backward of an activation from its input. GELU (erf) uses the
+// same erf_approx as the forward: Φ(x) + x φ(x).
+fn activate_grad(x: f32, act: u32) -> f32 {
+    switch act {
+        case 1u: {
+            let s = 1.0 / (1.0 + exp(-x));
+            return s * fma(x, 1.0 - s, 1.0);
+        }
+        case 2u: {
+            let cdf = 0.5 * (1.0 + erf_approx(x * 0.70710678118654752));
+            return fma(x, 0.3989422804014327 * exp(-0.5 * x * x), cdf);
+        }
+        case 3u: {
+            let u = clamp(0.7978845608028654 * (x + 0.044715 * x * x * x), -15.0, 15.0);
+            let t = tanh(u);
+            let du = 0.7978845608028654 * (1.0 + 3.0 * 0.044715 * x * x);
+            return 0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * du;
+        }
+        case 4u: { return select(0.0, 1.0, x > 0.0); }
+        case 5u: { return select(0.0, 1.0, x > 0.0 && x < 6.0); }
+        default: { return 1.0; }
+    }
+}

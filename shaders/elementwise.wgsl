@@ -7,6 +7,7 @@
 //   swiglu_backward:  with s = sigmoid(g): d_up = dy * g * s, d_gate = dy * u * s * (1 + g (1 - s))
 //                     (gate a, up b, d_gate y, d_up at 4, dy at 5; two [n] tensors, no fusion)
 //   squared_error:    d = a - b written to y, loss[0] = 0.5 * sum(d^2) by one workgroup
+//   unary_backward:   y[i] = b[i] * act'(a[i])  (x at a, dy at b: the activation's backward)
 struct Params {
     n: u32, b_len: u32, op: u32, act: u32,
     scale: f32, d: u32, stride: u32, up_offset: u32,
@@ -127,6 +128,16 @@ fn swiglu_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroup
     let d = dy[i];
     y[i] = d * b[i] * s * fma(g, 1.0 - s, 1.0);
     y2[i] = d * g * s;
+}
+
+@compute @workgroup_size(64, 1, 1)
+fn unary_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                  @builtin(local_invocation_id) lid: vec3<u32>) {
+    let i = linear_id(wid, nwg, lid);
+    if (i >= p.n) {
+        return;
+    }
+    y[i] = b[i] * activate_grad(a[i], p.act);
 }
 
 // n in vec4 units.

@@ -1,5 +1,6 @@
 //! Whole-model gradient check: the loss of a LoRA-adapted tiny LLaMA and its gradient with
-//! respect to every adapter parameter against float64 central differences made by
+//! respect to every adapter parameter (and to the input embeddings, where the map's prefix
+//! enters) against float64 central differences made by
 //! scripts/reference/lora_grad_reference.py (numpy), on the tiny fixture's f16 weights.
 mod common;
 
@@ -83,6 +84,15 @@ fn check_case(m: &Llama, case: &serde_json::Value, label: &str) {
         "{label}: loss {} want {want_loss}",
         out.loss
     );
+    if case.get("grad_input").is_some() {
+        // The gradient the map encoder's prefix embeddings receive.
+        assert_close(
+            &format!("{label} d_input"),
+            &out.d_input.read_f32(gpu).unwrap(),
+            &json_f64(case, "grad_input"),
+            TOL_GRAD,
+        );
+    }
     for (key, ga, gb) in want {
         let g = &grads.pairs[&key];
         let what = format!("{label} layer {} {}", key.0, key.1.peft_name());

@@ -8,7 +8,8 @@
       B [out, r] (B non-zero, so dA is non-zero too), a token sequence, the rows that carry loss
       with their target tokens and weights, the loss
           L = sum_i w_i * (logsumexp(logits[row_i]) - logits[row_i, target_i])
-      and dL/dA, dL/dB of every adapter by central differences (h = 1e-6) of that loss.
+      and dL/dA, dL/dB of every adapter by central differences (h = 1e-6) of that loss; when the
+      whole stack trains, also dL/d(input embeddings) ("grad_input", [T, hidden]).
 
 Made with numpy 2.4.6, Python 3.11.
 """
@@ -102,6 +103,18 @@ def case(W, cfg, rng, name, layers, targets_modules, r, alpha, T, n_rows):
         out["adapters"].append({"layer": l, "module": m, "a": A.ravel().tolist(), "b": B.ravel().tolist(),
                                 "grad_a": grads[0].ravel().tolist(), "grad_b": grads[1].ravel().tolist()})
         print(name, l, m, file=sys.stderr)
+    if min(layers) == 0:
+        # dL/d(input embeddings): what flows into prefix embeddings (the map encoder's output).
+        g = np.zeros_like(emb)
+        for idx in np.ndindex(emb.shape):
+            orig = emb[idx]
+            emb[idx] = orig + STEP
+            up = L()
+            emb[idx] = orig - STEP
+            down = L()
+            emb[idx] = orig
+            g[idx] = (up - down) / (2 * STEP)
+        out["grad_input"] = g.ravel().tolist()
     return out
 
 

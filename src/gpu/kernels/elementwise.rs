@@ -1,5 +1,5 @@
 //! Launcher for shaders/elementwise.wgsl: add, mul (same shape or a broadcast row), scale,
-//! activations and SwiGLU, SwiGLU's backward and the squared-error loss. All f32; each picks
+//! activations and SwiGLU, the backward of both and the squared-error loss. All f32; each picks
 //! the vec4 entry when the sizes allow.
 use super::{u32_of, Activation, ACTIVATIONS_WGSL};
 use crate::gpu::error::{guard, GpuResult};
@@ -65,6 +65,30 @@ pub fn scale(rec: &mut Recorder, x: &Tensor, s: f32) -> GpuResult<Tensor> {
 pub fn activation(rec: &mut Recorder, x: &Tensor, act: Activation) -> GpuResult<Tensor> {
     check_f32("activation", x)?;
     unary(rec, x, 1.0, act)
+}
+
+/// Backward of [`activation`] from its input: dx = dy · act'(x), for x and dy f32 of one shape.
+#[track_caller]
+pub fn activation_backward(
+    rec: &mut Recorder,
+    x: &Tensor,
+    dy: &Tensor,
+    act: Activation,
+) -> GpuResult<Tensor> {
+    check_f32("activation_backward", x)?;
+    guard(
+        dy.dtype() == DType::F32 && dy.shape() == x.shape(),
+        KERNEL,
+        || format!("activation_backward: dy must be f32 of x's shape {x:?}, got {dy:?}"),
+    )?;
+    let gpu = rec.gpu();
+    let dx = Tensor::empty(gpu, x.shape(), DType::F32)?;
+    let mut params = ElementwiseParams::new(u32_of(x.numel(), KERNEL, "elements")?);
+    params.act = act.code();
+    let defines = defines();
+    let groups = grid_1d(gpu, params.n.div_ceil(64));
+    rec.dispatch(&spec("unary_backward", &defines), &params, &[x, dy, &dx], groups)?;
+    Ok(dx)
 }
 
 /// silu(gate) * up for two f32 tensors of one shape [.., d].

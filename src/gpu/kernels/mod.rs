@@ -17,6 +17,7 @@ pub mod gcn_backward;
 pub mod gemv;
 pub mod kv_store;
 pub mod linear_input_grad;
+pub mod map_decoder;
 pub mod lora;
 pub mod matmul;
 pub mod matmul_backward;

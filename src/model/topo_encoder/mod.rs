@@ -12,15 +12,37 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use crate::gpu::kernels::attention::{attention, seq_info, AttentionOptions};
-use crate::gpu::kernels::elementwise::add;
-use crate::gpu::kernels::gcn::{first_layer, gcn_layer, Adjacency, GcnOptions};
+mod stacked;
+pub mod training;
+
+use crate::gpu::kernels::attention::{attention, attention_with_lse, AttentionOptions};
+use crate::gpu::kernels::elementwise::{activation, add};
+use crate::gpu::kernels::gcn::{first_layer, gcn_layer, GcnOptions};
 use crate::gpu::kernels::matmul::{matmul, MatmulOptions};
 use crate::gpu::kernels::Activation;
 use crate::gpu::{Gpu, Recorder, Tensor};
-use crate::model::error::{ModelError, ModelResult};
+use crate::model::error::ModelResult;
 use crate::model::named_weights;
 use crate::rng::SplitMix64;
+use stacked::Stacked;
+use training::Activations;
+
+/// The projector's hidden activation (fused into fc1 at inference).
+const PROJECTOR_ACTIVATION: Activation = Activation::GeluErf;
+
+fn gcn1_options() -> GcnOptions {
+    GcnOptions {
+        activation: Activation::Relu,
+        ..Default::default()
+    }
+}
+
+fn gcn2_options() -> GcnOptions {
+    GcnOptions {
+        add_self_loops: true,
+        ..gcn1_options()
+    }
+}
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct TopoEncoderConfig {
@@ -167,61 +189,29 @@ impl TopoEncoder {
 
     /// Prefix embeddings for a batch of maps: f32 [batch, prefix_tokens, llm_hidden].
     pub fn forward(&self, rec: &mut Recorder, maps: &[MapInput]) -> ModelResult<Tensor> {
-        let c = &self.config;
-        let gpu = rec.gpu();
-        if maps.is_empty() {
-            return Err(ModelError::Invalid("topology encoder: empty batch".into()));
-        }
-        // Stack the graphs block-diagonally.
-        let mut features = Vec::new();
-        let mut row_ptr = vec![0u32];
-        let mut col = Vec::new();
-        let mut offsets = Vec::with_capacity(maps.len() + 1);
-        let mut total = 0usize;
-        for (b, m) in maps.iter().enumerate() {
-            let nodes = m.row_ptr.len().saturating_sub(1);
-            if nodes == 0 || m.features.len() != nodes * c.node_features {
-                return Err(ModelError::Invalid(format!(
-                    "topology encoder: map {b} has {} feature values for {nodes} nodes of {} features",
-                    m.features.len(),
-                    c.node_features
-                )));
-            }
-            offsets.push(total);
-            features.extend_from_slice(m.features);
-            for i in 0..nodes {
-                let (lo, hi) = (m.row_ptr[i] as usize, m.row_ptr[i + 1] as usize);
-                col.extend(m.col[lo..hi].iter().map(|&j| j + total as u32));
-                row_ptr.push(col.len() as u32);
-            }
-            total += nodes;
-        }
-        offsets.push(total);
-        let x = Tensor::from_f32(gpu, &[total, c.node_features], &features)?;
-        let row_ptr_t = Tensor::from_u32(gpu, &[total + 1], &row_ptr)?;
-        let col_t = Tensor::from_u32(
-            gpu,
-            &[col.len().max(1)],
-            if col.is_empty() { &[u32::MAX] } else { &col },
-        )?;
-        let adj = Adjacency::Csr {
-            row_ptr: &row_ptr_t,
-            col_idx: &col_t,
-            values: None,
-        };
+        let stacked = Stacked::new(rec.gpu(), &self.config, maps)?;
+        Ok(self.record(rec, &stacked, false)?.0)
+    }
 
-        let relu = GcnOptions {
-            activation: Activation::Relu,
-            ..Default::default()
-        };
+    /// The forward on stacked maps; with `keep` it also returns what the backward reads (and
+    /// runs the projector's activation as its own dispatch, so its input is kept).
+    fn record(
+        &self,
+        rec: &mut Recorder,
+        s: &Stacked,
+        keep: bool,
+    ) -> ModelResult<(Tensor, Option<Activations>)> {
+        let c = &self.config;
+        let batch = s.batch;
+        let adj = s.adjacency();
         let h1 = first_layer(
             rec,
             &adj,
-            &x,
+            &s.x,
             self.w("gcn1.w_self"),
             self.w("gcn1.w_neighbour"),
             Some(self.w("gcn1.bias")),
-            relu,
+            gcn1_options(),
         )?;
         let h2 = gcn_layer(
             rec,
@@ -229,85 +219,46 @@ impl TopoEncoder {
             &h1,
             self.w("gcn2.weight"),
             Some(self.w("gcn2.bias")),
-            GcnOptions {
-                add_self_loops: true,
-                ..relu
-            },
+            gcn2_options(),
         )?;
-
-        // Mean pool per map as one product with the segment-averaging matrix S [batch, total].
-        let batch = maps.len();
-        let mut seg = vec![0f32; batch * total];
-        for b in 0..batch {
-            let (lo, hi) = (offsets[b], offsets[b + 1]);
-            for i in lo..hi {
-                seg[b * total + i] = 1.0 / (hi - lo) as f32;
-            }
-        }
-        let seg = Tensor::from_f32(gpu, &[batch, total], &seg)?;
         let plain = MatmulOptions::default();
-        let pooled = matmul(rec, &seg, &h2, None, plain)?;
+        let pooled = matmul(rec, &s.seg, &h2, None, plain)?;
         let q = matmul(rec, &pooled, self.w("xattn.w_q"), None, plain)?;
-
-        // Image regions, padded to the longest; a map without images attends to the learned token.
-        let max_regions = maps
-            .iter()
-            .map(|m| m.regions.map_or(1, |r| r.len() / c.image_dim))
-            .max()
-            .unwrap_or(1)
-            .max(1);
-        let token = self.w("xattn.no_image_token");
-        let mut kv_lens = Vec::with_capacity(batch);
-        let mut regions = vec![0f32; batch * max_regions * c.image_dim];
-        for (b, m) in maps.iter().enumerate() {
-            match m.regions {
-                Some(r) if !r.is_empty() => {
-                    if r.len() % c.image_dim != 0 {
-                        return Err(ModelError::Invalid(format!(
-                            "topology encoder: map {b} has {} region values, not a multiple of image_dim {}",
-                            r.len(),
-                            c.image_dim
-                        )));
-                    }
-                    regions[b * max_regions * c.image_dim..][..r.len()].copy_from_slice(r);
-                    kv_lens.push(r.len() / c.image_dim);
-                }
-                _ => kv_lens.push(0),
-            }
-        }
-        let regions_t = Tensor::from_f32(gpu, &[batch * max_regions, c.image_dim], &regions)?;
-        let k = matmul(rec, &regions_t, self.w("xattn.w_k"), None, plain)?;
-        let v = matmul(rec, &regions_t, self.w("xattn.w_v"), None, plain)?;
+        let k = matmul(rec, &s.regions, self.w("xattn.w_k"), None, plain)?;
+        let v = matmul(rec, &s.regions, self.w("xattn.w_v"), None, plain)?;
         // Maps without images use the learned token's key/value in slot 0.
-        let token_row = token.reshape(&[1, c.image_dim])?;
+        let token_row = self.w("xattn.no_image_token").reshape(&[1, c.image_dim])?;
         let token_k = matmul(rec, &token_row, self.w("xattn.w_k"), None, plain)?;
         let token_v = matmul(rec, &token_row, self.w("xattn.w_v"), None, plain)?;
         let row_bytes = (c.attn_dim * 4) as u64;
-        for (b, len) in kv_lens.iter_mut().enumerate() {
-            if *len == 0 {
-                let dst = (b * max_regions) as u64 * row_bytes;
-                rec.copy(&token_k, 0, &k, dst, row_bytes);
-                rec.copy(&token_v, 0, &v, dst, row_bytes);
-                *len = 1;
-            }
+        for &slot in &s.token_slots {
+            let dst = slot as u64 * row_bytes;
+            rec.copy(&token_k, 0, &k, dst, row_bytes);
+            rec.copy(&token_v, 0, &v, dst, row_bytes);
         }
-        let seq = seq_info(gpu, &kv_lens, &vec![0; batch])?;
         let q4 = q.reshape(&[batch, 1, 1, c.attn_dim])?;
-        let k4 = k.reshape(&[batch, max_regions, 1, c.attn_dim])?;
-        let v4 = v.reshape(&[batch, max_regions, 1, c.attn_dim])?;
-        let attended = attention(rec, &q4, &k4, &v4, Some(&seq), AttentionOptions::default())?;
+        let k4 = k.reshape(&[batch, s.max_regions, 1, c.attn_dim])?;
+        let v4 = v.reshape(&[batch, s.max_regions, 1, c.attn_dim])?;
+        let opts = AttentionOptions::default();
+        let (attended, lse) = if keep {
+            let (o, l) = attention_with_lse(rec, &q4, &k4, &v4, Some(&s.seq), opts)?;
+            (o, Some(l))
+        } else {
+            (attention(rec, &q4, &k4, &v4, Some(&s.seq), opts)?, None)
+        };
         let m = add(rec, &q, &attended.reshape(&[batch, c.attn_dim])?)?;
-
-        let hidden = matmul(
-            rec,
-            &m,
-            self.w("proj.fc1.weight"),
-            Some(self.w("proj.fc1.bias")),
-            MatmulOptions {
-                activation: Activation::GeluErf,
+        let fc1 = (self.w("proj.fc1.weight"), Some(self.w("proj.fc1.bias")));
+        let (pre1, hidden) = if keep {
+            let pre = matmul(rec, &m, fc1.0, fc1.1, plain)?;
+            let hidden = activation(rec, &pre, PROJECTOR_ACTIVATION)?;
+            (Some(pre), hidden)
+        } else {
+            let fused = MatmulOptions {
+                activation: PROJECTOR_ACTIVATION,
                 ..plain
-            },
-        )?;
+            };
+            (None, matmul(rec, &m, fc1.0, fc1.1, fused)?)
+        };
         let out = matmul(
             rec,
             &hidden,
@@ -315,6 +266,24 @@ impl TopoEncoder {
             Some(self.w("proj.fc2.bias")),
             plain,
         )?;
-        Ok(out.reshape(&[batch, c.prefix_tokens, c.llm_hidden])?)
+        let out = out.reshape(&[batch, c.prefix_tokens, c.llm_hidden])?;
+        let acts = match (keep, lse, pre1) {
+            (true, Some(lse), Some(pre1)) => Some(Activations {
+                h1,
+                h2,
+                pooled,
+                q4,
+                k4,
+                v4,
+                attended,
+                lse,
+                m,
+                pre1,
+                hidden,
+                token_row,
+            }),
+            _ => None,
+        };
+        Ok((out, acts))
     }
 }
