@@ -5,6 +5,7 @@ mod common;
 
 use std::path::Path;
 
+use navagent_gpu::agent::choice::DecisionRule;
 use navagent_gpu::agent::{NavAgent, NavAgentConfig};
 use navagent_gpu::gpu::Variant;
 use navagent_gpu::model::llama::{Llama, LoadOptions, LogitRows, SeqInput};
@@ -31,7 +32,10 @@ fn run(
         max_context: 2048,
         adapter: None,
     };
-    let mut agent = NavAgent::new(llm, config).unwrap();
+    // The constrained rule: the first-decision test below scores the five words.
+    let mut agent = NavAgent::new(llm, config)
+        .unwrap()
+        .with_decision(DecisionRule::Constrained);
     if let Some(m) = map {
         agent = agent.with_map(m).unwrap();
     }
@@ -99,10 +103,15 @@ fn first_decision_equals_a_fresh_prefill_of_the_whole_prompt() {
     let data = map2seq_sample();
     let inst = &data.instances[0];
     let tok = llm.tokenizer.as_ref().unwrap();
-    let header = navagent_gpu::agent::prompt::episode_header(&inst.navigation_text, data.name);
     // The first step has no observation unless the start is an intersection.
     let graph = &data.graph;
     let mut nav = navagent_gpu::nav::Navigator::new(graph, inst.route[0], inst.start_heading_deg);
+    let start = navagent_gpu::agent::prompt::header_observation(&nav, data.name);
+    let header = navagent_gpu::agent::prompt::episode_header(
+        &inst.navigation_text,
+        data.name,
+        start.as_deref(),
+    );
     nav.step(Action::Forward); // Map2seq's automatic forward
     let degree = graph.out_degree(nav.state().pano);
     let obs = if degree > 2 {

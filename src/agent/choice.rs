@@ -1,9 +1,69 @@
-//! Picking an action word with the LLM without ever producing an invalid action: the
-//! candidates' token sequences form a prefix tree; tokens every remaining candidate shares are
-//! fed without asking, and at each branch the child with the highest logit wins. With SmolLM2's
-//! tokenizer the five action words start with five different tokens, so one forward decides;
-//! a byte-level tokenizer branches after the shared leading space.
+//! How the LLM's next-token logits become an action, by one of two rules ([`DecisionRule`]).
+//!
+//! VELMA's rule (the default): the argmax over the whole vocabulary is decoded and read as a
+//! word the way the reference reads it ([`velma_action`]); a word that is no action counts as
+//! forward. The constrained rule never produces an invalid word: the five action words' token
+//! sequences form a prefix tree; tokens every remaining candidate shares are fed without
+//! asking, and at each branch the child with the highest logit wins. With SmolLM2's tokenizer
+//! the five action words start with five different tokens, so one forward decides; a
+//! byte-level tokenizer branches after the shared leading space.
 use crate::nav::Action;
+
+/// Which rule turns logits into an action.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum DecisionRule {
+    /// The reference's: the most likely next token over the whole vocabulary, read as a word.
+    #[default]
+    Velma,
+    /// The most likely of the five action words (a prefix tree over their tokens).
+    Constrained,
+}
+
+/// The reference's reading of one generated token's text (VELMA `run_inference_*.py`
+/// `query_func` then `Agent.extract_next_action` and `BaseNavigator.validate_action`, read for
+/// behaviour only). A leading space is added when missing; exactly " turn" is turn_around
+/// (the first token of " turn_around" in LLaMA's vocabulary); otherwise the first
+/// whitespace-separated word, lower-cased, is an action word as it is or after dropping every
+/// non-letter ("left." is left, "turnaround" is turn_around). Anything else, including an empty
+/// or all-space token and "turn" spelled otherwise (" Turn", "turn."; the reference then looks
+/// for a second word, finds none and falls back), is forward. The navigator validates after.
+pub fn velma_action(token_text: &str) -> Action {
+    let spaced = if token_text.starts_with(' ') {
+        token_text.to_string()
+    } else {
+        format!(" {token_text}")
+    };
+    if spaced == " turn" {
+        return Action::TurnAround;
+    }
+    let Some(first) = spaced.split_whitespace().next() else {
+        return Action::Forward;
+    };
+    let word = first.to_lowercase();
+    if let Some(a) = action_word(&word) {
+        return a;
+    }
+    let letters: String = word.chars().filter(|c| c.is_alphabetic()).collect();
+    match letters.as_str() {
+        "turnaround" => Action::TurnAround,
+        other => action_word(other).unwrap_or(Action::Forward),
+    }
+}
+
+fn action_word(word: &str) -> Option<Action> {
+    Action::ALL.into_iter().find(|a| a.as_str() == word)
+}
+
+/// The highest logit's token id (ties to the lowest id, like torch.argmax).
+pub fn argmax(logits: &[f32]) -> Option<u32> {
+    let mut best: Option<(usize, f32)> = None;
+    for (i, &x) in logits.iter().enumerate() {
+        if best.is_none_or(|(_, b)| x > b) {
+            best = Some((i, x));
+        }
+    }
+    best.map(|(i, _)| i as u32)
+}
 
 #[derive(Clone, Debug)]
 pub struct ActionChoices {
@@ -35,6 +95,14 @@ impl ActionChoices {
             }
         }
         Ok(Self { candidates })
+    }
+
+    /// The tokens of `action`'s word (empty if it is no candidate).
+    pub fn tokens_of(&self, action: Action) -> &[u32] {
+        self.candidates
+            .iter()
+            .find(|(a, _)| *a == action)
+            .map_or(&[], |(_, t)| t.as_slice())
     }
 
     pub fn longest(&self) -> usize {
@@ -93,6 +161,42 @@ impl ActionChoices {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn velma_reads_generated_words_like_the_reference() {
+        let cases = [
+            (" forward", Action::Forward),
+            ("forward", Action::Forward),
+            (" left", Action::Left),
+            (" Left", Action::Left),
+            ("right", Action::Right),
+            (" stop", Action::Stop),
+            (" STOP", Action::Stop),
+            (" turn_around", Action::TurnAround),
+            (" turn", Action::TurnAround),
+            ("turn", Action::TurnAround),
+            (" turnaround", Action::TurnAround),
+            (" left.", Action::Left),
+            (" right,", Action::Right),
+            // "turn" spelled otherwise: the reference looks for a second word and falls back.
+            (" Turn", Action::Forward),
+            (" turn.", Action::Forward),
+            // No action word.
+            (" the", Action::Forward),
+            (" lefty", Action::Forward),
+            (" turn_left", Action::Forward),
+            ("3", Action::Forward),
+            ("\n", Action::Forward),
+            (" ", Action::Forward),
+            ("", Action::Forward),
+        ];
+        for (text, want) in cases {
+            assert_eq!(velma_action(text), want, "{text:?}");
+        }
+        assert_eq!(argmax(&[0.5, 2.0, -1.0, 2.0]), Some(1));
+        assert_eq!(argmax(&[f32::NEG_INFINITY, -3.0]), Some(1));
+        assert_eq!(argmax(&[]), None);
+    }
 
     #[test]
     fn shared_prefixes_are_fed_and_branches_decide() {

@@ -5,11 +5,12 @@
 //! Per step, for every live episode at once: observations (intersection from the graph;
 //! landmarks from the recognizer when panoramas are given) → the topology map through its
 //! encoder into prefix embeddings (when map weights are given) → the new prompt text appended
-//! to the episode's KV cache → one batched LLM forward → the action word chosen among the
-//! candidates (see [`choice`]).
+//! to the episode's KV cache → one batched LLM forward → the action read from the logits by
+//! the decision rule (see [`choice`]; the step itself is in [`step`]).
 pub mod choice;
 pub mod landmarks;
 pub mod prompt;
+mod step;
 pub mod teacher_forcing;
 pub mod vision;
 
@@ -18,11 +19,12 @@ use std::time::{Duration, Instant};
 
 use crate::gpu::Recorder;
 use crate::model::error::{ModelError, ModelResult};
-use crate::model::llama::{Llama, LlamaCache, LogitRows, Prefix, SeqInput};
+use crate::model::llama::{Llama, LlamaCache, LogitRows, SeqInput};
 use crate::model::topo_encoder::{MapInput, TopoEncoder};
 use crate::nav::topology_map::Adjacency;
 use crate::nav::{Action, Agent, Instance, NavError, NavResult, StepRequest};
-use choice::{ActionChoices, Progress};
+use choice::{ActionChoices, DecisionRule};
+use step::WordState;
 
 /// What a vision module reports for one episode's current state.
 #[derive(Clone, Debug, Default)]
@@ -87,14 +89,15 @@ pub struct StageTimes {
 
 struct Slot {
     index: usize,
-    /// Tokens of the last chosen action not fed to the cache yet.
-    owed: Vec<u32>,
+    /// What the cache holds of the last chosen action word.
+    word: WordState,
 }
 
 pub struct NavAgent<'m> {
     llm: &'m Llama,
     cache: LlamaCache,
     config: NavAgentConfig,
+    decision: DecisionRule,
     choices: ActionChoices,
     map: Option<&'m TopoEncoder>,
     observer: Option<Box<dyn Observer + 'm>>,
@@ -105,6 +108,8 @@ pub struct NavAgent<'m> {
     placeholder: u32,
     /// prompt::SHARED_HEADER's tokens and their KV rows (one sequence), made on first use.
     shared_header: Option<(Vec<u32>, LlamaCache)>,
+    /// Every token each episode's cache received, in order (only when recording is on).
+    transcripts: Option<HashMap<usize, Vec<u32>>>,
     pub times: StageTimes,
 }
 
@@ -127,6 +132,7 @@ impl<'m> NavAgent<'m> {
             cache,
             free: (0..config.batch_capacity).rev().collect(),
             config,
+            decision: DecisionRule::default(),
             choices,
             map: None,
             observer: None,
@@ -134,8 +140,37 @@ impl<'m> NavAgent<'m> {
             slots: HashMap::new(),
             placeholder,
             shared_header: None,
+            transcripts: None,
             times: StageTimes::default(),
         })
+    }
+
+    /// How actions are read from the logits (default: VELMA's rule).
+    pub fn with_decision(mut self, rule: DecisionRule) -> Self {
+        self.decision = rule;
+        self
+    }
+
+    pub fn decision(&self) -> DecisionRule {
+        self.decision
+    }
+
+    /// Keep every token fed to each episode's cache (shared header rows included), for
+    /// checking the prompt against teacher forcing; see [`NavAgent::transcript`].
+    pub fn recording_prompts(mut self) -> Self {
+        self.transcripts = Some(HashMap::new());
+        self
+    }
+
+    /// The tokens episode `episode`'s cache received, when recording (kept after it ends).
+    pub fn transcript(&self, episode: usize) -> Option<&[u32]> {
+        self.transcripts.as_ref()?.get(&episode).map(Vec::as_slice)
+    }
+
+    fn record(&mut self, episode: usize, tokens: &[u32]) {
+        if let Some(t) = self.transcripts.as_mut() {
+            t.entry(episode).or_default().extend_from_slice(tokens);
+        }
     }
 
     /// Feed the topology map through `encoder` into prefix embeddings each step.
@@ -234,157 +269,6 @@ impl<'m> NavAgent<'m> {
         self.times.map_encoder += t0.elapsed();
         Ok(Some(values.chunks(per).map(|c| c.to_vec()).collect()))
     }
-
-    fn decide(&mut self, batch: &[StepRequest<'_>]) -> ModelResult<Vec<Action>> {
-        let t0 = Instant::now();
-        let marks: Vec<&[String]> = batch
-            .iter()
-            .map(|r| {
-                self.landmarks
-                    .get(&r.instance.id)
-                    .map_or(&[][..], |v| v.as_slice())
-            })
-            .collect();
-        let obs = match self.observer.as_mut() {
-            Some(o) => o.observe(batch, &marks)?,
-            None => vec![Observation::default(); batch.len()],
-        };
-        self.times.observe += t0.elapsed();
-        let map = self.map_embeddings(batch, &obs)?;
-
-        let t1 = Instant::now();
-        let n_slots = self.config.batch_capacity;
-        // Per request: tokens to feed now, where the map placeholders sit, and the decision path.
-        let mut feed: Vec<Vec<u32>> = vec![Vec::new(); n_slots];
-        let mut prefix_at: Vec<Option<usize>> = vec![None; n_slots];
-        let mut chosen: Vec<Vec<u32>> = vec![Vec::new(); batch.len()];
-        let mut result: Vec<Option<Action>> = vec![None; batch.len()];
-        let k = self.map.map_or(0, |m| m.config.prefix_tokens);
-        for (i, r) in batch.iter().enumerate() {
-            let slot_index = self.slots[&r.episode].index;
-            let mut tokens = Vec::new();
-            if r.step == 0 {
-                let header = prompt::episode_header(r.instruction(), r.dataset);
-                let tok = self.llm.tokenizer.as_ref().expect("checked in new");
-                let full = tok.encode(&header)?;
-                tokens = self.reuse_shared_header(slot_index, full)?;
-            } else {
-                tokens.extend_from_slice(&self.slots[&r.episode].owed);
-                tokens.extend(self.encode("\n")?);
-            }
-            let mut lines: Vec<String> = prompt::intersection_line(r).into_iter().collect();
-            lines.extend(obs[i].lines.iter().cloned());
-            let (before, after) = prompt::step_text(
-                prompt::step_number(r.step, r.dataset),
-                &lines,
-                map.is_some(),
-            );
-            tokens.extend(self.encode(&before)?);
-            let map_at = map.is_some().then_some(tokens.len());
-            if map_at.is_some() {
-                tokens.extend(std::iter::repeat_n(self.placeholder, k));
-            }
-            tokens.extend(self.encode(&after)?);
-            let used = self.cache.lens()[slot_index];
-            if used + tokens.len() + self.choices.longest() + 1 > self.config.max_context {
-                // Out of context: stop here rather than silently truncate the history.
-                self.times.context_stops += 1;
-                result[i] = Some(Action::Stop);
-                continue;
-            }
-            prefix_at[slot_index] = map_at;
-            feed[slot_index] = tokens;
-        }
-        // Decide, feeding shared candidate prefixes; usually one forward.
-        loop {
-            let mut pending = false;
-            let mut options: Vec<Option<Vec<u32>>> = vec![None; batch.len()];
-            for (i, r) in batch.iter().enumerate() {
-                if result[i].is_some() {
-                    continue;
-                }
-                let s = self.slots[&r.episode].index;
-                match self.choices.progress(&chosen[i]) {
-                    Progress::Decided { action, rest } => {
-                        result[i] = Some(action);
-                        self.slots.get_mut(&r.episode).unwrap().owed = rest;
-                    }
-                    Progress::Branch {
-                        feed: shared,
-                        options: opts,
-                    } => {
-                        feed[s].extend_from_slice(&shared);
-                        chosen[i].extend_from_slice(&shared);
-                        options[i] = Some(opts);
-                        pending = true;
-                    }
-                }
-            }
-            if !pending {
-                break;
-            }
-            let inputs: Vec<SeqInput> = (0..n_slots)
-                .map(|s| {
-                    let prefix = prefix_at[s].zip(map.as_ref()).map(|(at, m)| {
-                        let i = batch
-                            .iter()
-                            .position(|r| self.slots[&r.episode].index == s)
-                            .unwrap();
-                        Prefix {
-                            at,
-                            embeddings: m[i].as_slice(),
-                        }
-                    });
-                    SeqInput {
-                        tokens: &feed[s],
-                        prefix,
-                    }
-                })
-                .collect();
-            let logits = self.llm.forward(
-                &mut self.cache,
-                &inputs,
-                LogitRows::Last,
-                self.config.adapter.as_deref(),
-            )?;
-            self.times.llm_forwards += 1;
-            for f in feed.iter_mut() {
-                f.clear();
-            }
-            prefix_at.iter_mut().for_each(|p| *p = None);
-            for (i, r) in batch.iter().enumerate() {
-                if let Some(opts) = &options[i] {
-                    let s = self.slots[&r.episode].index;
-                    let pick = ActionChoices::pick(opts, &logits[s]);
-                    chosen[i].push(pick);
-                    // The picked token is fed with the next forward (or owed to the next step).
-                    feed[s].push(pick);
-                }
-            }
-            // Tokens picked but not yet fed move into the owed tail once decided.
-            for (i, r) in batch.iter().enumerate() {
-                if result[i].is_none() {
-                    if let Progress::Decided { action, rest } = self.choices.progress(&chosen[i]) {
-                        let s = self.slots[&r.episode].index;
-                        let mut owed = std::mem::take(&mut feed[s]);
-                        owed.extend(rest);
-                        result[i] = Some(action);
-                        self.slots.get_mut(&r.episode).unwrap().owed = owed;
-                    }
-                }
-            }
-        }
-        self.times.llm += t1.elapsed();
-        self.times.decisions += batch.len();
-        if batch.iter().all(|r| r.step > 0) {
-            self.times.llm_later_steps += t1.elapsed();
-            self.times.later_decisions += batch.len();
-        }
-        Ok(result
-            .into_iter()
-            .map(|a| a.expect("every request decided"))
-            .collect())
-    }
 }
 
 impl Agent for NavAgent<'_> {
@@ -408,7 +292,7 @@ impl Agent for NavAgent<'_> {
             episode,
             Slot {
                 index,
-                owed: Vec::new(),
+                word: WordState::default(),
             },
         );
         Ok(())

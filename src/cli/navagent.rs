@@ -2,6 +2,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+use navagent_gpu::agent::choice::DecisionRule;
 use navagent_gpu::agent::vision::{MissingPanorama, VisionObserver};
 use navagent_gpu::agent::{NavAgent, NavAgentConfig};
 use navagent_gpu::gpu::Gpu;
@@ -38,6 +39,11 @@ pub struct NavAgentArgs {
     /// Turn the topology map off even with --map-weights (the paper's "w/o Map").
     #[arg(long)]
     pub no_map: bool,
+    /// How the next action is read from the LLM: `velma` (the reference's rule: the most
+    /// likely next token over the whole vocabulary, " turn" as turn_around, any other word as
+    /// forward) or `constrained` (the most likely of the five action words).
+    #[arg(long, value_enum, default_value = "velma")]
+    pub decision: DecisionArg,
     /// KV-cache rows per episode; an episode whose prompt outgrows it stops there.
     #[arg(long, default_value_t = 1024)]
     pub max_context: usize,
@@ -80,6 +86,21 @@ impl From<MissingPanoramaArg> for MissingPanorama {
         match a {
             MissingPanoramaArg::Fail => MissingPanorama::Fail,
             MissingPanoramaArg::Blind => MissingPanorama::Blind,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum DecisionArg {
+    Velma,
+    Constrained,
+}
+
+impl From<DecisionArg> for DecisionRule {
+    fn from(a: DecisionArg) -> Self {
+        match a {
+            DecisionArg::Velma => DecisionRule::Velma,
+            DecisionArg::Constrained => DecisionRule::Constrained,
         }
     }
 }
@@ -228,7 +249,8 @@ impl Models {
             max_context: args.max_context,
             adapter: decision_lora(args).map(|_| "decisions".to_string()),
         };
-        let mut agent = NavAgent::new(&self.llm, config)?;
+        let mut agent = NavAgent::new(&self.llm, config)?.with_decision(args.decision.into());
+        eprintln!("decision rule: {:?}", agent.decision());
         if let Some(map) = &self.map {
             agent = agent.with_map(map)?;
         }
