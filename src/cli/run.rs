@@ -3,7 +3,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use navagent_gpu::nav::{
-    output, plot, predictions, run_episodes, Agent, AggregateMetrics, DatasetName, GoldAgent,
+    output, plot, run_selected, Agent, AggregateMetrics, Dataset, DatasetName, GoldAgent,
     RandomAgent, Scenario, SchedulerConfig,
 };
 
@@ -85,9 +85,10 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     let limit = args
         .limit
         .or(embedded_default.then_some(EMBEDDED_DEFAULT_EPISODES));
-    if let Some(n) = limit {
-        dataset.truncate(n);
-    }
+    // The instances this run covers, by position in the split: episodes keep that position
+    // as their number, so a resumed run makes the same choices as one run in one go.
+    let covered: Vec<usize> =
+        (0..dataset.instances.len().min(limit.unwrap_or(usize::MAX))).collect();
     let (out_path, plot_path) = if embedded_default {
         std::fs::create_dir_all(DEFAULT_OUT_DIR)?;
         (
@@ -101,35 +102,38 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     } else {
         (args.out.clone(), args.plot.clone())
     };
-    // Resuming: score what the file holds, run the rest.
-    let mut kept_lines: Vec<String> = Vec::new();
-    let mut kept_metrics = Vec::new();
-    if args.resume {
-        let out = out_path
-            .as_ref()
-            .context("--resume needs --out FILE (the trajectories to resume)")?;
-        if out.exists() {
-            let preds = predictions::read_predictions(&dataset, out)
+    if args.resume && out_path.is_none() {
+        anyhow::bail!("--resume needs --out FILE (the trajectories to resume)");
+    }
+    // Opened before any work (models, episodes): an unwritable --out stops the run here.
+    let mut writer = out_path
+        .as_deref()
+        .map(output::TrajectoryWriter::open)
+        .transpose()?;
+    // Resuming: keep the file's finished episodes (their lines byte for byte), run the rest.
+    let mut kept = output::KeptEpisodes::default();
+    let mut selection = covered.clone();
+    if let (true, Some(out)) = (args.resume, &out_path) {
+        if std::fs::metadata(out).is_ok_and(|m| m.len() > 0) {
+            kept = output::read_kept(&dataset, out)
                 .with_context(|| format!("reading {} to resume", out.display()))?;
-            let scored = predictions::evaluate_predictions(&dataset, &preds)?;
-            let done: std::collections::HashSet<String> = preds
-                .iter()
-                .map(|p| dataset.instances[p.episode].id.clone())
-                .collect();
-            kept_metrics = scored.into_iter().map(|s| s.2).collect();
-            kept_lines = std::fs::read_to_string(out)?
-                .lines()
-                .filter(|l| !l.trim().is_empty())
-                .map(str::to_string)
-                .collect();
-            let before = dataset.instances.len();
-            dataset.instances.retain(|i| !done.contains(&i.id));
+            check_kept_covered(&dataset, &kept, &covered, limit, out)?;
+            let done: std::collections::HashSet<usize> =
+                kept.lines.iter().map(|l| l.position).collect();
+            selection.retain(|p| !done.contains(p));
             println!(
                 "resuming {}: {} episodes done, {} to run",
                 out.display(),
-                before - dataset.instances.len(),
-                dataset.instances.len()
+                kept.lines.len(),
+                selection.len()
             );
+            if kept.torn_bytes > 0 {
+                println!(
+                    "note: the last line ({} bytes, an episode cut off while it was written) \
+                     is dropped; that episode runs again",
+                    kept.torn_bytes
+                );
+            }
         }
     }
     let batch_size = args
@@ -148,7 +152,12 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             models = super::navagent::Models::load(&args.navagent)?;
             let mut agent = models.agent(&args.navagent, batch_size)?;
             if models.vision.is_some() && args.navagent.landmarks.is_none() {
-                agent = agent.with_landmarks(models.extract_landmarks(&dataset)?);
+                // The extractor reads only `instances`: hand it this run's, then put all back.
+                let all = std::mem::take(&mut dataset.instances);
+                dataset.instances = selection.iter().map(|&p| all[p].clone()).collect();
+                let extracted = models.extract_landmarks(&dataset);
+                dataset.instances = all;
+                agent = agent.with_landmarks(extracted?);
             }
             Box::new(agent)
         }
@@ -157,7 +166,30 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         batch_size,
         progress: !args.quiet,
     };
-    let summary = run_episodes(&dataset, agent.as_mut(), &config)?;
+    // Before the first episode: a fresh run empties the file; a resumed one whose last line
+    // was torn is rewritten without it (through a temporary file, then appended to).
+    if let (Some(w), Some(out)) = (writer.as_mut(), &out_path) {
+        if !args.resume {
+            w.truncate()?;
+        } else if kept.torn_bytes > 0 {
+            output::write_atomic(
+                out,
+                joined_lines(kept.lines.iter().map(|l| &l.text)).as_bytes(),
+            )?;
+            *w = output::TrajectoryWriter::open(out)?;
+        }
+    }
+    let summary = run_selected(
+        &dataset,
+        &selection,
+        agent.as_mut(),
+        &config,
+        &mut |r| match writer.as_mut() {
+            Some(w) => w.append(&output::trajectory_line(&dataset, r).to_string()),
+            None => Ok(()),
+        },
+    )?;
+    drop(writer);
     println!(
         "{} with agent {}: {} episodes, {} steps in {:.3} s ({:.0} steps/s, {} batches)",
         dataset.label(),
@@ -168,14 +200,14 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         summary.steps_per_second(),
         summary.batches
     );
-    if kept_metrics.is_empty() {
+    let all = AggregateMetrics::from_instances(
+        kept.metrics
+            .iter()
+            .chain(summary.results.iter().map(|r| &r.metrics)),
+    );
+    if kept.metrics.is_empty() {
         println!("{}", summary.aggregate.table());
     } else {
-        let all = AggregateMetrics::from_instances(
-            kept_metrics
-                .iter()
-                .chain(summary.results.iter().map(|r| &r.metrics)),
-        );
         println!(
             "all {} episodes (resumed and new):\n{}",
             all.episodes,
@@ -199,25 +231,25 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         );
     }
     if let Some(out) = &out_path {
-        let kept = kept_lines
-            .iter()
-            .filter_map(|l| serde_json::from_str(l).ok());
-        output::write_json_lines(
-            out,
-            kept.chain(
-                summary
-                    .results
-                    .iter()
-                    .map(|r| output::trajectory_line(&dataset, r)),
-            ),
-        )?;
+        // Every episode was appended as it ended; the finished file is rewritten once in split
+        // order (kept lines as they were), through a temporary file.
+        let mut lines: Vec<(usize, String)> = kept
+            .lines
+            .into_iter()
+            .map(|l| (l.position, l.text))
+            .collect();
+        lines.extend(
+            summary
+                .results
+                .iter()
+                .map(|r| (r.episode, output::trajectory_line(&dataset, r).to_string())),
+        );
+        lines.sort_by_key(|(p, _)| *p);
+        output::write_atomic(out, joined_lines(lines.iter().map(|(_, l)| l)).as_bytes())?;
         println!("trajectories: {}", out.display());
     }
     if let Some(out) = &args.metrics_out {
-        output::write_json(
-            out,
-            &output::aggregate_json(&dataset, agent.name(), &summary.aggregate),
-        )?;
+        output::write_json(out, &output::aggregate_json(&dataset, agent.name(), &all))?;
     }
     if let Some(png) = &plot_path {
         let r = match &args.plot_id {
@@ -238,4 +270,52 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         println!("plotted episode {} to {}", r.id, png.display());
     }
     Ok(())
+}
+
+/// Lines, each followed by a newline.
+fn joined_lines<'a>(lines: impl Iterator<Item = &'a String>) -> String {
+    let mut text = String::new();
+    for l in lines {
+        text.push_str(l);
+        text.push('\n');
+    }
+    text
+}
+
+/// A resumed file must hold only instances this run covers; one from beyond --limit means the
+/// file was written with another --limit, which is said, with the fix.
+fn check_kept_covered(
+    dataset: &Dataset,
+    kept: &output::KeptEpisodes,
+    covered: &[usize],
+    limit: Option<usize>,
+    out: &std::path::Path,
+) -> anyhow::Result<()> {
+    let inside: std::collections::HashSet<usize> = covered.iter().copied().collect();
+    let outside: Vec<usize> = kept
+        .lines
+        .iter()
+        .map(|l| l.position)
+        .filter(|p| !inside.contains(p))
+        .collect();
+    let Some(&first) = outside.first() else {
+        return Ok(());
+    };
+    let furthest = outside.iter().max().copied().unwrap_or(first);
+    let scope = match limit {
+        Some(n) => format!("--limit {n} covers only the first {n}"),
+        None => format!("this run covers all {}", dataset.instances.len()),
+    };
+    anyhow::bail!(
+        "{} holds {} finished episodes that this run does not cover: instance {} is number {} \
+         of the {} instances of {}, and {scope}. It was written with another --limit: resume \
+         with --limit {} or more (or without --limit), or write to another --out",
+        out.display(),
+        outside.len(),
+        dataset.instances[first].id,
+        first + 1,
+        dataset.instances.len(),
+        dataset.label(),
+        furthest + 1,
+    )
 }

@@ -27,6 +27,6 @@ pub use error::{NavError, NavResult};
 pub use graph::{PanoIdx, StreetGraph};
 pub use metrics::{evaluate_path, AggregateMetrics, InstanceMetrics};
 pub use navigator::{Navigator, State};
-pub use scheduler::{run_episodes, EpisodeResult, RunSummary, SchedulerConfig};
+pub use scheduler::{run_episodes, run_selected, EpisodeResult, RunSummary, SchedulerConfig};
 pub use teacher::gold_action;
 pub use topology_map::TopologyMap;

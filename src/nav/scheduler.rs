@@ -45,7 +45,7 @@ pub struct EpisodeResult {
 }
 
 pub struct RunSummary {
-    /// In instance order.
+    /// In instance order (the order of the selection, which is ascending for `run_episodes`).
     pub results: Vec<EpisodeResult>,
     /// Agent steps applied (one per request).
     pub steps: u64,
@@ -62,7 +62,10 @@ impl RunSummary {
 }
 
 struct Live<'g> {
+    /// Position in the dataset.
     episode: usize,
+    /// Position in the selection (where its result goes).
+    slot: usize,
     ep: Episode<'g>,
     topology: Option<TopologyMap>,
 }
@@ -73,9 +76,25 @@ pub fn run_episodes(
     agent: &mut dyn Agent,
     config: &SchedulerConfig,
 ) -> NavResult<RunSummary> {
+    let all: Vec<usize> = (0..dataset.instances.len()).collect();
+    run_selected(dataset, &all, agent, config, &mut |_| Ok(()))
+}
+
+/// Runs `agent` on the instances at `selection` (positions in `dataset.instances`, each at
+/// most once) and calls `on_finished` with each episode as it ends, before the next step, so
+/// a caller can save it at once. Episodes keep their position in the split as their number
+/// ([`StepRequest::episode`]), so a shard or a resumed run sees the same episode numbers as
+/// one run over the whole split.
+pub fn run_selected(
+    dataset: &Dataset,
+    selection: &[usize],
+    agent: &mut dyn Agent,
+    config: &SchedulerConfig,
+    on_finished: &mut dyn FnMut(&EpisodeResult) -> NavResult<()>,
+) -> NavResult<RunSummary> {
     let started = Instant::now();
     let graph = &dataset.graph;
-    let n = dataset.instances.len();
+    let n = selection.len();
     let batch_size = config.batch_size.max(1);
     let want_map = agent.wants_topology_map();
     let progress = RunProgress::new(n, config.progress);
@@ -88,8 +107,9 @@ pub fn run_episodes(
     loop {
         // Refill from the queue (a fresh episode always asks: the cap is far away).
         while live.len() < batch_size && next < n {
-            let inst = &dataset.instances[next];
-            agent.begin_episode(next, inst)?;
+            let episode = selection[next];
+            let inst = &dataset.instances[episode];
+            agent.begin_episode(episode, inst)?;
             let ep = Episode::start(graph, inst, dataset.name);
             let topology = want_map.then(|| {
                 let mut m = TopologyMap::new();
@@ -99,7 +119,8 @@ pub fn run_episodes(
                 m
             });
             live.push(Live {
-                episode: next,
+                episode,
+                slot: next,
                 ep,
                 topology,
             });
@@ -153,14 +174,16 @@ pub fn run_episodes(
             agent.end_episode(finished.episode);
             done += 1;
             correct += metrics.tc as usize;
-            results[finished.episode] = Some(EpisodeResult {
+            let result = EpisodeResult {
                 episode: finished.episode,
                 id: inst.id.clone(),
                 actions: finished.ep.agent_actions().to_vec(),
                 path: finished.ep.nav.path().to_vec(),
                 stopped: finished.ep.stopped(),
                 metrics,
-            });
+            };
+            on_finished(&result)?;
+            results[finished.slot] = Some(result);
             progress.update(done, steps, correct);
         }
     }
