@@ -28,25 +28,28 @@ pub enum DecisionRule {
 /// or all-space token and "turn" spelled otherwise (" Turn", "turn."; the reference then looks
 /// for a second word, finds none and falls back), is forward. The navigator validates after.
 pub fn velma_action(token_text: &str) -> Action {
+    velma_word(token_text).unwrap_or(Action::Forward)
+}
+
+/// The action [`velma_action`] reads from a token's text, or None for a word that is no
+/// action (which the reference takes as forward).
+pub fn velma_word(token_text: &str) -> Option<Action> {
     let spaced = if token_text.starts_with(' ') {
         token_text.to_string()
     } else {
         format!(" {token_text}")
     };
     if spaced == " turn" {
-        return Action::TurnAround;
+        return Some(Action::TurnAround);
     }
-    let Some(first) = spaced.split_whitespace().next() else {
-        return Action::Forward;
-    };
-    let word = first.to_lowercase();
+    let word = spaced.split_whitespace().next()?.to_lowercase();
     if let Some(a) = action_word(&word) {
-        return a;
+        return Some(a);
     }
     let letters: String = word.chars().filter(|c| c.is_alphabetic()).collect();
     match letters.as_str() {
-        "turnaround" => Action::TurnAround,
-        other => action_word(other).unwrap_or(Action::Forward),
+        "turnaround" => Some(Action::TurnAround),
+        other => action_word(other),
     }
 }
 
@@ -193,6 +196,9 @@ mod tests {
         for (text, want) in cases {
             assert_eq!(velma_action(text), want, "{text:?}");
         }
+        assert_eq!(velma_word(" forward"), Some(Action::Forward));
+        assert_eq!(velma_word(" the"), None);
+        assert_eq!(velma_word(" Turn"), None);
         assert_eq!(argmax(&[0.5, 2.0, -1.0, 2.0]), Some(1));
         assert_eq!(argmax(&[f32::NEG_INFINITY, -3.0]), Some(1));
         assert_eq!(argmax(&[]), None);

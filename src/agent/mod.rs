@@ -85,6 +85,8 @@ pub struct StageTimes {
     pub context_stops: usize,
     /// Episodes whose prompt started from the shared header's cached KV rows.
     pub shared_header_reuses: usize,
+    /// VELMA-rule decisions whose generated word was no action (taken as forward).
+    pub non_action_words: usize,
 }
 
 struct Slot {
@@ -165,6 +167,16 @@ impl<'m> NavAgent<'m> {
     /// The tokens episode `episode`'s cache received, when recording (kept after it ends).
     pub fn transcript(&self, episode: usize) -> Option<&[u32]> {
         self.transcripts.as_ref()?.get(&episode).map(Vec::as_slice)
+    }
+
+    fn non_action_report(&self) -> String {
+        if self.decision != DecisionRule::Velma {
+            return String::new();
+        }
+        format!(
+            "\ndecision rule velma: {} of {} decisions read a generated word that is no action as forward",
+            self.times.non_action_words, self.times.decisions
+        )
     }
 
     fn record(&mut self, episode: usize, tokens: &[u32]) {
@@ -327,6 +339,7 @@ impl Agent for NavAgent<'_> {
             self.kv_bytes_per_episode() as f64 / (1 << 20) as f64,
             self.config.max_context,
             t.context_stops
-        ) + &self.observer.as_ref().and_then(|o| o.report()).map(|r| format!("\n{r}")).unwrap_or_default())
+        ) + &self.non_action_report()
+            + &self.observer.as_ref().and_then(|o| o.report()).map(|r| format!("\n{r}")).unwrap_or_default())
     }
 }

@@ -13,7 +13,7 @@ use crate::model::error::ModelResult;
 use crate::model::llama::{LogitRows, Prefix, SeqInput};
 use crate::nav::{Action, StepRequest};
 
-use super::choice::{argmax, velma_action, ActionChoices, DecisionRule, Progress};
+use super::choice::{argmax, velma_word, ActionChoices, DecisionRule, Progress};
 use super::{prompt, NavAgent, Observation};
 
 /// What one episode's cache holds of its last chosen action word.
@@ -223,7 +223,7 @@ impl NavAgent<'_> {
     /// VELMA's rule on one episode's next-token logits: the argmax over the whole vocabulary,
     /// decoded and read as a word (a token the tokenizer cannot decode reads as empty, which
     /// the reference treats as forward).
-    fn velma_pick(&self, logits: &[f32]) -> ModelResult<Action> {
+    fn velma_pick(&mut self, logits: &[f32]) -> ModelResult<Action> {
         let tok = self.llm.tokenizer.as_ref().expect("checked in new");
         let Some(id) = argmax(logits) else {
             return Err(crate::model::error::ModelError::Invalid(
@@ -231,6 +231,9 @@ impl NavAgent<'_> {
             ));
         };
         let text = tok.decode(&[id]).unwrap_or_default();
-        Ok(velma_action(&text))
+        Ok(velma_word(&text).unwrap_or_else(|| {
+            self.times.non_action_words += 1;
+            Action::Forward
+        }))
     }
 }
