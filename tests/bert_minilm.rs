@@ -15,7 +15,11 @@ use navagent_gpu::model::bert::{BertEncoder, BertError, BertTokenizer};
 const TOL_ABS: f64 = 1e-4;
 
 fn model_dir() -> PathBuf {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("weights/cache/minilm");
+    // Fetched on first use (weights/fetch_minilm.sh), as on a fresh clone.
+    let dir = fetched("weights/cache/minilm/tokenizer.json", "fetch_minilm.sh")
+        .parent()
+        .map(PathBuf::from)
+        .unwrap();
     for f in ["config.json", "model.safetensors", "tokenizer.json"] {
         assert!(
             dir.join(f).is_file(),

@@ -14,11 +14,14 @@ fn cache_dir() -> PathBuf {
 
 #[test]
 fn classify_prints_the_reference_top5() {
-    let weights = cache_dir().join("efficientnet-lite0-57934424.pth");
-    assert!(
-        weights.exists(),
-        "EfficientNet-Lite0 weights not found ({} is missing): run weights/fetch_efficientnet.sh first",
-        weights.display()
+    // Fetched on first use (weights/fetch_efficientnet.sh), as on a fresh clone.
+    let weights = fetched(
+        "weights/cache/efficientnet/efficientnet-lite0-57934424.pth",
+        "fetch_efficientnet.sh",
+    );
+    fetched(
+        "weights/cache/efficientnet/images/coffee.png",
+        "fetch_efficientnet.sh",
     );
     let cases: Vec<_> = fixture_cases("efficientnet_reference.json", "photo")
         .into_iter()

@@ -23,14 +23,15 @@ fn cache_dir() -> PathBuf {
 }
 
 fn weights_path() -> PathBuf {
-    let p = cache_dir().join("efficientnet-lite0-57934424.pth");
-    assert!(
-        p.exists() && cache_dir().join("images/coffee.png").exists(),
-        "EfficientNet-Lite0 weights or test photos not found ({} is missing): run \
-         weights/fetch_efficientnet.sh first",
-        p.display()
+    // Fetched on first use (weights/fetch_efficientnet.sh), as on a fresh clone.
+    fetched(
+        "weights/cache/efficientnet/images/coffee.png",
+        "fetch_efficientnet.sh",
     );
-    p
+    fetched(
+        "weights/cache/efficientnet/efficientnet-lite0-57934424.pth",
+        "fetch_efficientnet.sh",
+    )
 }
 
 fn checkpoint() -> &'static TorchCheckpoint {

@@ -9,7 +9,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use common::gpu_with;
+use common::{fetched, gpu_with};
 use navagent_gpu::agent::landmarks::{
     filter_grounded, grounded, parse_landmarks, prompt_template, prompt_text, ExtractorConfig,
     LandmarkExtractor, LandmarkFile, LandmarkFileError, LandmarkRecord, ListScores, PromptChoice,
@@ -307,14 +307,11 @@ fn reads_the_real_velma_file_keyed_by_map2seq_id() {
 // The real SmolLM2
 
 fn weights() -> PathBuf {
-    let p =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/cache/SmolLM2-135M-Instruct-Q4_1.gguf");
-    assert!(
-        p.exists(),
-        "{} is missing: run weights/fetch_smollm2.sh first",
-        p.display()
-    );
-    p
+    // Fetched on first use, as on a fresh clone.
+    fetched(
+        "weights/cache/SmolLM2-135M-Instruct-Q4_1.gguf",
+        "fetch_smollm2.sh",
+    )
 }
 
 fn model() -> &'static Llama {

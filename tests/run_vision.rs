@@ -2,24 +2,21 @@
 //! (default) or, with `--missing-panorama blind`, runs that step without vision and says so in
 //! the report: never silently scored as if it had been seen. Uses the tiny LLaMA fixture for
 //! decisions and the real recognizer models (weights/fetch_efficientnet.sh, fetch_minilm.sh).
+mod common;
+
 use std::process::Command;
 
 fn run_with_panoramas(extra: &[&str]) -> std::process::Output {
     let root = env!("CARGO_MANIFEST_DIR");
+    // Fetched on first use, as on a fresh clone.
     for (file, script) in [
         (
             "weights/cache/efficientnet/efficientnet-lite0-57934424.pth",
-            "weights/fetch_efficientnet.sh",
+            "fetch_efficientnet.sh",
         ),
-        (
-            "weights/cache/minilm/model.safetensors",
-            "weights/fetch_minilm.sh",
-        ),
+        ("weights/cache/minilm/model.safetensors", "fetch_minilm.sh"),
     ] {
-        assert!(
-            std::path::Path::new(root).join(file).exists(),
-            "{file} is missing: run {script} first"
-        );
+        common::fetched(file, script);
     }
     let dir = std::env::temp_dir().join(format!(
         "navagent-vision-{}-{}",

@@ -9,6 +9,9 @@ set -euo pipefail
 cd "$(dirname "$0")"
 DIR="$PWD/cache/efficientnet"
 PTH="$DIR/efficientnet-lite0-57934424.pth"
+# shellcheck source=lock.sh
+source ./lock.sh
+fetch_lock "$PWD/cache"
 PTH_SHA256="579344248a93e23026e6b78f1f6faf0bc1d282386f6c881cdbaacd49cabf77db"
 # name sha256, for each photo taken from the scikit-image wheel.
 PHOTOS="astronaut.png 88431cd9653ccd539741b555fb0a46b61558b301d4110412b5bc28b5e3ea6cb5

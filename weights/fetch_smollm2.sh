@@ -8,6 +8,9 @@ cd "$(dirname "$0")"
 CACHE="$PWD/cache"
 GGUF="$CACHE/SmolLM2-135M-Instruct-Q4_1.gguf"
 SHA256="b179c9523d0e6a0f98a330c7562b682750a6f8c8c15e5bc70ea373728110db53"
+# shellcheck source=lock.sh
+source ./lock.sh
+fetch_lock "$CACHE"
 
 check() { [ -f "$GGUF" ] && [ "$(sha256sum "$GGUF" | cut -d' ' -f1)" = "$SHA256" ]; }
 

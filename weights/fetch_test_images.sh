@@ -8,6 +8,9 @@
 set -euo pipefail
 cd "$(dirname "$0")"
 DIR="$PWD/cache/test_images"
+# shellcheck source=lock.sh
+source ./lock.sh
+fetch_lock "$PWD/cache"
 WHEEL_SPEC="ultralytics==8.4.190"
 WHEEL_GLOB="ultralytics-8.4.190-py3-none-any.whl"
 WHEEL_SHA256="bd309728efa168af64d39040136828edd2dbcb4aeceb4510bdff4f3ca0ea01b8"
