@@ -232,6 +232,38 @@ impl Gpu {
             .min(self.limits.max_buffer_size)
     }
 
+    /// Runs `create` (a buffer or texture creation of `bytes` bytes for `what`) inside
+    /// error scopes, so a failed allocation is an error instead of wgpu's default panic
+    /// ("wgpu error: Out of Memory"). Scopes are per thread, so concurrent callers don't mix.
+    pub(crate) fn allocate<T>(
+        &self,
+        what: &str,
+        bytes: u64,
+        create: impl FnOnce() -> T,
+    ) -> GpuResult<T> {
+        let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let value = create();
+        // Popped innermost first; on native backends the futures are ready at once.
+        let invalid = pollster::block_on(validation.pop());
+        let out_of_memory = pollster::block_on(oom.pop());
+        if let Some(e) = out_of_memory {
+            return Err(GpuError::OutOfMemory {
+                what: what.to_string(),
+                bytes,
+                adapter: self.info.name.clone(),
+                message: e.to_string(),
+            });
+        }
+        match invalid {
+            Some(e) => Err(GpuError::Validation {
+                what: format!("allocating {bytes} bytes for {what}"),
+                message: e.to_string(),
+            }),
+            None => Ok(value),
+        }
+    }
+
     /// Pipelines compiled so far (each kernel/variant/template once).
     pub fn pipeline_count(&self) -> usize {
         self.pipelines.len()

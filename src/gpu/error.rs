@@ -29,6 +29,17 @@ pub enum GpuError {
         adapter: String,
     },
 
+    #[error(
+        "the adapter {adapter:?} could not allocate {bytes} bytes for {what}: {message}. Use a \
+         smaller batch or context, free other work on the device, or an adapter with more memory"
+    )]
+    OutOfMemory {
+        what: String,
+        bytes: u64,
+        adapter: String,
+        message: String,
+    },
+
     #[error("{kernel}: {message} (called from {location})")]
     Shape {
         kernel: &'static str,

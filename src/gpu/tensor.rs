@@ -54,14 +54,18 @@ pub fn quant_block_slot(r: usize, j: usize, rows: usize, nb: usize) -> usize {
 
 impl DType {
     /// Bytes a buffer needs for `numel` elements (rounded up to whole u32 words).
+    /// Saturates instead of wrapping, so a size too large for any adapter stays too large.
     pub fn storage_bytes(self, numel: usize) -> u64 {
         let bytes = match self {
-            DType::F32 | DType::U32 => numel * 4,
-            DType::F16 => numel.div_ceil(2) * 4,
+            DType::F32 | DType::U32 => numel.saturating_mul(4),
+            DType::F16 => numel.div_ceil(2).saturating_mul(4),
             // Quant plane + scale plane, padded to whole vec4<u32> for 16-byte loads.
             DType::Q8_0 | DType::Q4_0 | DType::Q4_1 => {
                 let blocks = numel.div_ceil(QUANT_BLOCK);
-                (blocks * (self.quant_words() + 1)).div_ceil(4) * 16
+                blocks
+                    .saturating_mul(self.quant_words() + 1)
+                    .div_ceil(4)
+                    .saturating_mul(16)
             }
         };
         // wgpu refuses zero-sized bindings; keep one word.
@@ -187,7 +191,11 @@ impl Tensor {
     }
 
     fn check_size(gpu: &Gpu, what: &str, shape: &[usize], dtype: DType) -> GpuResult<u64> {
-        let bytes = dtype.storage_bytes(shape.iter().product());
+        let numel = shape
+            .iter()
+            .try_fold(1usize, |n, &d| n.checked_mul(d))
+            .unwrap_or(usize::MAX);
+        let bytes = dtype.storage_bytes(numel);
         let limit = gpu.max_binding_bytes();
         if bytes > limit {
             return Err(GpuError::TensorTooLarge {
@@ -207,21 +215,26 @@ impl Tensor {
     /// An output tensor. Contents are zero, or NaN when the device poisons new tensors.
     pub fn empty(gpu: &Gpu, shape: &[usize], dtype: DType) -> GpuResult<Tensor> {
         let bytes = Self::check_size(gpu, "output", shape, dtype)?;
+        let what = format!("tensor {}", describe(shape, dtype));
         let buffer = if gpu.poison_new_tensors() {
             let words = vec![dtype.nan_word(); (bytes / 4) as usize];
-            gpu.device
-                .create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                    label: Some("tensor(poisoned)"),
-                    contents: bytemuck::cast_slice(&words),
-                    usage: Self::USAGE,
-                })
+            gpu.allocate(&what, bytes, || {
+                gpu.device
+                    .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                        label: Some("tensor(poisoned)"),
+                        contents: bytemuck::cast_slice(&words),
+                        usage: Self::USAGE,
+                    })
+            })?
         } else {
-            gpu.device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("tensor"),
-                size: bytes,
-                usage: Self::USAGE,
-                mapped_at_creation: false,
-            })
+            gpu.allocate(&what, bytes, || {
+                gpu.device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("tensor"),
+                    size: bytes,
+                    usage: Self::USAGE,
+                    mapped_at_creation: false,
+                })
+            })?
         };
         Ok(Tensor {
             buffer: Arc::new(buffer),
@@ -239,18 +252,20 @@ impl Tensor {
         dtype: DType,
         words: &[u32],
     ) -> GpuResult<Tensor> {
-        Self::check_size(gpu, what, shape, dtype)?;
+        let bytes = Self::check_size(gpu, what, shape, dtype)?;
         let mut contents = words.to_vec();
         if contents.is_empty() {
             contents.push(0);
         }
-        let buffer = gpu
-            .device
-            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some(what),
-                contents: bytemuck::cast_slice(&contents),
-                usage: Self::USAGE,
-            });
+        let label = format!("{what} {}", describe(shape, dtype));
+        let buffer = gpu.allocate(&label, bytes, || {
+            gpu.device
+                .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                    label: Some(what),
+                    contents: bytemuck::cast_slice(&contents),
+                    usage: Self::USAGE,
+                })
+        })?;
         Ok(Tensor {
             buffer: Arc::new(buffer),
             shape: shape.to_vec(),
@@ -540,12 +555,14 @@ pub(crate) fn read_buffer_words(
     what: &str,
 ) -> GpuResult<Vec<u32>> {
     let bytes = buffer.size();
-    let staging = gpu.device.create_buffer(&wgpu::BufferDescriptor {
-        label: Some("readback"),
-        size: bytes,
-        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-        mapped_at_creation: false,
-    });
+    let staging = gpu.allocate(&format!("reading back {what}"), bytes, || {
+        gpu.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size: bytes,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        })
+    })?;
     let mut encoder = gpu.device.create_command_encoder(&Default::default());
     encoder.copy_buffer_to_buffer(buffer, 0, &staging, 0, bytes);
     gpu.queue.submit([encoder.finish()]);

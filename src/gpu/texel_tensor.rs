@@ -42,7 +42,9 @@ impl TexelTensor {
             wgpu::TextureUsages::STORAGE_BINDING
                 | wgpu::TextureUsages::COPY_SRC
                 | wgpu::TextureUsages::COPY_DST,
-        );
+        )
+        // Out of memory: the caller keeps a storage buffer, whose allocation then reports it.
+        .ok()?;
         let view = texture.create_view(&Default::default());
         Some(TexelTensor {
             texture,

@@ -12,6 +12,7 @@
 use std::sync::Arc;
 
 use super::device::Gpu;
+use super::error::GpuResult;
 
 /// log2 of the texture width in texels: 4096 texels, 64 KiB a row (the 256-byte row pitch
 /// a buffer-to-texture copy needs), so 16384 rows hold 1 GiB.
@@ -92,7 +93,9 @@ pub(crate) fn record_texture_copy(
         [width, height as u32],
         wgpu::TextureFormat::Rgba32Uint,
         wgpu::TextureUsages::COPY_DST | wgpu::TextureUsages::STORAGE_BINDING,
-    );
+    )
+    // Out of memory: the weight stays readable from its buffer.
+    .ok()?;
     let mut copy = |first_row: u32, width: u32, rows: u32| {
         encoder.copy_buffer_to_texture(
             wgpu::TexelCopyBufferInfo {
@@ -129,26 +132,31 @@ pub(crate) fn record_texture_copy(
     Some(texture.create_view(&Default::default()))
 }
 
-/// A plain 2D texture (one mip level, one sample) of `size` texels.
+/// A plain 2D texture (one mip level, one sample) of `size` texels; a failed allocation is
+/// an error (see `Gpu::allocate`).
 pub(crate) fn texture_2d(
     gpu: &Gpu,
     label: &str,
     size: [u32; 2],
     format: wgpu::TextureFormat,
     usage: wgpu::TextureUsages,
-) -> wgpu::Texture {
-    gpu.device.create_texture(&wgpu::TextureDescriptor {
-        label: Some(label),
-        size: wgpu::Extent3d {
-            width: size[0],
-            height: size[1],
-            depth_or_array_layers: 1,
-        },
-        mip_level_count: 1,
-        sample_count: 1,
-        dimension: wgpu::TextureDimension::D2,
-        format,
-        usage,
-        view_formats: &[],
+) -> GpuResult<wgpu::Texture> {
+    let bytes = size[0] as u64 * size[1] as u64 * format.block_copy_size(None).unwrap_or(16) as u64;
+    let what = format!("texture {label} {}x{} {format:?}", size[0], size[1]);
+    gpu.allocate(&what, bytes, || {
+        gpu.device.create_texture(&wgpu::TextureDescriptor {
+            label: Some(label),
+            size: wgpu::Extent3d {
+                width: size[0],
+                height: size[1],
+                depth_or_array_layers: 1,
+            },
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format,
+            usage,
+            view_formats: &[],
+        })
     })
 }

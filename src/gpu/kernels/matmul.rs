@@ -213,7 +213,7 @@ fn pack_texture(
         [width, rows as u32],
         wgpu::TextureFormat::Rgba32Float,
         wgpu::TextureUsages::STORAGE_BINDING,
-    );
+    )?;
     let view = texture.create_view(&Default::default());
     let params = MatmulParams {
         m: rows as u32,
