@@ -33,6 +33,8 @@ enum Command {
     Generate(cli::generate::GenerateArgs),
     /// Extract the landmark phrases of a split's instructions with the LLM (VELMA format).
     Landmarks(cli::landmarks::LandmarksArgs),
+    /// Join the trajectories files of a sharded run (`run --shard K/N`) and score the whole.
+    Merge(cli::merge::MergeArgs),
     /// LoRA-train the decision LLM on teacher-forced gold episodes (leak-free instances only).
     Train(cli::train::TrainArgs),
 }
@@ -51,6 +53,7 @@ fn main() {
         Command::Recognize(args) => cli::recognize::recognize(&args),
         Command::Generate(args) => cli::generate::generate(&args),
         Command::Landmarks(args) => cli::landmarks::landmarks(&args),
+        Command::Merge(args) => cli::merge::merge(&args),
         Command::Train(args) => cli::train::train(&args),
     };
     if let Err(err) = result {

@@ -11,6 +11,7 @@ use navagent_gpu::agent::landmarks::{
 use navagent_gpu::gpu::Gpu;
 use navagent_gpu::model::llama::{Llama, LoadOptions};
 use navagent_gpu::nav::dataset::{dataset_dir, json_id};
+use navagent_gpu::nav::shard::Shard;
 use navagent_gpu::nav::{DatasetName, Scenario};
 
 use super::eval::load_dataset;
@@ -29,6 +30,11 @@ pub struct LandmarksArgs {
     /// Only the first N instances.
     #[arg(long)]
     pub limit: Option<usize>,
+    /// Only shard K of N (0 <= K < N): the instances whose position in the split (after
+    /// --limit) is K modulo N, the same partition as `run --shard`. Each shard writes its own
+    /// --out file.
+    #[arg(long, value_name = "K/N")]
+    pub shard: Option<Shard>,
     /// The extractor LLM (.gguf or Hugging Face folder); default: the same as `run`.
     #[arg(long)]
     pub model: Option<PathBuf>,
@@ -111,7 +117,9 @@ pub fn landmarks(args: &LandmarksArgs) -> anyhow::Result<()> {
     let items: Vec<(String, String)> = dataset
         .instances
         .iter()
-        .map(|i| (i.id.clone(), i.navigation_text.clone()))
+        .enumerate()
+        .filter(|(position, _)| args.shard.is_none_or(|s| s.holds(*position)))
+        .map(|(_, i)| (i.id.clone(), i.navigation_text.clone()))
         .collect();
     let bar = (!args.quiet).then(|| {
         let b = indicatif::ProgressBar::new(items.len() as u64);

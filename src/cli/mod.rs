@@ -6,6 +6,7 @@ pub mod eval;
 pub mod generate;
 pub mod info;
 pub mod landmarks;
+pub mod merge;
 pub mod navagent;
 pub mod recognize;
 pub mod run;

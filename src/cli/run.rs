@@ -2,6 +2,7 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
+use navagent_gpu::nav::shard::{self, covered_positions, describe_coverage, RunMeta, Shard};
 use navagent_gpu::nav::{
     output, plot, run_selected, Agent, AggregateMetrics, Dataset, DatasetName, GoldAgent,
     RandomAgent, Scenario, SchedulerConfig,
@@ -64,6 +65,10 @@ pub struct RunArgs {
     /// (an interrupted run picks up where it stopped).
     #[arg(long)]
     pub resume: bool,
+    /// Run only shard K of N (0 <= K < N): the instances whose position in the split (after
+    /// --limit) is K modulo N. Each shard writes its own --out; `merge` joins them.
+    #[arg(long, value_name = "K/N")]
+    pub shard: Option<Shard>,
 }
 
 /// Episodes of the embedded sample that `run` with no arguments runs.
@@ -87,8 +92,12 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         .or(embedded_default.then_some(EMBEDDED_DEFAULT_EPISODES));
     // The instances this run covers, by position in the split: episodes keep that position
     // as their number, so a resumed run makes the same choices as one run in one go.
-    let covered: Vec<usize> =
-        (0..dataset.instances.len().min(limit.unwrap_or(usize::MAX))).collect();
+    let covered = covered_positions(dataset.instances.len(), limit, args.shard);
+    // What made the file, recorded beside it (FILE.meta.json) for --resume and `merge`.
+    let mut meta = RunMeta::for_split(&dataset, args.data_dir.as_deref());
+    meta.limit = limit;
+    meta.shard = args.shard;
+    meta.config = run_config(args);
     let (out_path, plot_path) = if embedded_default {
         std::fs::create_dir_all(DEFAULT_OUT_DIR)?;
         (
@@ -113,11 +122,16 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     // Resuming: keep the file's finished episodes (their lines byte for byte), run the rest.
     let mut kept = output::KeptEpisodes::default();
     let mut selection = covered.clone();
+    let mut resumed_meta = None;
     if let (true, Some(out)) = (args.resume, &out_path) {
+        resumed_meta = RunMeta::read(out)?;
+        if let Some(old) = &resumed_meta {
+            check_same_run(old, &meta, out)?;
+        }
         if std::fs::metadata(out).is_ok_and(|m| m.len() > 0) {
             kept = output::read_kept(&dataset, out)
                 .with_context(|| format!("reading {} to resume", out.display()))?;
-            check_kept_covered(&dataset, &kept, &covered, limit, out)?;
+            check_kept_covered(&dataset, &kept, &covered, limit, args.shard, out)?;
             let done: std::collections::HashSet<usize> =
                 kept.lines.iter().map(|l| l.position).collect();
             selection.retain(|p| !done.contains(p));
@@ -145,11 +159,16 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         })
         .max(1);
     let models;
+    let mut models_for_meta: Option<(PathBuf, String)> = None;
     let mut agent: Box<dyn Agent + '_> = match args.agent {
         AgentKind::Gold => Box::new(GoldAgent),
         AgentKind::Random => Box::new(RandomAgent::new(args.seed)),
         AgentKind::Navagent => {
             models = super::navagent::Models::load(&args.navagent)?;
+            models_for_meta = Some((
+                models.model_path.clone(),
+                weights_digest(&models.model_path, &args.navagent)?,
+            ));
             let mut agent = models.agent(&args.navagent, batch_size)?;
             if models.vision.is_some() && args.navagent.landmarks.is_none() {
                 // The extractor reads only `instances`: hand it this run's, then put all back.
@@ -166,6 +185,16 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         batch_size,
         progress: !args.quiet,
     };
+    if let Some(m) = &models_for_meta {
+        meta.model = Some(m.0.display().to_string());
+        meta.weights_digest = Some(m.1.clone());
+    }
+    if let (Some(old), Some(out)) = (&resumed_meta, &out_path) {
+        check_same_run(old, &meta, out)?;
+    }
+    if let Some(out) = &out_path {
+        meta.write(out)?;
+    }
     // Before the first episode: a fresh run empties the file; a resumed one whose last line
     // was torn is rewritten without it (through a temporary file, then appended to).
     if let (Some(w), Some(out)) = (writer.as_mut(), &out_path) {
@@ -282,13 +311,14 @@ fn joined_lines<'a>(lines: impl Iterator<Item = &'a String>) -> String {
     text
 }
 
-/// A resumed file must hold only instances this run covers; one from beyond --limit means the
-/// file was written with another --limit, which is said, with the fix.
+/// A resumed file must hold only instances this run covers; one from outside (beyond --limit,
+/// or another shard's) means the file was written with other flags, which is said, with the fix.
 fn check_kept_covered(
     dataset: &Dataset,
     kept: &output::KeptEpisodes,
     covered: &[usize],
     limit: Option<usize>,
+    shard: Option<Shard>,
     out: &std::path::Path,
 ) -> anyhow::Result<()> {
     let inside: std::collections::HashSet<usize> = covered.iter().copied().collect();
@@ -301,21 +331,96 @@ fn check_kept_covered(
     let Some(&first) = outside.first() else {
         return Ok(());
     };
+    let total = dataset.instances.len();
     let furthest = outside.iter().max().copied().unwrap_or(first);
-    let scope = match limit {
-        Some(n) => format!("--limit {n} covers only the first {n}"),
-        None => format!("this run covers all {}", dataset.instances.len()),
+    let flags = match (limit, shard) {
+        (Some(n), Some(s)) => format!("--limit {n} --shard {s}"),
+        (Some(n), None) => format!("--limit {n}"),
+        (None, Some(s)) => format!("--shard {s}"),
+        (None, None) => "no --limit".to_string(),
+    };
+    let fix = match shard {
+        Some(s) if !s.holds(first) => format!(
+            "it holds another shard's episodes: resume it with the --shard it was written with \
+             ({}/{} holds this one)",
+            first % s.count,
+            s.count
+        ),
+        _ => format!(
+            "it was written with another --limit: resume with --limit {} or more (or without \
+             --limit)",
+            furthest + 1
+        ),
     };
     anyhow::bail!(
         "{} holds {} finished episodes that this run does not cover: instance {} is number {} \
-         of the {} instances of {}, and {scope}. It was written with another --limit: resume \
-         with --limit {} or more (or without --limit), or write to another --out",
+         of {}, and {flags} covers {}. {fix}, or write to another --out",
         out.display(),
         outside.len(),
         dataset.instances[first].id,
         first + 1,
-        dataset.instances.len(),
         dataset.label(),
-        furthest + 1,
+        describe_coverage(total, limit, shard),
     )
+}
+
+/// A resume continues the run that wrote the file: same split, agent flags, shard, weights.
+fn check_same_run(old: &RunMeta, now: &RunMeta, out: &std::path::Path) -> anyhow::Result<()> {
+    let mut now_cmp = now.clone();
+    if now.model.is_none() {
+        // Before the models load: their fields are compared once they have.
+        now_cmp.model = old.model.clone();
+        now_cmp.weights_digest = old.weights_digest.clone();
+    }
+    let what = now_cmp.difference(old).or_else(|| {
+        (old.shard != now.shard).then(|| {
+            let show = |s: Option<Shard>| s.map_or("no --shard".into(), |s| format!("--shard {s}"));
+            format!("{} vs {}", show(now.shard), show(old.shard))
+        })
+    });
+    match what {
+        Some(what) => anyhow::bail!(
+            "--resume: {} was written by another run ({what}, this run first; see {}); resume \
+             with the flags that wrote it, or write to another --out",
+            out.display(),
+            shard::meta_path(out).display()
+        ),
+        None => Ok(()),
+    }
+}
+
+/// The agent and each of its flags that changes its choices (batch size and adapter do not).
+fn run_config(args: &RunArgs) -> serde_json::Value {
+    match args.agent {
+        AgentKind::Gold => serde_json::json!({"agent": "gold"}),
+        AgentKind::Random => serde_json::json!({"agent": "random", "seed": args.seed}),
+        AgentKind::Navagent => {
+            let n = &args.navagent;
+            let vision = n.panoramas.is_some() && !n.no_recognizer;
+            serde_json::json!({
+                "agent": "navagent",
+                "lora": super::navagent::decision_lora(n),
+                "map_weights": n.map_weights.as_ref().filter(|_| !n.no_map),
+                "max_context": n.max_context,
+                "landmarks": n.landmarks,
+                "panoramas": n.panoramas.as_ref().filter(|_| vision),
+                "tau": vision.then_some(n.tau),
+                "missing_panorama": vision.then(|| format!("{:?}", n.missing_panorama)),
+                "efficientnet": n.efficientnet.as_ref().filter(|_| vision),
+                "minilm": n.minilm.as_ref().filter(|_| vision),
+            })
+        }
+    }
+}
+
+/// SHA-256 over the weight files the agent reads: the model, its LoRA adapter, map weights.
+fn weights_digest(
+    model: &std::path::Path,
+    n: &super::navagent::NavAgentArgs,
+) -> anyhow::Result<String> {
+    let lora = super::navagent::decision_lora(n);
+    let mut paths = vec![model];
+    paths.extend(lora.as_deref());
+    paths.extend(n.map_weights.as_deref().filter(|_| !n.no_map));
+    Ok(shard::digest_paths(&paths)?)
 }

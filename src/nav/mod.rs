@@ -8,6 +8,7 @@ pub mod dataset;
 pub mod episode;
 pub mod error;
 pub mod graph;
+pub mod merge;
 pub mod metrics;
 pub mod navigator;
 pub mod output;
@@ -16,6 +17,7 @@ pub mod predictions;
 pub mod progress;
 pub mod sample;
 pub mod scheduler;
+pub mod shard;
 pub mod teacher;
 pub mod topology_map;
 
