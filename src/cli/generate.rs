@@ -76,6 +76,22 @@ pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
         args.prompt.clone()
     };
     let ids = tok.encode(&text)?;
+    // Before any work: the KV cache is sized for the prompt plus --max-tokens.
+    let ctx = model.context_length();
+    if ids.len() + args.max_tokens.min(ctx + 1) > ctx {
+        anyhow::bail!(
+            "the prompt ({} tokens) + --max-tokens {} exceed the model's context of {ctx} tokens \
+             (context_length of {}); {}",
+            ids.len(),
+            args.max_tokens,
+            args.model.display(),
+            if ids.len() >= ctx {
+                "shorten the prompt".to_string()
+            } else {
+                format!("use --max-tokens {} or less", ctx - ids.len())
+            }
+        );
+    }
     let gen_opts = GenerateOptions {
         max_tokens: args.max_tokens,
         sampling: Sampling {

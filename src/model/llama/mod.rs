@@ -340,8 +340,34 @@ impl Llama {
         self.adapters.keys().map(|s| s.as_str()).collect()
     }
 
+    /// The model's context length in tokens (`context_length` / `max_position_embeddings`).
+    pub fn context_length(&self) -> usize {
+        self.config.max_positions
+    }
+
+    /// Refuses `prompt` tokens plus `new_tokens` to come beyond the context, before any work.
+    pub fn check_context(&self, prompt: usize, new_tokens: usize) -> ModelResult<()> {
+        let ctx = self.context_length();
+        if prompt > ctx {
+            return Err(ModelError::Invalid(format!(
+                "the prompt of {prompt} tokens is longer than the model's context of {ctx} tokens \
+                 (context_length / max_position_embeddings); shorten the prompt"
+            )));
+        }
+        if prompt.saturating_add(new_tokens) > ctx {
+            return Err(ModelError::Invalid(format!(
+                "a prompt of {prompt} tokens + {new_tokens} new tokens exceeds the model's context \
+                 of {ctx} tokens (context_length / max_position_embeddings); ask for at most {} \
+                 new tokens or shorten the prompt",
+                ctx - prompt
+            )));
+        }
+        Ok(())
+    }
+
     /// A cache for `batch` sequences of up to `max_len` tokens each, in texel tensors where
     /// the adapter reads textures faster (CPU adapters, see gpu::texel_tensor), else buffers.
+    /// `max_len` may not exceed the context: rows beyond it could never be used.
     pub fn new_cache(&self, batch: usize, max_len: usize) -> ModelResult<LlamaCache> {
         let textures = self.gpu.registry.texture_weights();
         self.new_cache_with_textures(batch, max_len, textures)
@@ -356,6 +382,13 @@ impl Llama {
         textures: bool,
     ) -> ModelResult<LlamaCache> {
         let c = &self.config;
+        if max_len > c.max_positions {
+            return Err(ModelError::Invalid(format!(
+                "a KV cache of {max_len} tokens per sequence is longer than the model's context of \
+                 {} tokens (context_length / max_position_embeddings); at most {} can be used",
+                c.max_positions, c.max_positions
+            )));
+        }
         let shape = [batch, max_len, c.n_kv_heads, c.head_dim];
         let mut k = Vec::new();
         let mut v = Vec::new();
@@ -726,6 +759,7 @@ impl Llama {
             ));
         }
         let longest = candidates.iter().map(|c| c.len()).max().unwrap_or(0);
+        self.check_context(prompt.len(), longest)?;
         let max_len = prompt.len() + longest;
         let mut one = self.new_cache(1, prompt.len())?;
         let first = self.forward(
@@ -770,7 +804,10 @@ impl Llama {
         opts: &GenerateOptions,
     ) -> ModelResult<Vec<Generation>> {
         let batch = prompts.len();
-        let max_len = prompts.iter().map(|p| p.len()).max().unwrap_or(0) + opts.max_tokens;
+        let longest = prompts.iter().map(|p| p.len()).max().unwrap_or(0);
+        // Before any work: the cache is sized by prompt + max_tokens.
+        self.check_context(longest, opts.max_tokens)?;
+        let max_len = longest + opts.max_tokens;
         let mut cache = self.new_cache(batch, max_len.max(1))?;
         let stop: Vec<u32> = if opts.stop.is_empty() {
             self.config.eos.clone()
