@@ -15,7 +15,9 @@ use navagent_gpu::nav::{
     run_episodes, Dataset, DatasetName, GoldAgent, Instance, Scenario, SchedulerConfig, StreetGraph,
 };
 use navagent_gpu::train::trainer::grad_tensors;
-use navagent_gpu::train::{leak_free_instances, AdapterSpec, Example, TrainOptions, Trainer};
+use navagent_gpu::train::{
+    leak_free_instances, ActionWeighting, AdapterSpec, Example, TrainOptions, Trainer,
+};
 
 const REAL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data");
 
@@ -34,6 +36,8 @@ fn episodes(m: &Llama, n: usize) -> (Dataset, Vec<Example>) {
         .map(|inst| Example {
             id: inst.id.clone(),
             sequence: teacher.sequence(&ds.graph, inst, ds.name, 0).unwrap(),
+            maps: Vec::new(),
+            target_weights: Vec::new(),
         })
         .collect();
     all.sort_by_key(|e| e.sequence.tokens.len());
@@ -58,6 +62,8 @@ fn options() -> TrainOptions {
         weight_decay: 0.01,
         max_grad_norm: 1.0,
         seed: 7,
+        map: None,
+        action_weighting: ActionWeighting::None,
     }
 }
 

@@ -192,6 +192,8 @@ pub fn train_throughput(llm: &Llama, opts: &TrainBenchOptions) -> anyhow::Result
     let examples = [Example {
         id: "bench".into(),
         sequence,
+        maps: Vec::new(),
+        target_weights: Vec::new(),
     }];
     let train_opts = |layers: Range<usize>| TrainOptions {
         adapter: AdapterSpec {

@@ -7,20 +7,23 @@ use std::time::Instant;
 use anyhow::Context;
 use std::sync::Arc;
 
+use navagent_gpu::agent::prompt::action_tokens;
 use navagent_gpu::agent::teacher_forcing::TeacherForcing;
 use navagent_gpu::agent::{NavAgent, NavAgentConfig};
 use navagent_gpu::gpu::Gpu;
 use navagent_gpu::model::llama::{Llama, LoadOptions};
+use navagent_gpu::model::topo_encoder::{TopoEncoder, TopoEncoderConfig};
 use navagent_gpu::nav::{
     run_episodes, AggregateMetrics, Dataset, DatasetName, Scenario, SchedulerConfig,
 };
 use navagent_gpu::train::loss_plot::plot_loss;
 use navagent_gpu::train::{
-    leak_free_instances, parse_targets, save_peft, AdapterSpec, Example, StepLog, TrainOptions,
-    Trainer,
+    action_weights, gold_step_maps, leak_free_instances, parse_targets, save_peft, ActionWeighting,
+    AdapterSpec, Example, MapOptions, StepLog, TrainOptions, Trainer,
 };
 
-const LOG_HEADER: &str = "step,epoch,loss,lr,grad_norm,tokens,tokens_per_s,elapsed_s";
+const LOG_HEADER: &str =
+    "step,epoch,loss,lr,grad_norm,tokens,tokens_per_s,elapsed_s,lm_loss,map_loss";
 
 #[derive(clap::Args)]
 pub struct TrainArgs {
@@ -92,6 +95,15 @@ pub struct TrainArgs {
     pub val_scenario: Scenario,
     #[arg(long, default_value = "dev")]
     pub val_split: String,
+    /// Train the topology-map encoder + projector with the adapters (paper: loss
+    /// 0.5·map + 0.5·LM); written to OUT/map.safetensors for `run --map-weights`. The backward
+    /// then runs through every layer (the map enters at the input), so it costs more per step.
+    #[arg(long)]
+    pub train_map: bool,
+    /// Loss weight of each action word by its frequency in the training set: none (the
+    /// paper's LM loss), sqrt (∝ frequency^-1/2) or inverse (∝ 1/frequency); mean weight 1.
+    #[arg(long, default_value = "none")]
+    pub action_weighting: ActionWeighting,
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
@@ -152,6 +164,7 @@ impl Validation {
         gpu: &Arc<Gpu>,
         model: &Path,
         lora: &Path,
+        map: Option<&TopoEncoder>,
         step: usize,
         out: &Path,
     ) -> anyhow::Result<AggregateMetrics> {
@@ -166,6 +179,10 @@ impl Validation {
         };
         let batch = config.batch_capacity;
         let mut agent = NavAgent::new(&llm, config)?;
+        if let Some(map) = map {
+            agent = agent.with_map(map)?;
+            map.save(gpu, &out.join("val_map.safetensors"))?;
+        }
         let sched = SchedulerConfig {
             batch_size: batch,
             progress: false,
@@ -190,6 +207,12 @@ impl Validation {
             std::fs::create_dir_all(&best)?;
             for f in ["adapter_config.json", "adapter_model.safetensors"] {
                 std::fs::copy(lora.join(f), best.join(f))?;
+            }
+            if map.is_some() {
+                std::fs::copy(
+                    out.join("val_map.safetensors"),
+                    best.join("map.safetensors"),
+                )?;
             }
         }
         Ok(m)
@@ -219,6 +242,11 @@ fn options(args: &TrainArgs, n_layers: usize) -> anyhow::Result<TrainOptions> {
         weight_decay: args.weight_decay,
         max_grad_norm: args.max_grad_norm,
         seed: args.seed,
+        map: args.train_map.then(|| MapOptions {
+            seed: args.seed,
+            ..MapOptions::default()
+        }),
+        action_weighting: args.action_weighting,
     })
 }
 
@@ -258,15 +286,27 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let teacher = TeacherForcing::new(tokenizer)?;
     let mut examples = Vec::new();
     let mut too_long = 0;
+    let map_tokens = if args.train_map {
+        TopoEncoderConfig::for_llm(llm.config.hidden).prefix_tokens
+    } else {
+        0
+    };
     for inst in set.kept.iter().take(args.limit.unwrap_or(usize::MAX)) {
-        let sequence = teacher.sequence(&set.graph, inst, set.name, 0)?;
+        let sequence = teacher.sequence(&set.graph, inst, set.name, map_tokens)?;
         if sequence.tokens.len() > args.max_context {
             too_long += 1;
             continue;
         }
+        let maps = if args.train_map {
+            gold_step_maps(&set.graph, inst, set.name)
+        } else {
+            Vec::new()
+        };
         examples.push(Example {
             id: inst.id.clone(),
             sequence,
+            maps,
+            target_weights: Vec::new(),
         });
     }
     let tokens: usize = examples.iter().map(|e| e.sequence.tokens.len()).sum();
@@ -277,6 +317,16 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         args.max_context
     );
     anyhow::ensure!(!examples.is_empty(), "no training sequences are left");
+    let sequences: Vec<_> = examples.iter().map(|e| &e.sequence).collect();
+    let weights = action_weights(
+        &sequences,
+        &action_tokens(tokenizer)?,
+        opts.action_weighting,
+    )
+    .map_err(anyhow::Error::msg)?;
+    for (e, w) in examples.iter_mut().zip(weights) {
+        e.target_weights = w;
+    }
 
     let hidden_dir = args.out.join("hidden");
     std::fs::create_dir_all(&hidden_dir)?;
@@ -309,8 +359,17 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         let tps = done_tokens as f64 / elapsed.max(1e-9);
         writeln!(
             log,
-            "{},{},{:.6},{:.6e},{:.6},{},{:.1},{:.1}",
-            s.step, s.epoch, s.loss, s.lr, s.grad_norm, s.tokens, tps, elapsed
+            "{},{},{:.6},{:.6e},{:.6},{},{:.1},{:.1},{:.6},{:.6}",
+            s.step,
+            s.epoch,
+            s.loss,
+            s.lr,
+            s.grad_norm,
+            s.tokens,
+            tps,
+            elapsed,
+            s.lm_loss,
+            s.map_loss
         )?;
         log.flush()?;
         losses.push(s.loss);
@@ -337,7 +396,8 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
                     &dir,
                     &model_path.display().to_string(),
                 )?;
-                let m = v.run(&llm.gpu, &model_path, &dir, s.step, &args.out)?;
+                let map = trainer.map.as_ref().map(|m| &m.encoder);
+                let m = v.run(&llm.gpu, &model_path, &dir, map, s.step, &args.out)?;
                 bar.println(format!(
                     "step {}: validation on {} episodes TC {:.1} SPD {:.2} KPA {:.1}",
                     s.step, m.episodes, m.tc, m.spd, m.kpa
@@ -366,6 +426,11 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         &lora_dir,
         &model_path.display().to_string(),
     )?;
+    if let Some(m) = &trainer.map {
+        let path = args.out.join("map.safetensors");
+        m.encoder.save(&llm.gpu, &path)?;
+        println!("map encoder + projector in {}", path.display());
+    }
     println!(
         "{} steps; last loss {:.4}; adapter in {}, log in {}",
         trainer.step,

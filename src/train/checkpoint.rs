@@ -1,4 +1,4 @@
-//! Checkpoints: the adapters, both Adam moments and the step (the data order is a function of
+//! Checkpoints: the adapters (and the map encoder when it trains), both Adam moments and the step (the data order is a function of
 //! the seed and the step), in one folder written beside the old one and renamed over it, so a
 //! kill leaves the previous checkpoint or the new one. `state.json` records the options the
 //! run was started with; resuming with other options is refused, naming the difference.
@@ -28,6 +28,9 @@ fn all_named<'s>(t: &'s Trainer) -> BTreeMap<String, &'s Tensor> {
     named("param", &t.params, &mut out);
     named("adam_m", &t.adam_m, &mut out);
     named("adam_v", &t.adam_v, &mut out);
+    if let Some(m) = &t.map {
+        out.extend(m.checkpoint_tensors());
+    }
     out
 }
 

@@ -6,8 +6,12 @@ pub mod adapter;
 pub mod checkpoint;
 pub mod data;
 pub mod loss_plot;
+pub mod map_training;
 pub mod trainer;
+pub mod weighting;
 
 pub use adapter::{init_lora, parse_targets, save_peft, AdapterSpec};
 pub use data::{leak_free_instances, TrainingSet};
+pub use map_training::{gold_step_maps, MapOptions, StepMap};
 pub use trainer::{Example, StepLog, TrainOptions, Trainer};
+pub use weighting::{action_weights, ActionWeighting};

@@ -17,6 +17,8 @@ use crate::rng::SplitMix64;
 
 use super::adapter::{init_lora, zeros_like, AdapterSpec};
 use super::checkpoint;
+use super::map_training::{MapOptions, MapTraining, StepMap};
+use super::weighting::ActionWeighting;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct TrainOptions {
@@ -32,6 +34,11 @@ pub struct TrainOptions {
     pub weight_decay: f32,
     pub max_grad_norm: f32,
     pub seed: u64,
+    /// Train the topology-map encoder + projector too (the examples then carry their maps).
+    pub map: Option<MapOptions>,
+    /// How the examples' target weights were made (recorded so a resume with other weights
+    /// is refused).
+    pub action_weighting: ActionWeighting,
 }
 
 impl Default for TrainOptions {
@@ -55,6 +62,8 @@ impl Default for TrainOptions {
             weight_decay: 0.0,
             max_grad_norm: 1.0,
             seed: 0,
+            map: None,
+            action_weighting: ActionWeighting::None,
         }
     }
 }
@@ -65,8 +74,12 @@ pub struct StepLog {
     /// 1-based.
     pub step: usize,
     pub epoch: usize,
-    /// Mean cross-entropy per action token of the step's sequences.
+    /// The objective: `lm_loss`, or with the map λ_LM·lm_loss + λ_T·map_loss.
     pub loss: f64,
+    /// Mean cross-entropy per action token of the step's sequences.
+    pub lm_loss: f64,
+    /// Mean over the step's sequences of the mean map loss per decision (0 without the map).
+    pub map_loss: f64,
     pub lr: f32,
     /// Global gradient norm before clipping.
     pub grad_norm: f64,
@@ -78,6 +91,16 @@ pub struct StepLog {
 pub struct Example {
     pub id: String,
     pub sequence: TeacherSequence,
+    /// The map at each decision (empty unless the map encoder trains).
+    pub maps: Vec<StepMap>,
+    /// Relative loss weight of each target token (empty: all 1; see `train::weighting`).
+    pub target_weights: Vec<f32>,
+}
+
+impl Example {
+    fn target_weight(&self, i: usize) -> f32 {
+        self.target_weights.get(i).copied().unwrap_or(1.0)
+    }
 }
 
 pub struct Trainer<'m> {
@@ -94,6 +117,8 @@ pub struct Trainer<'m> {
     /// Hidden states entering the first trained layer, per example index.
     hidden: HashMap<usize, Vec<f32>>,
     hidden_dir: Option<PathBuf>,
+    /// The map encoder being trained, when `opts.map` asks for it.
+    pub map: Option<MapTraining>,
 }
 
 /// The example indices of `epoch` in training order (a seeded Fisher-Yates shuffle).
@@ -134,6 +159,10 @@ impl<'m> Trainer<'m> {
             weight_decay: opts.weight_decay,
             ..AdamW::default()
         };
+        let map = opts
+            .map
+            .map(|m| MapTraining::new(gpu, llm.config.hidden, m))
+            .transpose()?;
         Ok(Self {
             llm,
             opts,
@@ -146,6 +175,7 @@ impl<'m> Trainer<'m> {
             n_examples,
             hidden: HashMap::new(),
             hidden_dir,
+            map,
         })
     }
 
@@ -175,8 +205,14 @@ impl<'m> Trainer<'m> {
         (epoch, order[start..end].to_vec())
     }
 
+    /// The first layer the backward runs through: the adapters' lowest, or the embeddings
+    /// when the map trains (its gradient is the one at the prefix rows of the input).
     fn first_layer(&self) -> usize {
-        self.opts.adapter.layers.start
+        if self.map.is_some() {
+            0
+        } else {
+            self.opts.adapter.layers.start
+        }
     }
 
     /// Makes sure the frozen layers' output for example `index` is in memory (computed once,
@@ -184,7 +220,9 @@ impl<'m> Trainer<'m> {
     fn cache_hidden(&mut self, index: usize, ex: &Example) -> ModelResult<()> {
         if !self.hidden.contains_key(&index) {
             let h = self.llm.config.hidden * ex.sequence.tokens.len();
-            let file = self.hidden_dir.as_ref().map(|d| {
+            // Layer 0's input is the embedding lookup: cheaper to redo than to read back.
+            let disk = self.hidden_dir.as_ref().filter(|_| self.first_layer() > 0);
+            let file = disk.map(|d| {
                 d.join(format!(
                     "{}-L{}-{:016x}.f32",
                     sanitize(&ex.id),
@@ -230,24 +268,46 @@ impl<'m> Trainer<'m> {
         for t in grad_tensors(&self.grads) {
             fill_zero(&mut rec, t)?;
         }
+        if let Some(m) = &self.map {
+            m.zero_grads(&mut rec)?;
+        }
         rec.submit();
-        let n_targets: usize = batch
+        // Weighted mean over the batch's action tokens.
+        let weight_sum: f64 = batch
             .iter()
-            .map(|&i| examples[i].sequence.targets.len())
+            .map(|&i| {
+                let ex = &examples[i];
+                (0..ex.sequence.targets.len())
+                    .map(|t| ex.target_weight(t) as f64)
+                    .sum::<f64>()
+            })
             .sum();
-        let weight = 1.0 / n_targets.max(1) as f32;
-        let mut loss = 0.0;
+        let (lm_share, map_share) = match &self.map {
+            Some(m) => (m.opts.lm_loss_weight, m.opts.map_loss_weight),
+            None => (1.0, 0.0),
+        };
+        let weight = lm_share / weight_sum.max(1e-30) as f32;
+        let (mut lm_loss, mut map_loss) = (0.0, 0.0);
         let mut tokens = 0;
         for &i in &batch {
             self.cache_hidden(i, &examples[i])?;
         }
         for &i in &batch {
             let ex = &examples[i];
-            let input = &self.hidden[&i];
             let seq = &ex.sequence;
-            let weights = vec![weight; seq.targets.len()];
+            let mut with_map = None;
+            let mut input = std::borrow::Cow::Borrowed(&self.hidden[&i]);
+            if let Some(m) = &self.map {
+                let share = map_share / batch.len() as f32;
+                let pending = m.forward(gpu, &ex.maps, &seq.map_slots, input.to_mut(), share)?;
+                map_loss += pending.loss;
+                with_map = Some(pending);
+            }
+            let weights: Vec<f32> = (0..seq.targets.len())
+                .map(|t| weight * ex.target_weight(t))
+                .collect();
             let out = self.llm.lora_loss_and_grads(
-                input,
+                &input,
                 self.first_layer(),
                 &self.params,
                 &self.grads,
@@ -257,15 +317,28 @@ impl<'m> Trainer<'m> {
                     weights: &weights,
                 },
             )?;
-            loss += out.loss;
+            if let (Some(m), Some(pending)) = (&self.map, with_map) {
+                m.backward(gpu, pending, &out.d_input)?;
+            }
+            lm_loss += out.loss;
             tokens += seq.tokens.len();
         }
+        let loss = lm_loss + map_loss;
+        // Reported per term without the objective's weights.
+        let lm_loss = lm_loss / lm_share as f64;
+        let map_loss = if map_share > 0.0 {
+            map_loss / map_share as f64
+        } else {
+            0.0
+        };
         let step = self.step + 1;
-        if !loss.is_finite() {
-            return Err(ModelError::Invalid(format!(
-                "train: the LM loss is {loss} at step {step} (examples {:?}); lower --lr or check the data",
-                batch.iter().map(|&i| &examples[i].id).collect::<Vec<_>>()
-            )));
+        for (term, value) in [("LM", lm_loss), ("map", map_loss)] {
+            if !value.is_finite() {
+                return Err(ModelError::Invalid(format!(
+                    "train: the {term} loss is {value} at step {step} (examples {:?}); lower --lr or check the data",
+                    batch.iter().map(|&i| &examples[i].id).collect::<Vec<_>>()
+                )));
+            }
         }
         let total = self.total_steps();
         // 1-based, so the first step already moves (the schedule is 0 at its step 0).
@@ -277,10 +350,19 @@ impl<'m> Trainer<'m> {
             self.opts.min_lr,
         );
         let mut rec = Recorder::new(gpu);
-        let grads = grad_tensors(&self.grads);
+        let mut params = grad_tensors(&self.params);
+        let mut grads = grad_tensors(&self.grads);
+        let mut ms = grad_tensors(&self.adam_m);
+        let mut vs = grad_tensors(&self.adam_v);
+        if let Some(m) = &self.map {
+            for [p, g, am, av] in m.optimizer_slots() {
+                params.push(p);
+                grads.push(g);
+                ms.push(am);
+                vs.push(av);
+            }
+        }
         let sumsq = sum_of_squares(&mut rec, &grads)?;
-        let params = grad_tensors(&self.params);
-        let (ms, vs) = (grad_tensors(&self.adam_m), grad_tensors(&self.adam_v));
         for i in 0..params.len() {
             adamw_step(
                 &mut rec,
@@ -306,6 +388,8 @@ impl<'m> Trainer<'m> {
             step,
             epoch,
             loss,
+            lm_loss,
+            map_loss,
             lr,
             grad_norm,
             tokens,
