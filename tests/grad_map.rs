@@ -76,7 +76,13 @@ fn activation_backward_matches_central_differences() {
             let x: Vec<f32> = random(7100 + k as u64, n)
                 .iter()
                 .map(|v| 6.0 * v + 2.0)
-                .map(|v: f32| if v.abs() < 1e-2 || (v - 6.0).abs() < 1e-2 { v + 0.05 } else { v })
+                .map(|v: f32| {
+                    if v.abs() < 1e-2 || (v - 6.0).abs() < 1e-2 {
+                        v + 0.05
+                    } else {
+                        v
+                    }
+                })
                 .collect();
             let w = random(7200 + k as u64, n);
             let (tx, tw) = (upload(&gpu, &[n], &x), upload(&gpu, &[n], &w));
@@ -167,8 +173,7 @@ fn adjacency_loss_matches_central_differences_and_is_deterministic() {
             }
             let u = |v: &[u32]| Tensor::from_u32(&gpu, &[v.len()], v).unwrap();
             let offsets_u32: Vec<u32> = blocks.offsets.iter().map(|&o| o as u32).collect();
-            let (t_map, t_off, t_rp, t_col) =
-                (u(&map_of), u(&offsets_u32), u(&row_ptr), u(&col));
+            let (t_map, t_off, t_rp, t_col) = (u(&map_of), u(&offsets_u32), u(&row_ptr), u(&col));
             let mb = MapBlocks {
                 map_of: &t_map,
                 offsets: &t_off,
@@ -194,7 +199,12 @@ fn adjacency_loss_matches_central_differences_and_is_deterministic() {
             let want_dz = central_difference(&f, &to_f64(&z), FD_STEP);
             assert_close(&label("d_z"), &read(&gpu, &d_z), &want_dz, TOL_DECODER);
             let (again, _) = run();
-            let bits = |t: &Tensor| read(&gpu, t).iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            let bits = |t: &Tensor| {
+                read(&gpu, t)
+                    .iter()
+                    .map(|v| v.to_bits())
+                    .collect::<Vec<_>>()
+            };
             assert_eq!(bits(&again), bits(&row_loss), "{}", label("rerun"));
         }
     }
@@ -203,10 +213,14 @@ fn adjacency_loss_matches_central_differences_and_is_deterministic() {
 // ---------------------------------------------------------------- whole encoder vs numpy
 
 fn fixture() -> serde_json::Value {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/map_encoder_grad.json");
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/map_encoder_grad.json");
     let doc: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-    assert!(doc.get("made_by").is_some(), "the fixture says how it was made");
+    assert!(
+        doc.get("made_by").is_some(),
+        "the fixture says how it was made"
+    );
     doc
 }
 
@@ -271,15 +285,36 @@ fn encoder_gradients_match_numpy_finite_differences() {
         enc.backward(&mut rec, &pass, Some(&w_prefix), Some(&d_z), &grads)
             .unwrap();
         rec.submit();
-        assert_close(&label("prefix"), &read(&gpu, &pass.prefix), &json_f64(&doc, "prefix"), TOL_ENCODER);
+        assert_close(
+            &label("prefix"),
+            &read(&gpu, &pass.prefix),
+            &json_f64(&doc, "prefix"),
+            TOL_ENCODER,
+        );
         let got: f64 = read(&gpu, &row_loss).iter().map(|&v| v as f64).sum();
         let want = doc["map_loss"].as_f64().unwrap();
-        assert!((got - want).abs() <= TOL_ENCODER * want, "{}: {got} vs {want}", label("map loss"));
+        assert!(
+            (got - want).abs() <= TOL_ENCODER * want,
+            "{}: {got} vs {want}",
+            label("map loss")
+        );
         // The same forward as inference.
-        let plain = gpu.record(|rec| enc.forward(rec, &inputs).map_err(|e| panic!("{e}"))).unwrap();
-        assert_eq!(read(&gpu, &plain), read(&gpu, &pass.prefix), "{}", label("inference forward"));
+        let plain = gpu
+            .record(|rec| enc.forward(rec, &inputs).map_err(|e| panic!("{e}")))
+            .unwrap();
+        assert_eq!(
+            read(&gpu, &plain),
+            read(&gpu, &pass.prefix),
+            "{}",
+            label("inference forward")
+        );
         for (name, g) in &grads {
-            assert_close(&label(name), &read(&gpu, g), &json_f64(&doc["grads"], name), TOL_ENCODER);
+            assert_close(
+                &label(name),
+                &read(&gpu, g),
+                &json_f64(&doc["grads"], name),
+                TOL_ENCODER,
+            );
         }
     }
 }

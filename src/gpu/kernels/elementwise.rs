@@ -87,7 +87,12 @@ pub fn activation_backward(
     params.act = act.code();
     let defines = defines();
     let groups = grid_1d(gpu, params.n.div_ceil(64));
-    rec.dispatch(&spec("unary_backward", &defines), &params, &[x, dy, &dx], groups)?;
+    rec.dispatch(
+        &spec("unary_backward", &defines),
+        &params,
+        &[x, dy, &dx],
+        groups,
+    )?;
     Ok(dx)
 }
 

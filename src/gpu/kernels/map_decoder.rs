@@ -64,11 +64,17 @@ pub fn adjacency_loss(
         || format!("offsets must be u32 [maps + 1], got {:?}", blocks.offsets),
     )?;
     guard(u32_vec(blocks.row_ptr, Some(nodes + 1)), KERNEL, || {
-        format!("row_ptr must be u32 [{}], got {:?}", nodes + 1, blocks.row_ptr)
+        format!(
+            "row_ptr must be u32 [{}], got {:?}",
+            nodes + 1,
+            blocks.row_ptr
+        )
     })?;
-    guard(u32_vec(blocks.col, None) && blocks.col.numel() >= 1, KERNEL, || {
-        format!("col must be u32 [max(nnz, 1)], got {:?}", blocks.col)
-    })?;
+    guard(
+        u32_vec(blocks.col, None) && blocks.col.numel() >= 1,
+        KERNEL,
+        || format!("col must be u32 [max(nnz, 1)], got {:?}", blocks.col),
+    )?;
     let gpu = rec.gpu();
     let row_loss = Tensor::empty(gpu, &[nodes], DType::F32)?;
     let d_z = Tensor::empty(gpu, &[nodes, d], DType::F32)?;

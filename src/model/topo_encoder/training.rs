@@ -77,7 +77,12 @@ impl TopoEncoder {
     pub fn zeros_like(&self, gpu: &Gpu) -> ModelResult<EncoderGrads> {
         self.weights
             .iter()
-            .map(|(k, v)| Ok((k.clone(), Tensor::from_f32(gpu, v.shape(), &vec![0.0; v.numel()])?)))
+            .map(|(k, v)| {
+                Ok((
+                    k.clone(),
+                    Tensor::from_f32(gpu, v.shape(), &vec![0.0; v.numel()])?,
+                ))
+            })
             .collect()
     }
 
@@ -181,7 +186,13 @@ impl TopoEncoder {
             None => Tensor::from_f32(gpu, &[batch, width], &vec![0.0; batch * width])?,
         };
         // Projector: out = hidden·W2 + b2, hidden = gelu(pre1), pre1 = m·W1 + b1.
-        matmul_product(rec, &a.hidden, &d_out, TRANSPOSE_A, Some(g("proj.fc2.weight")))?;
+        matmul_product(
+            rec,
+            &a.hidden,
+            &d_out,
+            TRANSPOSE_A,
+            Some(g("proj.fc2.weight")),
+        )?;
         bias_grad(rec, &ones, &d_out, g("proj.fc2.bias"))?;
         let d_hidden = matmul_product(rec, &d_out, self.w("proj.fc2.weight"), TRANSPOSE_B, None)?;
         let d_pre1 = activation_backward(rec, &a.pre1, &d_hidden, PROJECTOR_ACTIVATION)?;
@@ -277,11 +288,35 @@ impl TopoEncoder {
         let select = Tensor::from_f32(rec.gpu(), &[1, rows], &select)?;
         let d_token_k = matmul_product(rec, &select, dk, PLAIN, None)?;
         let d_token_v = matmul_product(rec, &select, dv, PLAIN, None)?;
-        matmul_product(rec, &a.token_row, &d_token_k, TRANSPOSE_A, Some(&grads["xattn.w_k"]))?;
-        matmul_product(rec, &a.token_row, &d_token_v, TRANSPOSE_A, Some(&grads["xattn.w_v"]))?;
+        matmul_product(
+            rec,
+            &a.token_row,
+            &d_token_k,
+            TRANSPOSE_A,
+            Some(&grads["xattn.w_k"]),
+        )?;
+        matmul_product(
+            rec,
+            &a.token_row,
+            &d_token_v,
+            TRANSPOSE_A,
+            Some(&grads["xattn.w_v"]),
+        )?;
         let token_grad = grads["xattn.no_image_token"].reshape(&[1, c.image_dim])?;
-        matmul_product(rec, &d_token_k, self.w("xattn.w_k"), TRANSPOSE_B, Some(&token_grad))?;
-        matmul_product(rec, &d_token_v, self.w("xattn.w_v"), TRANSPOSE_B, Some(&token_grad))?;
+        matmul_product(
+            rec,
+            &d_token_k,
+            self.w("xattn.w_k"),
+            TRANSPOSE_B,
+            Some(&token_grad),
+        )?;
+        matmul_product(
+            rec,
+            &d_token_v,
+            self.w("xattn.w_v"),
+            TRANSPOSE_B,
+            Some(&token_grad),
+        )?;
         Ok(())
     }
 }
