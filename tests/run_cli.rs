@@ -98,3 +98,31 @@ fn resume_without_a_trajectories_file_is_a_clear_error() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("--resume needs --out"), "{err}");
 }
+
+#[test]
+fn the_kv_cache_is_sized_by_the_episodes_that_run_not_the_batch_size() {
+    // The tiny LLaMA (bytes are tokens) makes this quick; its prompts pass the context at once,
+    // so each episode stops early; what matters is the reservation the report prints.
+    let tiny = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/tiny_llama");
+    let out = bin()
+        .args([
+            "run",
+            "--model",
+            tiny,
+            "--zero-shot",
+            "--batch-size",
+            "100",
+            "--limit",
+            "2",
+            "--quiet",
+        ])
+        .output()
+        .unwrap();
+    let text =
+        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{text}");
+    assert!(
+        text.contains("reserved for 2 episodes at once"),
+        "want the KV cache for the 2 episodes of the run: {text}"
+    );
+}

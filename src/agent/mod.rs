@@ -329,7 +329,7 @@ impl Agent for NavAgent<'_> {
         Some(format!(
             "time per decision: recognizer {:.2} ms, map encoder {:.2} ms, LLM {:.2} ms ({} forwards for {} decisions; \
              {later:.2} ms in the {} decisions of steps where no episode started)\n\
-             device memory per live episode: KV cache {:.1} MiB ({} rows); episodes stopped at the context limit: {}",
+             device memory per live episode: KV cache {:.1} MiB ({} rows), reserved for {} episodes at once; episodes stopped at the context limit: {}",
             per(t.observe),
             per(t.map_encoder),
             per(t.llm),
@@ -338,6 +338,7 @@ impl Agent for NavAgent<'_> {
             t.later_decisions,
             self.kv_bytes_per_episode() as f64 / (1 << 20) as f64,
             self.config.max_context,
+            self.config.batch_capacity,
             t.context_stops
         ) + &self.non_action_report()
             + &self.observer.as_ref().and_then(|o| o.report()).map(|r| format!("\n{r}")).unwrap_or_default())

@@ -157,7 +157,10 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         } else {
             64
         })
-        .max(1);
+        .max(1)
+        // No more episodes are ever live than this run has to run: the agent's KV cache is
+        // sized by this, so `--batch-size 100 --limit 2` reserves two episodes' rows, not 100.
+        .min(selection.len().max(1));
     let models;
     let mut models_for_meta: Option<(PathBuf, String)> = None;
     let mut agent: Box<dyn Agent + '_> = match args.agent {
