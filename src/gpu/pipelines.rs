@@ -97,6 +97,15 @@ pub fn expand_template(source: &str, defines: &[(&'static str, String)]) -> Stri
     text
 }
 
+impl KernelSpec<'_> {
+    /// The WGSL this spec compiles: its source with the launcher's defines substituted. The
+    /// WGSL variants test (gpu::kernels::wgsl_variants) validates this text with naga for
+    /// every combination a launcher can record, adapter or not.
+    pub(crate) fn wgsl(&self) -> String {
+        expand_template(self.source, &self.defines.values())
+    }
+}
+
 impl PipelineCache {
     pub fn get(&self, device: &wgpu::Device, spec: &KernelSpec) -> Arc<CompiledKernel> {
         let key = PipelineKey {
@@ -118,7 +127,7 @@ impl PipelineCache {
     }
 
     fn compile(device: &wgpu::Device, spec: &KernelSpec) -> CompiledKernel {
-        let source = expand_template(spec.source, &spec.defines.values());
+        let source = spec.wgsl();
         let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some(spec.family),
             source: wgpu::ShaderSource::Wgsl(source.into()),

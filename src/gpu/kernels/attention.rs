@@ -266,35 +266,18 @@ fn record(
     let score_texels = few_rows
         && gpu.registry.texel_activations()
         && TexelTensor::fits(gpu, &[rows as usize, score_stride]);
-    let group = n_heads / n_kv_heads;
-    let build = || {
-        // Only the entry point this dispatch uses is generated; the others stay empty.
-        let subgroup_code = match subgroup {
-            true => subgroup_entry(head_dim / 32),
-            false => String::new(),
-        };
-        let scores_code = match few_rows {
-            true => scores_entry(group, head_dim.div_ceil(4), score_texels, out_texels),
-            false => String::new(),
-        };
-        vec![
-            ("HEAD_DIM", head_dim.to_string()),
-            ("HEAD_DIM4", head_dim.div_ceil(4).to_string()),
-            ("HEAD_CHUNKS", head_dim.div_ceil(64).to_string()),
-            (
-                "LOAD_FNS",
-                load_fns(head_dim, k.is_texture(), q_texels.is_some()),
-            ),
-            ("SUBGROUP_ENTRY", subgroup_code),
-            ("SCORES_ENTRY", scores_code),
-        ]
+    let shader = AttentionShader {
+        head_dim,
+        group: n_heads / n_kv_heads,
+        subgroup,
+        few_rows,
+        kv_textures: k.is_texture(),
+        q_texels: q_texels.is_some(),
+        out_texels,
+        score_texels,
     };
-    let key = format!(
-        "head_dim {head_dim} subgroup {subgroup} few_rows {few_rows} group {group} kv_textures {} \
-         out_texels {out_texels} score_texels {score_texels} q_texels {}",
-        k.is_texture(),
-        q_texels.is_some()
-    );
+    let build = || shader.defines();
+    let key = format!("{shader:?}");
     // Without seq or row_seq, q stands in for the unused (read-only) bindings.
     let seq_t = seq.unwrap_or(q);
     let row_seq_t = row_seq.unwrap_or(q);
@@ -312,12 +295,7 @@ fn record(
         t(&lse),
         t(row_seq_t),
     ];
-    let q_access = match q_texels {
-        Some(_) => Access::Texture,
-        None => Access::Read,
-    };
-    let mut bindings = vec![q_access, k_access, v_access, Access::Read];
-    bindings.extend([Access::ReadWrite, Access::ReadWrite, Access::Read]);
+    debug_assert_eq!(shader.bindings(None)[1..3], [k_access, v_access]);
     let (scores_buffer, scores_texels): (Tensor, Option<TexelTensor>);
     // Each pass with its own bindings: the scores pass writes binding 8, the weighting pass
     // reads it (read-only and write-only texture views cannot share one dispatch).
@@ -345,14 +323,7 @@ fn record(
         if let Some(t) = out.texels() {
             tensors.push(Binding::Texture(t.view()));
         }
-        let with_scores = |access: Access| {
-            let mut b = bindings.clone();
-            b.push(access);
-            if out_texels {
-                b.push(Access::TextureWrite);
-            }
-            b
-        };
+        let with_scores = |access: Access| shader.bindings(Some(access));
         // y: (query row, KV head) pairs, at most FEW_ROWS_MAX · n_kv_heads.
         let pairs = u32_of(batch * q_len * n_kv_heads, KERNEL, "rows · KV heads")?;
         vec![
@@ -381,7 +352,7 @@ fn record(
             Variant::Register => "attention_register",
             Variant::Workgroup => "attention_workgroup",
         };
-        vec![(entry, grid_1d(gpu, groups), bindings)]
+        vec![(entry, grid_1d(gpu, groups), shader.bindings(None))]
     };
     for (entry, groups, bindings) in passes {
         let spec = KernelSpec {
@@ -397,6 +368,80 @@ fn record(
         rec.dispatch_bindings(&spec, &params, &tensors, groups)?;
     }
     Ok((out, want_lse.then_some(lse)))
+}
+
+/// Everything the generated attention WGSL and its bindings depend on: one module, whose
+/// entry points are chosen per dispatch. The launcher fills it from its operands and the
+/// registry; the WGSL variants test enumerates it.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct AttentionShader {
+    pub head_dim: usize,
+    /// Query heads per KV head.
+    pub group: usize,
+    /// attention_subgroup (8 lanes share k/v loads) is generated.
+    pub subgroup: bool,
+    /// The two-pass few-rows entries (attention_scores, attention_weigh) are generated.
+    pub few_rows: bool,
+    /// k and v are texel tensors; q, the output and the scores have texel copies.
+    pub kv_textures: bool,
+    pub q_texels: bool,
+    pub out_texels: bool,
+    pub score_texels: bool,
+}
+
+impl AttentionShader {
+    pub(super) fn defines(&self) -> Vec<(&'static str, String)> {
+        let head_dim = self.head_dim;
+        // Only the entry points this shader's dispatches use are generated; the others stay
+        // empty.
+        let subgroup_code = match self.subgroup {
+            true => subgroup_entry(head_dim / 32),
+            false => String::new(),
+        };
+        let scores_code = match self.few_rows {
+            true => scores_entry(
+                self.group,
+                head_dim.div_ceil(4),
+                self.score_texels,
+                self.out_texels,
+            ),
+            false => String::new(),
+        };
+        vec![
+            ("HEAD_DIM", head_dim.to_string()),
+            ("HEAD_DIM4", head_dim.div_ceil(4).to_string()),
+            ("HEAD_CHUNKS", head_dim.div_ceil(64).to_string()),
+            (
+                "LOAD_FNS",
+                load_fns(head_dim, self.kv_textures, self.q_texels),
+            ),
+            ("SUBGROUP_ENTRY", subgroup_code),
+            ("SCORES_ENTRY", scores_code),
+        ]
+    }
+
+    /// Bindings 1..: q, k, v, seq, out, lse, row_seq; the few-rows passes add the scores
+    /// (`scores`: written by attention_scores, read by attention_weigh) and the output's
+    /// texels.
+    pub(super) fn bindings(&self, scores: Option<Access>) -> Vec<Access> {
+        let texture_or_read = |texture: bool| match texture {
+            true => Access::Texture,
+            false => Access::Read,
+        };
+        let (q, kv) = (
+            texture_or_read(self.q_texels),
+            texture_or_read(self.kv_textures),
+        );
+        let mut bindings = vec![q, kv, kv, Access::Read];
+        bindings.extend([Access::ReadWrite, Access::ReadWrite, Access::Read]);
+        if let Some(access) = scores {
+            bindings.push(access);
+            if self.out_texels {
+                bindings.push(Access::TextureWrite);
+            }
+        }
+        bindings
+    }
 }
 
 /// Keys and values of `batch` sequences with room for `max_len` rows each, in the layout

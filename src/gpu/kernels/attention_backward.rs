@@ -139,16 +139,7 @@ pub fn attention_backward(
         && gpu.info.subgroup_min_size == 8
         && gpu.info.subgroup_max_size == 8
         && head_dim.is_multiple_of(32);
-    let build = || {
-        let mut defines = vec![
-            ("HEAD_DIM", head_dim.to_string()),
-            ("HEAD_DIM4", head_dim.div_ceil(4).to_string()),
-            ("HEAD_CHUNKS", head_dim.div_ceil(64).to_string()),
-            ("LOAD_FNS", io_fns(head_dim)),
-        ];
-        defines.extend(register_code(head_dim, share));
-        defines
-    };
+    let build = || backward_defines(head_dim, share);
     let dispatch = |rec: &mut Recorder,
                     entry: &'static str,
                     bindings: &[Access],
@@ -166,11 +157,10 @@ pub fn attention_backward(
         };
         rec.dispatch(&spec, &params, tensors, groups)
     };
-    let (r, rw) = (Access::Read, Access::ReadWrite);
     dispatch(
         rec,
         "attention_backward_delta",
-        &[r, rw, r, r],
+        DELTA_BINDINGS,
         &[d_out, &stats, lse, out],
         grid_1d(gpu, rows.div_ceil(64)),
     )?;
@@ -198,18 +188,40 @@ pub fn attention_backward(
     dispatch(
         rec,
         dq_entry,
-        &[r, r, r, r, r, r, rw],
+        DQ_BINDINGS,
         &[d_out, &stats, q, k, v, seq_t, &dq],
         grid_1d(gpu, dq_groups),
     )?;
     dispatch(
         rec,
         dkv_entry,
-        &[r, r, r, r, r, r, rw, rw],
+        DKV_BINDINGS,
         &[d_out, &stats, q, k, v, seq_t, &dk, &dv],
         grid_1d(gpu, dkv_groups),
     )?;
     Ok((dq, dk, dv))
+}
+
+const R: Access = Access::Read;
+const RW: Access = Access::ReadWrite;
+/// Bindings 1.. of attention_backward_delta: d_out, stats, lse, out.
+pub(super) const DELTA_BINDINGS: &[Access] = &[R, RW, R, R];
+/// Bindings 1.. of the dq entries: d_out, stats, q, k, v, seq, dq.
+pub(super) const DQ_BINDINGS: &[Access] = &[R, R, R, R, R, R, RW];
+/// Bindings 1.. of the dk/dv entries: d_out, stats, q, k, v, seq, dk, dv.
+pub(super) const DKV_BINDINGS: &[Access] = &[R, R, R, R, R, R, RW, RW];
+
+/// The defines of shaders/attention_backward.wgsl for one head size, with or without loads
+/// shared across 8 subgroup lanes.
+pub(super) fn backward_defines(head_dim: usize, share: bool) -> Vec<(&'static str, String)> {
+    let mut defines = vec![
+        ("HEAD_DIM", head_dim.to_string()),
+        ("HEAD_DIM4", head_dim.div_ceil(4).to_string()),
+        ("HEAD_CHUNKS", head_dim.div_ceil(64).to_string()),
+        ("LOAD_FNS", io_fns(head_dim)),
+    ];
+    defines.extend(register_code(head_dim, share));
+    defines
 }
 
 /// The register kernels' generated statements (see the shader), unrolled over the head's

@@ -14,7 +14,7 @@ struct EmbeddingParams {
     _pad: [u32; 2],
 }
 
-fn table_defines(dtype: DType) -> Vec<(&'static str, String)> {
+pub(super) fn table_defines(dtype: DType) -> Vec<(&'static str, String)> {
     let (word, load) = match dtype {
         DType::F16 => ("u32", "return unpack2x16float(table[i >> 1u])[i & 1u];"),
         _ => ("f32", "return table[i];"),

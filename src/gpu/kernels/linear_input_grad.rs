@@ -52,22 +52,31 @@ fn dense4(o: u32, c0: u32) -> vec4<f32> {
 
 /// How linear_input_grad reads W and dY: one specialisation of the generated kernel.
 #[derive(Clone, Copy, Debug)]
-struct LinearKernel {
-    dtype: DType,
+pub(super) struct LinearKernel {
+    pub dtype: DType,
     /// Rows of dY per invocation.
-    rows: usize,
+    pub rows: usize,
     /// out % 4 == 0: four values of o per loop step, their scales and dY one vec4 load each.
-    o4: bool,
+    pub o4: bool,
     /// A dense W read 16 bytes at a time (f32: in % 4 == 0, f16: in % 8 == 0).
-    dense_vec4: bool,
+    pub dense_vec4: bool,
     /// W read through its texture copy (`into_weight`), which lavapipe fetches with one
     /// vector gather per load instead of a loop over the lanes.
-    w_texture: bool,
+    pub w_texture: bool,
     /// dY read through a texture copy made before the dispatch, for the same reason.
-    dy_texture: bool,
+    pub dy_texture: bool,
 }
 
 impl LinearKernel {
+    /// Bindings 1..: dY, W (texture copies or buffers), dX.
+    pub(super) fn bindings(self) -> [Access; 3] {
+        [
+            texture_or_read(self.dy_texture),
+            texture_or_read(self.w_texture),
+            Access::ReadWrite,
+        ]
+    }
+
     /// Columns of dX per invocation: one quant block, or 8 of a dense W.
     fn columns(self) -> usize {
         if self.dtype.is_quantized() {
@@ -140,7 +149,7 @@ impl LinearKernel {
 
     /// The WGSL of `linear_input_grad`, unrolled (no private arrays, which lavapipe keeps in
     /// memory).
-    fn source(self) -> String {
+    pub(super) fn source(self) -> String {
         const C: [&str; 4] = ["x", "y", "z", "w"];
         let (rows, groups) = (self.rows, self.columns() / 4);
         let step = if self.o4 { 4 } else { 1 };
@@ -319,11 +328,7 @@ pub(super) fn record_linear(
             key: format!("{kernel:?}"),
             build: &build,
         },
-        bindings: &[
-            texture_or_read(kernel.dy_texture),
-            texture_or_read(kernel.w_texture),
-            Access::ReadWrite,
-        ],
+        bindings: &kernel.bindings(),
     };
     let dy_binding = dy_texture
         .as_ref()

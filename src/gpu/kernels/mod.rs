@@ -29,6 +29,8 @@ pub mod qkv_rope;
 pub mod qmatmul;
 pub mod rope;
 pub mod softmax;
+#[cfg(test)]
+mod wgsl_variants;
 
 /// Epilogue activations; the codes are the `ACT_*` constants of shaders/activation.wgsl.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]

@@ -75,37 +75,17 @@ pub fn qkv_rope_scatter<'a>(
         // One invocation per (row, head, vec4 of D) instead of per pair.
         params.total = u32_of(rows * (n_heads + 2 * n_kv) * d / 4, SCATTER, "texels")?;
     }
-    let build = || {
-        vec![
-            ("ROPE_ANGLE", super::ROPE_ANGLE_WGSL.to_string()),
-            ("KV_DECL", wgsl_cache_writers(texels, [4, 5])),
-        ]
-    };
-    let cache = if texels {
-        Access::TextureWrite
-    } else {
-        Access::ReadWrite
-    };
+    let build = || scatter_defines(texels);
+    let accesses = scatter_bindings(texels);
     let spec = KernelSpec {
         family: SCATTER,
         source: SCATTER_SOURCE,
-        entry: if texels {
-            "qkv_rope_scatter_texels"
-        } else {
-            "qkv_rope_scatter"
-        },
+        entry: scatter_entry(texels),
         defines: Defines::Generated {
             key: format!("texels {texels}"),
             build: &build,
         },
-        bindings: &[
-            Access::Read,
-            Access::Read,
-            Access::ReadWrite,
-            cache,
-            cache,
-            Access::Read,
-        ],
+        bindings: &accesses,
     };
     let q = Tensor::empty(rec.gpu(), &[rows, n_heads, d], DType::F32)?;
     let groups = grid_1d(rec.gpu(), params.total.div_ceil(64));
@@ -120,4 +100,31 @@ pub fn qkv_rope_scatter<'a>(
     ];
     rec.dispatch_bindings(&spec, &params, &bindings, groups)?;
     Ok(q)
+}
+
+/// The scatter's entry point for caches in texel tensors or buffers.
+pub(super) fn scatter_entry(texels: bool) -> &'static str {
+    if texels {
+        "qkv_rope_scatter_texels"
+    } else {
+        "qkv_rope_scatter"
+    }
+}
+
+pub(super) fn scatter_defines(texels: bool) -> Vec<(&'static str, String)> {
+    vec![
+        ("ROPE_ANGLE", super::ROPE_ANGLE_WGSL.to_string()),
+        ("KV_DECL", wgsl_cache_writers(texels, [4, 5])),
+    ]
+}
+
+/// Bindings 1..: qkv, seq, q, k and v caches, row_seq.
+pub(super) fn scatter_bindings(texels: bool) -> [Access; 6] {
+    let cache = if texels {
+        Access::TextureWrite
+    } else {
+        Access::ReadWrite
+    };
+    let (r, rw) = (Access::Read, Access::ReadWrite);
+    [r, r, rw, cache, cache, r]
 }

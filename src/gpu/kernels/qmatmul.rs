@@ -547,118 +547,26 @@ pub fn qmatmul(
             None => out_n % 4 == 0 && (!opts.swiglu || cols == 8),
         }
         && TexelTensor::fits(rec.gpu(), &out_shape);
-    let (dtype, fuse_norm, scales_vec4) = (w.dtype(), opts.norm.is_some(), n % 4 == 0);
-    let (subgroup, rope) = (rec.gpu().registry.subgroup_loads(), opts.rope.is_some());
-    let kv_texels = opts.rope.is_some_and(|r| r.k_cache.is_texture());
-    let build = || {
-        let mut defines = vec![
-            ("ROWS", rows.to_string()),
-            ("COLS", cols.to_string()),
-            ("ROPE_ANGLE", super::ROPE_ANGLE_WGSL.to_string()),
-            ("ACTIVATIONS", ACTIVATIONS_WGSL.to_string()),
-        ];
-        let epilogue = match (rope, opts.swiglu && out_texels) {
-            (true, _) => Finish::Rope,
-            (false, true) => Finish::SwigluTexel,
-            (false, false) => Finish::Plain,
-        };
-        defines.extend(unrolled(
-            dtype,
-            rows,
-            cols,
-            fuse_norm,
-            scales_vec4,
-            subgroup,
-            epilogue,
-        ));
-        defines.push(("Y_TEXELS", out_texels.to_string()));
-        defines.push((
-            "Y_TEXELS_DECL",
-            if out_texels {
-                // After the fused QKV epilogue's bindings (7-10) when it has them.
-                wgsl_store(if rope { 11 } else { 7 }, "y_texels", "ystore")
-            } else {
-                "fn ystore(i: u32, v: vec4<f32>) {}".to_string()
-            },
-        ));
-        let rope_source = if rope { ROPE_SOURCE } else { "" };
-        defines.push(("ROPE_FINISH", rope_source.to_string()));
-        defines.push(("KV_TEXELS", kv_texels.to_string()));
-        defines.push(("KV_STORES", wgsl_cache_writers(kv_texels, [9, 10])));
-        let w_decl = match w_texture {
-            Some(_) => wgsl_texture_load(2, "w"),
-            None => wgsl_buffer_load(2, "w"),
-        };
-        defines.push(("W_DECL", w_decl));
-        defines.push(("RESIDUAL_DECL", residual_decl(residual_texels.is_some())));
-        let norm_words = match norm_texture {
-            Some(_) => wgsl_texture_fn(5, "norm_w", "norm_words"),
-            None => wgsl_buffer_fn(5, "norm_w", "norm_words"),
-        };
-        defines.push((
-            "NORM_DECL",
-            format!(
-                "{norm_words}\nfn norm_load(i: u32) -> vec4<f32> {{\n    \
-                 return bitcast<vec4<f32>>(norm_words(i));\n}}"
-            ),
-        ));
-        defines.push((
-            "X_DECL",
-            if x_texels.is_some() {
-                wgsl_load(1, "x_texels", "xload")
-            } else {
-                x_decl(x_tex)
-            },
-        ));
-        defines
+    let shader = QmatmulShader {
+        dtype: w.dtype(),
+        rows,
+        cols,
+        fuse_norm: opts.norm.is_some(),
+        scales_vec4: n % 4 == 0,
+        subgroup: rec.gpu().registry.subgroup_loads(),
+        rope: opts.rope.is_some(),
+        kv_texels: opts.rope.is_some_and(|r| r.k_cache.is_texture()),
+        swiglu: opts.swiglu,
+        w_texture: w_texture.is_some(),
+        norm_texture: norm_texture.is_some(),
+        x_texels: x_texels.is_some(),
+        x_texture: x_tex,
+        residual_texels: residual_texels.is_some(),
+        out_texels,
     };
-    let key = format!(
-        "{dtype:?} rows {rows} cols {cols} norm {fuse_norm} scales_vec4 {scales_vec4} \
-         subgroup {subgroup} rope {rope} kv_texels {kv_texels} texture {} x_texture {x_tex} \
-         x_texels {} y_texels {out_texels} swiglu {} norm_texture {} residual_texels {}",
-        w_texture.is_some(),
-        x_texels.is_some(),
-        opts.swiglu,
-        norm_texture.is_some(),
-        residual_texels.is_some()
-    );
-    let mut bindings = vec![
-        if x_texels.is_some() {
-            Access::Texture
-        } else if x_tex {
-            Access::TextureU32
-        } else {
-            Access::Read
-        },
-        if w_texture.is_some() {
-            Access::TextureU32
-        } else {
-            Access::Read
-        },
-        if residual_texels.is_some() {
-            Access::Texture
-        } else {
-            Access::Read
-        },
-        Access::ReadWrite,
-        if norm_texture.is_some() {
-            Access::TextureU32
-        } else {
-            Access::Read
-        },
-        Access::Read,
-    ];
-    if opts.rope.is_some() {
-        let cache = if kv_texels {
-            Access::TextureWrite
-        } else {
-            Access::ReadWrite
-        };
-        bindings.extend([Access::Read, Access::Read, cache, cache]);
-    }
-    if out_texels {
-        bindings.push(Access::TextureWrite);
-    }
+    let build = || shader.defines();
+    let key = format!("{shader:?}");
+    let bindings = shader.bindings();
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
@@ -715,6 +623,141 @@ pub fn qmatmul(
     }
     rec.dispatch_bindings(&spec, &params, &tensors, groups)?;
     Ok(out)
+}
+
+/// Everything the generated qmatmul WGSL and its bindings depend on: one pipeline. The
+/// launcher fills it from its operands and the registry; the WGSL variants test enumerates it.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct QmatmulShader {
+    pub dtype: DType,
+    /// Rows of x and columns of y per invocation.
+    pub rows: usize,
+    pub cols: usize,
+    pub fuse_norm: bool,
+    /// W's row count is a multiple of 4 (scales of 4 rows load as one vec4).
+    pub scales_vec4: bool,
+    /// x and norm loads shared across 8 subgroup lanes.
+    pub subgroup: bool,
+    /// The fused QKV + RoPE epilogue, with the caches as texel tensors (`kv_texels`) or buffers.
+    pub rope: bool,
+    pub kv_texels: bool,
+    pub swiglu: bool,
+    /// Operands read through texture copies or texel tensors instead of their buffers.
+    pub w_texture: bool,
+    pub norm_texture: bool,
+    pub x_texels: bool,
+    pub x_texture: bool,
+    pub residual_texels: bool,
+    /// y also written into a texel tensor.
+    pub out_texels: bool,
+}
+
+impl QmatmulShader {
+    pub(super) fn defines(&self) -> Vec<(&'static str, String)> {
+        let mut defines = vec![
+            ("ROWS", self.rows.to_string()),
+            ("COLS", self.cols.to_string()),
+            ("ROPE_ANGLE", super::ROPE_ANGLE_WGSL.to_string()),
+            ("ACTIVATIONS", ACTIVATIONS_WGSL.to_string()),
+        ];
+        let epilogue = match (self.rope, self.swiglu && self.out_texels) {
+            (true, _) => Finish::Rope,
+            (false, true) => Finish::SwigluTexel,
+            (false, false) => Finish::Plain,
+        };
+        defines.extend(unrolled(
+            self.dtype,
+            self.rows,
+            self.cols,
+            self.fuse_norm,
+            self.scales_vec4,
+            self.subgroup,
+            epilogue,
+        ));
+        defines.push(("Y_TEXELS", self.out_texels.to_string()));
+        defines.push((
+            "Y_TEXELS_DECL",
+            if self.out_texels {
+                // After the fused QKV epilogue's bindings (7-10) when it has them.
+                wgsl_store(if self.rope { 11 } else { 7 }, "y_texels", "ystore")
+            } else {
+                "fn ystore(i: u32, v: vec4<f32>) {}".to_string()
+            },
+        ));
+        let rope_source = if self.rope { ROPE_SOURCE } else { "" };
+        defines.push(("ROPE_FINISH", rope_source.to_string()));
+        defines.push(("KV_TEXELS", self.kv_texels.to_string()));
+        defines.push(("KV_STORES", wgsl_cache_writers(self.kv_texels, [9, 10])));
+        let w_decl = match self.w_texture {
+            true => wgsl_texture_load(2, "w"),
+            false => wgsl_buffer_load(2, "w"),
+        };
+        defines.push(("W_DECL", w_decl));
+        defines.push(("RESIDUAL_DECL", residual_decl(self.residual_texels)));
+        let norm_words = match self.norm_texture {
+            true => wgsl_texture_fn(5, "norm_w", "norm_words"),
+            false => wgsl_buffer_fn(5, "norm_w", "norm_words"),
+        };
+        defines.push((
+            "NORM_DECL",
+            format!(
+                "{norm_words}\nfn norm_load(i: u32) -> vec4<f32> {{\n    \
+                 return bitcast<vec4<f32>>(norm_words(i));\n}}"
+            ),
+        ));
+        defines.push((
+            "X_DECL",
+            if self.x_texels {
+                wgsl_load(1, "x_texels", "xload")
+            } else {
+                x_decl(self.x_texture)
+            },
+        ));
+        defines
+    }
+
+    /// Bindings 1.. in order: x, W, residual, y, norm weight, bias, [seq, row_seq, k and v
+    /// caches], [y's texels].
+    pub(super) fn bindings(&self) -> Vec<Access> {
+        let mut bindings = vec![
+            if self.x_texels {
+                Access::Texture
+            } else if self.x_texture {
+                Access::TextureU32
+            } else {
+                Access::Read
+            },
+            if self.w_texture {
+                Access::TextureU32
+            } else {
+                Access::Read
+            },
+            if self.residual_texels {
+                Access::Texture
+            } else {
+                Access::Read
+            },
+            Access::ReadWrite,
+            if self.norm_texture {
+                Access::TextureU32
+            } else {
+                Access::Read
+            },
+            Access::Read,
+        ];
+        if self.rope {
+            let cache = if self.kv_texels {
+                Access::TextureWrite
+            } else {
+                Access::ReadWrite
+            };
+            bindings.extend([Access::Read, Access::Read, cache, cache]);
+        }
+        if self.out_texels {
+            bindings.push(Access::TextureWrite);
+        }
+        bindings
+    }
 }
 
 /// Binding 3: `residual_at(i)` and `residual4(row, c0)` from the buffer, or from a texel copy
