@@ -40,6 +40,8 @@ enum Command {
 }
 
 fn main() {
+    // Before any thread exists: it sets an environment variable the Vulkan loader reads.
+    navagent_gpu::gpu::quiet_headless_vulkan_layers();
     // A benchmark may re-invoke this binary to time its CPU baseline in a separate process.
     navagent_gpu::bench::serve_baseline_request();
     let cli = Cli::parse();
@@ -57,7 +59,7 @@ fn main() {
         Command::Train(args) => cli::train::train(&args),
     };
     if let Err(err) = result {
-        eprintln!("error: {err:#}");
+        eprintln!("error: {}", cli::error_text(&err));
         std::process::exit(1);
     }
 }

@@ -11,3 +11,21 @@ pub mod navagent;
 pub mod recognize;
 pub mod run;
 pub mod train;
+
+/// The error and its causes on one line, `a: b: c`, like anyhow's `{:#}`, but a cause whose
+/// text its parent already ends with (an error that prints its source, such as an OS error
+/// inside "cannot read FILE: ...") is not repeated.
+pub fn error_text(err: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in err.chain() {
+        let text = cause.to_string();
+        if !out.is_empty() && out.ends_with(&text) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&text);
+    }
+    out
+}

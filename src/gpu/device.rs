@@ -53,6 +53,26 @@ impl AdapterChoice {
     }
 }
 
+/// Turns off Mesa's Vulkan device-select layer on a machine without a display, unless the
+/// user asked for it (`MESA_VK_DEVICE_SELECT`, `NODEVICE_SELECT`). The layer only reorders
+/// adapters by the display's GPU, which `Gpu::new` does not rely on (it ranks by type), and its
+/// Wayland probe prints "error: XDG_RUNTIME_DIR is invalid or not set" twice per instance,
+/// which reads as a failure on a run that worked.
+///
+/// Call it first thing in `main`, before any thread starts: it sets an environment variable,
+/// which C code (the Vulkan loader) may read concurrently otherwise.
+pub fn quiet_headless_vulkan_layers() {
+    let set = |name: &str| std::env::var_os(name).is_some_and(|v| !v.is_empty());
+    let runtime_dir_ok =
+        std::env::var_os("XDG_RUNTIME_DIR").is_some_and(|d| std::path::Path::new(&d).is_dir());
+    let display = set("WAYLAND_DISPLAY") || set("DISPLAY");
+    let user_choice = set("MESA_VK_DEVICE_SELECT") || std::env::var_os("NODEVICE_SELECT").is_some();
+    if !user_choice && !(runtime_dir_ok && display) {
+        // The layer's manifest names this variable as its off switch.
+        std::env::set_var("NODEVICE_SELECT", "1");
+    }
+}
+
 /// One row of `navagent-gpu info`.
 #[derive(Clone, Debug)]
 pub struct AdapterSummary {

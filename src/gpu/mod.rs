@@ -11,7 +11,7 @@ pub mod tensor;
 pub mod texel_tensor;
 pub mod weight_texture;
 
-pub use device::{list_adapters, AdapterChoice, AdapterSummary, Gpu};
+pub use device::{list_adapters, quiet_headless_vulkan_layers, AdapterChoice, AdapterSummary, Gpu};
 pub use error::{GpuError, GpuResult};
 pub use pipelines::{Access, Defines, KernelSpec};
 pub use profiler::{format_kernel_times, KernelTime};

@@ -1,0 +1,46 @@
+//! What every command prints around its real output (issue 18, item 5): no probe noise that
+//! reads as a failure on a run that worked, and each error's text once.
+use std::process::{Command, Output};
+
+const BIN: &str = env!("CARGO_BIN_EXE_navagent-gpu");
+
+/// The binary on a machine without a display or a runtime directory (a batch node).
+fn headless(args: &[&str]) -> Output {
+    Command::new(BIN)
+        .args(args)
+        .env_remove("XDG_RUNTIME_DIR")
+        .env_remove("WAYLAND_DISPLAY")
+        .env_remove("DISPLAY")
+        .env_remove("NODEVICE_SELECT")
+        .output()
+        .expect("the binary runs")
+}
+
+#[test]
+fn info_on_a_headless_machine_prints_no_xdg_runtime_dir_line() {
+    let out = headless(&["info"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "info failed: {stderr}");
+    assert!(
+        String::from_utf8_lossy(&out.stdout).contains("chosen:"),
+        "info chose an adapter"
+    );
+    assert!(
+        !stderr.contains("XDG_RUNTIME_DIR"),
+        "a display probe printed to stderr:\n{stderr}"
+    );
+}
+
+#[test]
+fn an_os_error_is_printed_once() {
+    let missing = "/nonexistent-navagent-dir/predictions.jsonl";
+    let out = headless(&["eval", "--predictions", missing]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "a missing file is an error");
+    assert!(stderr.contains(missing), "the file is named: {stderr}");
+    assert_eq!(
+        stderr.matches("os error 2").count(),
+        1,
+        "the OS error text once:\n{stderr}"
+    );
+}
