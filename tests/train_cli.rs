@@ -1,0 +1,124 @@
+//! `navagent-gpu train` killed with SIGKILL mid-run and continued with `--resume` ends exactly
+//! where an uninterrupted run ends: the same loss rows in log.csv and the same adapter bytes
+//! (the tiny LLaMA on real Map2seq seen episodes, so it takes seconds).
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+const DATA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data");
+
+fn train(out: &Path, resume: bool) -> Command {
+    let tiny = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/tiny_llama");
+    let mut c = Command::new(env!("CARGO_BIN_EXE_navagent-gpu"));
+    c.args([
+        "train",
+        "--data-dir",
+        DATA,
+        "--model",
+        tiny,
+        "--limit",
+        "4",
+        "--train-layers",
+        "1",
+        "--epochs",
+        "2",
+        "--batch-size",
+        "1",
+        "--lr",
+        "1e-2",
+        "--warmup",
+        "1",
+        "--max-context",
+        "2048",
+        "--checkpoint-every",
+        "1",
+        "--quiet",
+        "--out",
+    ])
+    .arg(out);
+    if resume {
+        c.arg("--resume");
+    }
+    c
+}
+
+/// log.csv without the timing columns (tokens/s and elapsed differ run to run).
+fn loss_rows(out: &Path) -> Vec<String> {
+    std::fs::read_to_string(out.join("log.csv"))
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            [&f[..6], &f[8..]].concat().join(",")
+        })
+        .collect()
+}
+
+fn adapter(out: &Path) -> Vec<u8> {
+    std::fs::read(out.join("lora/adapter_model.safetensors")).unwrap()
+}
+
+#[test]
+fn a_killed_training_run_resumes_to_the_uninterrupted_result() {
+    if !Path::new(DATA).join("map2seq_seen").exists() {
+        // The public splits live beside the repository (../shared/data); without them there
+        // is nothing to train on, and train_run.rs's leakage test reports the same.
+        eprintln!("skipping: {DATA} is not present");
+        return;
+    }
+    let base = std::env::temp_dir().join(format!("train-kill-{}", std::process::id()));
+    let (whole, killed): (PathBuf, PathBuf) = (base.join("whole"), base.join("killed"));
+    let done = train(&whole, false).output().unwrap();
+    assert!(
+        done.status.success(),
+        "{}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+    let want_rows = loss_rows(&whole);
+    assert_eq!(want_rows.len(), 8, "4 examples, batch 1, 2 epochs");
+
+    let mut child = train(&killed, false)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    loop {
+        let rows = std::fs::read_to_string(killed.join("log.csv"))
+            .map(|t| t.lines().count().saturating_sub(1))
+            .unwrap_or(0);
+        if rows >= 3 {
+            break;
+        }
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run ended before it was killed"
+        );
+        assert!(
+            t0.elapsed() < Duration::from_secs(600),
+            "no progress in log.csv"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    child.kill().unwrap(); // SIGKILL on Unix
+    child.wait().unwrap();
+    assert!(
+        !killed.join("lora").exists(),
+        "killed before the end: no final adapter yet"
+    );
+
+    let resumed = train(&killed, true).output().unwrap();
+    assert!(
+        resumed.status.success(),
+        "{}",
+        String::from_utf8_lossy(&resumed.stderr)
+    );
+    assert_eq!(loss_rows(&killed), want_rows, "the resumed log differs");
+    assert_eq!(
+        adapter(&killed),
+        adapter(&whole),
+        "the resumed adapter differs"
+    );
+    std::fs::remove_dir_all(&base).ok();
+}
