@@ -44,3 +44,38 @@ fn an_os_error_is_printed_once() {
         "the OS error text once:\n{stderr}"
     );
 }
+
+/// A generate argument refused before the model is touched (the model path does not exist, so
+/// an error about the model means the argument got through).
+fn generate_refuses(flag: &str, value: &str) -> String {
+    let out = headless(&[
+        "generate",
+        "--model",
+        "/nonexistent-navagent-dir/model.gguf",
+        "--prompt",
+        "hi",
+        &format!("{flag}={value}"),
+    ]);
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(!out.status.success(), "{flag} {value} is refused");
+    assert!(
+        stderr.contains(flag) && !stderr.contains("model.gguf"),
+        "{flag} {value} refused by name, before loading:\n{stderr}"
+    );
+    stderr
+}
+
+#[test]
+fn a_negative_or_nan_temperature_is_refused() {
+    for value in ["-1", "NaN", "inf", "-0.5"] {
+        let stderr = generate_refuses("--temperature", value);
+        assert!(stderr.contains("0 = greedy"), "says what fits: {stderr}");
+    }
+}
+
+#[test]
+fn a_top_p_outside_0_to_1_is_refused() {
+    for value in ["0", "-0.5", "1.5", "NaN"] {
+        generate_refuses("--top-p", value);
+    }
+}

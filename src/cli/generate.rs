@@ -17,14 +17,14 @@ pub struct GenerateArgs {
     pub chat: bool,
     #[arg(long, default_value_t = 64)]
     pub max_tokens: usize,
-    /// 0 = greedy and deterministic.
-    #[arg(long, default_value_t = 0.0)]
+    /// 0 = greedy and deterministic; above 0 samples (1 = the model's own distribution).
+    #[arg(long, default_value_t = 0.0, value_parser = parse_temperature, allow_hyphen_values = true)]
     pub temperature: f32,
     /// Keep the k most likely tokens when sampling (0 = all).
     #[arg(long, default_value_t = 0)]
     pub top_k: usize,
-    /// Nucleus sampling threshold (1 = off).
-    #[arg(long, default_value_t = 1.0)]
+    /// Nucleus sampling threshold, in (0, 1] (1 = off).
+    #[arg(long, default_value_t = 1.0, value_parser = parse_top_p, allow_hyphen_values = true)]
     pub top_p: f32,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -44,6 +44,27 @@ pub struct GenerateArgs {
     pub profile: bool,
     #[command(flatten)]
     pub adapter: super::info::AdapterArgs,
+}
+
+/// `--temperature`: a finite number ≥ 0 (a negative one divides the logits by a negative,
+/// NaN makes every probability NaN).
+fn parse_temperature(s: &str) -> Result<f32, String> {
+    match s.trim().parse::<f32>() {
+        Ok(t) if t.is_finite() && t >= 0.0 => Ok(t),
+        _ => Err(format!(
+            "{s:?} is no temperature: use 0 = greedy, or a finite number above 0 to sample (e.g. 0.7)"
+        )),
+    }
+}
+
+/// `--top-p`: a probability mass in (0, 1].
+fn parse_top_p(s: &str) -> Result<f32, String> {
+    match s.trim().parse::<f32>() {
+        Ok(p) if p > 0.0 && p <= 1.0 => Ok(p),
+        _ => Err(format!(
+            "{s:?} is no nucleus threshold: use a number above 0 and at most 1 (1 = off)"
+        )),
+    }
 }
 
 pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
