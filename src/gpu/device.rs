@@ -67,7 +67,8 @@ pub fn quiet_headless_vulkan_layers() {
         std::env::var_os("XDG_RUNTIME_DIR").is_some_and(|d| std::path::Path::new(&d).is_dir());
     let display = set("WAYLAND_DISPLAY") || set("DISPLAY");
     let user_choice = set("MESA_VK_DEVICE_SELECT") || std::env::var_os("NODEVICE_SELECT").is_some();
-    if !user_choice && !(runtime_dir_ok && display) {
+    let display_reachable = runtime_dir_ok && display;
+    if !user_choice && !display_reachable {
         // The layer's manifest names this variable as its off switch.
         std::env::set_var("NODEVICE_SELECT", "1");
     }
