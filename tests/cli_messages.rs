@@ -79,3 +79,19 @@ fn a_top_p_outside_0_to_1_is_refused() {
         generate_refuses("--top-p", value);
     }
 }
+
+#[test]
+fn eval_of_an_empty_predictions_file_fails() {
+    let dir = std::env::temp_dir().join(format!("navagent-cli-empty-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("predictions.jsonl");
+    std::fs::write(&path, "").unwrap();
+    let out = headless(&["eval", "--predictions", path.to_str().unwrap()]);
+    let _ = std::fs::remove_dir_all(&dir);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success(),
+        "exit 0 with TC 0.00 on nothing: {stderr}"
+    );
+    assert!(stderr.contains("no predictions"), "{stderr}");
+}

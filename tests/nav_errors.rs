@@ -199,3 +199,43 @@ fn predictions_with_unknown_ids_or_panoramas() {
         "{e}"
     );
 }
+
+#[test]
+fn an_empty_split_is_refused_naming_the_file() {
+    for text in ["", "\n  \n"] {
+        let e = Dataset::parse(
+            DatasetName::Map2seq,
+            Scenario::Unseen,
+            "dev",
+            graph(),
+            "data/dev.json",
+            text,
+        )
+        .err()
+        .expect("a split without instances scores nothing");
+        assert!(matches!(e, NavError::Empty { .. }), "{e}");
+        let msg = e.to_string();
+        assert!(
+            msg.contains("data/dev.json") && msg.contains("no instances"),
+            "{msg}"
+        );
+    }
+}
+
+#[test]
+fn an_empty_predictions_file_is_refused_naming_the_file() {
+    let ds = map2seq_sample();
+    let dir = std::env::temp_dir().join(format!("navagent-empty-preds-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("predictions.jsonl");
+    std::fs::write(&path, "\n").unwrap();
+    let e = navagent_gpu::nav::predictions::read_predictions(&ds, &path)
+        .expect_err("an empty predictions file scores nothing");
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(matches!(e, NavError::Empty { .. }), "{e}");
+    let msg = e.to_string();
+    assert!(
+        msg.contains(&path.display().to_string()) && msg.contains("no predictions"),
+        "{msg}"
+    );
+}

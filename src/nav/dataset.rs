@@ -238,6 +238,14 @@ impl Dataset {
                 line,
             });
         }
+        if instances.is_empty() {
+            // Scoring nothing would print TC 0.00 and exit 0 as if a run had failed every episode.
+            return Err(NavError::Empty {
+                file: data_file.to_string(),
+                what: "instances",
+                fix: "the split file holds no JSON line; is it the right file, fully downloaded?",
+            });
+        }
         Ok(Self {
             name,
             scenario,

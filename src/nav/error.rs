@@ -51,6 +51,12 @@ pub enum NavError {
         line: usize,
         id: String,
     },
+    #[error("{file}: no {what} ({fix})")]
+    Empty {
+        file: String,
+        what: &'static str,
+        fix: &'static str,
+    },
     #[error("no path in the street graph from {from} to {to}")]
     Unreachable { from: String, to: String },
     #[error("agent {agent} returned {got} actions for a batch of {expected}")]

@@ -50,7 +50,17 @@ pub fn read_predictions_with(
     options: ParseOptions,
 ) -> NavResult<Vec<PredictionLine>> {
     let text = std::fs::read_to_string(path).map_err(io_err(path))?;
-    parse_predictions_with(dataset, &path.display().to_string(), &text, options)
+    let file = path.display().to_string();
+    let lines = parse_predictions_with(dataset, &file, &text, options)?;
+    if lines.is_empty() {
+        // Scoring nothing would print TC 0.00 and exit 0.
+        return Err(NavError::Empty {
+            file,
+            what: "predictions",
+            fix: "expected one JSON line per episode, {\"id\", \"actions\"} or {\"id\", \"path\"}",
+        });
+    }
+    Ok(lines)
 }
 
 /// Strict: unknown action words are refused.
