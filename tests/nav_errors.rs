@@ -239,3 +239,90 @@ fn an_empty_predictions_file_is_refused_naming_the_file() {
         "{msg}"
     );
 }
+
+#[test]
+fn nan_or_huge_angles_and_coordinates_in_the_graph_are_refused() {
+    for (nodes, links, file, line, what) in [
+        (
+            "A,NaN,40.0,-73.0,unseen\nB,0,40.001,-73.0,unseen\n",
+            LINKS,
+            "nodes.txt",
+            1,
+            "pano_yaw_deg",
+        ),
+        (
+            "A,0,40.0,-73.0,unseen\nB,0,1e308,-73.0,unseen\n",
+            LINKS,
+            "nodes.txt",
+            2,
+            "lat",
+        ),
+        (
+            "A,0,40.0,inf,unseen\nB,0,40.001,-73.0,unseen\n",
+            LINKS,
+            "nodes.txt",
+            1,
+            "lng",
+        ),
+        (NODES, "A,0,B\nB,NaN,A\n", "links.txt", 2, "heading"),
+        (NODES, "A,1e308,B\nB,180,A\n", "links.txt", 1, "heading"),
+    ] {
+        let e = StreetGraph::parse("nodes.txt", nodes, "links.txt", links)
+            .err()
+            .unwrap_or_else(|| panic!("{file}:{line} {what} loads"));
+        let msg = e.to_string();
+        assert!(matches!(e, NavError::Malformed { .. }), "{msg}");
+        assert!(msg.starts_with(&format!("{file}:{line}:")), "{msg}");
+        assert!(msg.contains(what), "{msg}");
+    }
+}
+
+#[test]
+fn a_nan_or_huge_start_heading_is_refused() {
+    for heading in ["\"NaN\"", "1e308", "\"-inf\""] {
+        let text = format!(
+            "{{\"id\": 1, \"route_panoids\": [\"A\", \"B\"], \"start_heading\": {heading}}}\n"
+        );
+        let e = Dataset::parse(
+            DatasetName::Map2seq,
+            Scenario::Unseen,
+            "dev",
+            graph(),
+            "dev.json",
+            &text,
+        )
+        .err()
+        .unwrap_or_else(|| panic!("start_heading {heading} loads"));
+        let msg = e.to_string();
+        assert!(
+            msg.starts_with("dev.json:1:") && msg.contains("start_heading"),
+            "{msg}"
+        );
+    }
+}
+
+#[test]
+fn a_route_of_panoramas_that_are_not_linked_is_refused() {
+    // C is in the graph but joined to neither A nor B.
+    let nodes = format!("{NODES}C,0,40.002,-73.0,unseen\n");
+    let g = StreetGraph::parse("nodes.txt", &nodes, "links.txt", LINKS).unwrap();
+    let text = "{\"id\": 1, \"route_panoids\": [\"A\", \"B\"], \"start_heading\": 0}\n\
+                {\"id\": 7, \"route_panoids\": [\"A\", \"B\", \"C\"], \"start_heading\": 0}\n";
+    let e = Dataset::parse(
+        DatasetName::Map2seq,
+        Scenario::Unseen,
+        "dev",
+        g,
+        "dev.json",
+        text,
+    )
+    .err()
+    .expect("B to C is no step along the graph");
+    let msg = e.to_string();
+    assert!(matches!(e, NavError::Malformed { line: 2, .. }), "{msg}");
+    assert!(
+        msg.contains("instance 7") && msg.contains("route_panoids[2]"),
+        "{msg}"
+    );
+    assert!(msg.contains("\"B\"") && msg.contains("\"C\""), "{msg}");
+}

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
 use super::error::{io_err, NavError, NavResult};
-use super::graph::{closest_heading, PanoIdx, StreetGraph};
+use super::graph::{closest_heading, in_range, PanoIdx, StreetGraph, MAX_ANGLE_DEG};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum DatasetName {
@@ -205,10 +205,30 @@ impl Dataset {
                     id,
                 });
             }
+            // A gold route is a walk: metrics and the teacher step along its links.
+            if let Some(i) = route
+                .windows(2)
+                .position(|w| graph.heading_to(w[0], w[1]).is_none())
+            {
+                return Err(bad(format!(
+                    "instance {id}: route_panoids[{}] {:?} is not linked from route_panoids[{i}] \
+                     {:?}; no edge of the graph's links.txt joins them",
+                    i + 1,
+                    graph.panoid(route[i + 1]),
+                    graph.panoid(route[i])
+                )));
+            }
             let file_start_heading_deg = v
                 .get("start_heading")
                 .and_then(json_f64)
                 .ok_or_else(|| bad("no numeric \"start_heading\"".into()))?;
+            let file_start_heading_deg = in_range(file_start_heading_deg, MAX_ANGLE_DEG)
+                .ok_or_else(|| {
+                    bad(format!(
+                        "start_heading {file_start_heading_deg} is not an angle between \
+                         -{MAX_ANGLE_DEG} and {MAX_ANGLE_DEG} degrees"
+                    ))
+                })?;
             let start_heading_deg = match name {
                 DatasetName::Touchdown => closest_heading(
                     file_start_heading_deg,

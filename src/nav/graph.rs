@@ -111,16 +111,19 @@ impl StreetGraph {
             if f.len() != 5 {
                 return Err(bad(format!("{} fields", f.len())));
             }
-            let num = |s: &str, what: &str| {
-                s.trim()
+            let num = |s: &str, what: &str, limit: f64| {
+                let v = s
+                    .trim()
                     .parse::<f64>()
-                    .map_err(|_| bad(format!("{what} {s:?} is not a number")))
+                    .map_err(|_| bad(format!("{what} {s:?} is not a number")))?;
+                in_range(v, limit)
+                    .ok_or_else(|| bad(format!("{what} {s:?} is not between -{limit} and {limit}")))
             };
             let pano = Panorama {
                 panoid: f[0].to_string(),
-                pano_yaw_deg: num(f[1], "pano_yaw_deg")?,
-                lat: num(f[2], "lat")?,
-                lng: num(f[3], "lng")?,
+                pano_yaw_deg: num(f[1], "pano_yaw_deg", MAX_ANGLE_DEG)?,
+                lat: num(f[2], "lat", 90.0)?,
+                lng: num(f[3], "lng", 180.0)?,
                 partition: f[4].to_string(),
             };
             if index.contains_key(&pano.panoid) {
@@ -150,6 +153,12 @@ impl StreetGraph {
                 .trim()
                 .parse()
                 .map_err(|_| bad(format!("heading {:?} is not a number", f[1])))?;
+            let heading_deg = in_range(heading_deg, MAX_ANGLE_DEG).ok_or_else(|| {
+                bad(format!(
+                    "heading {:?} is not an angle between -{MAX_ANGLE_DEG} and {MAX_ANGLE_DEG} degrees",
+                    f[1]
+                ))
+            })?;
             let lookup = |id: &str, context| {
                 index
                     .get(id)
@@ -317,6 +326,15 @@ impl StreetGraph {
                 .collect()
         })
     }
+}
+
+/// The largest angle, in degrees, a graph or dataset file may hold (the real files hold 0..359;
+/// NaN or 1e308 would load and turn every heading comparison into nonsense).
+pub const MAX_ANGLE_DEG: f64 = 360.0;
+
+/// `v` when it is finite and within ±`limit`.
+pub fn in_range(v: f64, limit: f64) -> Option<f64> {
+    (v.is_finite() && v.abs() <= limit).then_some(v)
 }
 
 /// The reference's closest heading: smallest absolute angular difference, first wins ties.
