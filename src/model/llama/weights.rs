@@ -269,6 +269,15 @@ impl LoraAdapterFile {
             message: "absent or of the wrong type".into(),
         };
         let r = json["r"].as_u64().ok_or_else(|| meta("r"))? as usize;
+        // Rank 0 adapts nothing and its scale alpha / r divides by zero.
+        if r == 0 {
+            return Err(ModelError::Metadata {
+                path: cfg_path.clone(),
+                key: "r".into(),
+                message: "the rank is 0; a LoRA adapter needs r at least 1 (PEFT's default is 8)"
+                    .into(),
+            });
+        }
         let alpha = json["lora_alpha"]
             .as_f64()
             .ok_or_else(|| meta("lora_alpha"))? as f32;
@@ -278,6 +287,13 @@ impl LoraAdapterFile {
             .iter()
             .filter_map(|v| v.as_str().map(str::to_string))
             .collect();
+        if target_modules.is_empty() {
+            return Err(ModelError::Metadata {
+                path: cfg_path.clone(),
+                key: "target_modules".into(),
+                message: format!("the list names no module; use some of {MODULES:?}"),
+            });
+        }
         for m in &target_modules {
             if !MODULES.contains(&m.as_str()) {
                 return Err(ModelError::Metadata {
