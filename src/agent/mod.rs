@@ -128,6 +128,19 @@ impl<'m> NavAgent<'m> {
         let choices =
             ActionChoices::new(prompt::action_tokens(tok)?).map_err(ModelError::Invalid)?;
         let placeholder = prompt::map_placeholder(tok)?;
+        // Every episode's cache starts with the shared header's rows and then needs room for
+        // at least one decision; below that the first step cannot even be laid out.
+        let header = tok.encode(prompt::SHARED_HEADER)?.len();
+        let least = header + choices.longest() + 1;
+        if config.max_context < least {
+            return Err(ModelError::Invalid(format!(
+                "--max-context {} is too small: the prompt's fixed header alone is {header} \
+                 tokens and a decision needs {} more; use at least {least} (an instruction and \
+                 its steps need several hundred more; the default is 1024)",
+                config.max_context,
+                least - header
+            )));
+        }
         let cache = llm.new_cache(config.batch_capacity, config.max_context)?;
         Ok(Self {
             llm,
