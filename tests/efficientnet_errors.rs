@@ -62,3 +62,51 @@ fn a_good_png_preprocesses_to_the_input_convention() {
     let tiny = image::DynamicImage::ImageRgb8(image::RgbImage::new(1, 1));
     assert!(preprocess(&tiny).unwrap_err().contains("too small"));
 }
+
+fn jpeg_bytes(w: u32, h: u32) -> Vec<u8> {
+    let img = image::RgbImage::from_fn(w, h, |x, y| {
+        image::Rgb([(x * 7) as u8, (y * 5) as u8, ((x ^ y) * 3) as u8])
+    });
+    let mut out = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut out, image::ImageFormat::Jpeg).unwrap();
+    out.into_inner()
+}
+
+/// The JPEG decoder fills a missing second half with grey and says nothing, so `classify`
+/// printed a top-5 for half a photo (issue 18, item 5); `recognize` refused the same file.
+#[test]
+fn a_jpeg_cut_in_half_is_refused_naming_the_file() {
+    let bytes = jpeg_bytes(320, 240);
+    let path = scratch("half.jpg");
+    std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
+    let err = load_image(&path)
+        .err()
+        .expect("half a JPEG is no photo")
+        .to_string();
+    assert!(
+        err.contains("half.jpg") && err.contains("truncated JPEG"),
+        "{err}"
+    );
+    let whole = scratch("whole.jpg");
+    std::fs::write(&whole, &bytes).unwrap();
+    assert_eq!(
+        load_image(&whole).unwrap().len(),
+        INPUT_SIZE * INPUT_SIZE * 3
+    );
+}
+
+#[test]
+fn a_panorama_jpeg_cut_in_half_is_refused_naming_the_file() {
+    let bytes = jpeg_bytes(512, 256);
+    let dir = scratch("panoramas");
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("cut.jpg"), &bytes[..bytes.len() / 2]).unwrap();
+    let err = navagent_gpu::model::panorama::Panorama::load(&dir, "cut")
+        .err()
+        .expect("half a panorama is no panorama")
+        .to_string();
+    assert!(
+        err.contains("cut.jpg") && err.contains("truncated JPEG"),
+        "{err}"
+    );
+}

@@ -2,6 +2,7 @@
 pub mod bert;
 pub mod efficientnet;
 pub mod error;
+pub mod image_file;
 pub mod llama;
 pub mod loaders;
 pub mod named_weights;

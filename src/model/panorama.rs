@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 use crate::gpu::kernels::panorama::{gnomonic_views, pack_rgb8, GnomonicOptions};
 use crate::gpu::{Gpu, GpuError, Recorder, Tensor};
 use crate::model::error::{ModelError, ModelResult};
+use crate::model::image_file::read_image;
 
 /// Horizontal field of view of each view (the NavAgent paper: three 60-degree views).
 pub const VIEW_FOV_DEG: f64 = 60.0;
@@ -54,18 +55,7 @@ impl Panorama {
     /// Load `<dir>/<panoid>.jpg`. A missing, unreadable or non-2:1 file is an error naming it.
     pub fn load(dir: &Path, panoid: &str) -> ModelResult<Panorama> {
         let path = dir.join(format!("{panoid}.jpg"));
-        let fail = |message: String| ModelError::Format {
-            path: path.clone(),
-            format: "equirectangular panorama",
-            message,
-        };
-        let reader = image::ImageReader::open(&path)
-            .map_err(|e| fail(format!("cannot open: {e}")))?
-            .with_guessed_format()
-            .map_err(|e| fail(format!("cannot read: {e}")))?;
-        let img = reader
-            .decode()
-            .map_err(|e| fail(format!("cannot decode (truncated or not an image?): {e}")))?;
+        let img = read_image(&path, "equirectangular panorama")?;
         Self::from_rgb(panoid, &path, img.to_rgb8())
     }
 

@@ -5,6 +5,7 @@ use std::path::Path;
 use image::imageops::{self, FilterType};
 
 use crate::model::error::{ModelError, ModelResult};
+use crate::model::image_file::read_image;
 
 /// Side of the square input the classifier was trained on.
 pub const INPUT_SIZE: usize = 224;
@@ -12,19 +13,12 @@ pub const INPUT_SIZE: usize = 224;
 /// Decode an image file (PNG or JPEG, guessed from its bytes) and preprocess it. Unreadable,
 /// truncated or undecodable files are errors that name the file.
 pub fn load_image(path: &Path) -> ModelResult<Vec<f32>> {
-    let fail = |message: String| ModelError::Format {
+    let img = read_image(path, "image")?;
+    preprocess(&img).map_err(|message| ModelError::Format {
         path: path.to_path_buf(),
         format: "image",
         message,
-    };
-    let reader = image::ImageReader::open(path)
-        .map_err(|e| fail(format!("cannot open: {e}")))?
-        .with_guessed_format()
-        .map_err(|e| fail(format!("cannot read: {e}")))?;
-    let img = reader
-        .decode()
-        .map_err(|e| fail(format!("cannot decode (truncated or not an image?): {e}")))?;
-    preprocess(&img).map_err(fail)
+    })
 }
 
 /// Centre crop, resize and scale a decoded image to NHWC [224, 224, 3] f32 values.

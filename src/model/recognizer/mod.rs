@@ -13,7 +13,9 @@ use std::path::Path;
 use image::imageops::{self, FilterType};
 
 use crate::model::efficientnet::INPUT_SIZE;
-use crate::model::error::{ModelError, ModelResult};
+use crate::model::error::ModelResult;
+pub use crate::model::image_file::check_jpeg_complete;
+use crate::model::image_file::read_image;
 use crate::model::panorama::View;
 
 pub mod fusion;
@@ -100,30 +102,7 @@ pub fn image_regions(img: &image::DynamicImage) -> Result<Vec<Vec<f32>>, String>
 /// truncated JPEG without complaint, filling the missing rows with grey, which would be
 /// scored as if it were the photo).
 pub fn load_photo(path: &Path) -> ModelResult<image::DynamicImage> {
-    let fail = |message: String| ModelError::Format {
-        path: path.to_path_buf(),
-        format: "image",
-        message,
-    };
-    let bytes = std::fs::read(path).map_err(|e| fail(format!("cannot read: {e}")))?;
-    check_jpeg_complete(&bytes).map_err(fail)?;
-    image::load_from_memory(&bytes)
-        .map_err(|e| fail(format!("cannot decode (truncated or not an image?): {e}")))
-}
-
-/// A JPEG (starting FF D8) must end with the end-of-image marker FF D9 (trailing zero
-/// padding allowed); other formats pass (their decoders report truncation themselves).
-pub fn check_jpeg_complete(bytes: &[u8]) -> Result<(), String> {
-    if bytes.starts_with(&[0xFF, 0xD8]) {
-        let end = bytes.iter().rposition(|&b| b != 0).map_or(0, |i| i + 1);
-        if end < 4 || bytes[end - 2..end] != [0xFF, 0xD9] {
-            return Err(format!(
-                "truncated JPEG: {} bytes and no end-of-image marker (FF D9); download it again",
-                bytes.len()
-            ));
-        }
-    }
-    Ok(())
+    read_image(path, "image")
 }
 
 /// README text: what the zero-shot scorer can and cannot recognise.
