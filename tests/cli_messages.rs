@@ -95,3 +95,42 @@ fn eval_of_an_empty_predictions_file_fails() {
     );
     assert!(stderr.contains("no predictions"), "{stderr}");
 }
+
+/// `recognize` checks its image before loading EfficientNet and MiniLM (~20 s): with model
+/// paths that exist but hold nothing, a bad image must be what the error names.
+#[test]
+fn recognize_refuses_a_bad_image_before_loading_the_models() {
+    let dir = std::env::temp_dir().join(format!("navagent-cli-recognize-{}", std::process::id()));
+    std::fs::create_dir_all(dir.join("minilm")).unwrap();
+    std::fs::write(dir.join("empty.pth"), b"").unwrap();
+    std::fs::write(
+        dir.join("half.jpg"),
+        [0xFF, 0xD8, 0xFF, 0xE0, 0, 16, b'J', b'F'],
+    )
+    .unwrap();
+    for panorama in [false, true] {
+        let mut args = vec![
+            "recognize".to_string(),
+            "--image".into(),
+            dir.join("half.jpg").display().to_string(),
+            "--landmark".into(),
+            "a bus".into(),
+            "--efficientnet".into(),
+            dir.join("empty.pth").display().to_string(),
+            "--minilm".into(),
+            dir.join("minilm").display().to_string(),
+        ];
+        if panorama {
+            args.push("--panorama".into());
+        }
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let out = headless(&args);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{stderr}");
+        assert!(
+            stderr.contains("half.jpg") && stderr.contains("truncated JPEG"),
+            "the image is refused first (--panorama {panorama}):\n{stderr}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -10,11 +10,11 @@ use navagent_gpu::agent::vision::VisionObserver;
 use navagent_gpu::gpu::Gpu;
 use navagent_gpu::model::bert::BertEncoder;
 use navagent_gpu::model::efficientnet::EfficientNetLite0;
+use navagent_gpu::model::image_file::read_image;
 use navagent_gpu::model::panorama::{Panorama, View};
 use navagent_gpu::model::recognizer::zero_shot::view_score;
 use navagent_gpu::model::recognizer::{
-    check_jpeg_complete, image_regions, load_photo, verbalize_scores, Calibration, ZeroShotScorer,
-    TAU_DEFAULT,
+    image_regions, load_photo, verbalize_scores, Calibration, ZeroShotScorer, TAU_DEFAULT,
 };
 
 use super::info::AdapterArgs;
@@ -55,6 +55,12 @@ pub struct RecognizeArgs {
     pub adapter: AdapterArgs,
 }
 
+/// The decoded input: a panorama, or a photo's classifier regions.
+enum Input {
+    Panorama(Panorama),
+    Photo(Vec<Vec<f32>>),
+}
+
 pub fn recognize(args: &RecognizeArgs) -> anyhow::Result<()> {
     for (path, script) in [
         (&args.efficientnet, "weights/fetch_efficientnet.sh"),
@@ -64,6 +70,16 @@ pub fn recognize(args: &RecognizeArgs) -> anyhow::Result<()> {
             bail!("{} is missing: run {script} to fetch it", path.display());
         }
     }
+    // The image first: a bad file fails before the two models load (~20 s on a CPU).
+    let input = if args.panorama {
+        let img = read_image(&args.image, "equirectangular panorama")?;
+        Input::Panorama(Panorama::from_rgb("cli", &args.image, img.to_rgb8())?)
+    } else {
+        let img = load_photo(&args.image)?;
+        let regions =
+            image_regions(&img).map_err(|m| anyhow::anyhow!("{}: {m}", args.image.display()))?;
+        Input::Photo(regions)
+    };
     let gpu = Gpu::new(&args.adapter.choice())?;
     let image = EfficientNetLite0::load(&gpu, &args.efficientnet)
         .with_context(|| format!("loading {}", args.efficientnet.display()))?;
@@ -73,33 +89,26 @@ pub fn recognize(args: &RecognizeArgs) -> anyhow::Result<()> {
     let phrases: Vec<&str> = args.landmark.iter().map(|s| s.as_str()).collect();
     let mut out = std::io::stdout().lock();
 
-    let (views, scores): (Vec<View>, Vec<Vec<f32>>) = if args.panorama {
-        let bytes = std::fs::read(&args.image)
-            .with_context(|| format!("reading {}", args.image.display()))?;
-        check_jpeg_complete(&bytes)
-            .map_err(|m| anyhow::anyhow!("{}: {m}", args.image.display()))?;
-        let img = image::load_from_memory(&bytes)
-            .with_context(|| format!("decoding {}", args.image.display()))?;
-        let pano = Panorama::from_rgb("cli", &args.image, img.to_rgb8())?;
-        let mut obs = VisionObserver::new(&image, &text, &scorer, PathBuf::new());
-        obs.tau = args.tau;
-        let v = obs.views(&pano, args.heading, args.pano_yaw)?;
-        let landmarks: Vec<String> = args.landmark.clone();
-        (View::ALL.to_vec(), obs.score(&landmarks, &v.probs)?)
-    } else {
-        let img = load_photo(&args.image)?;
-        let regions =
-            image_regions(&img).map_err(|m| anyhow::anyhow!("{}: {m}", args.image.display()))?;
-        let mut probs = Vec::new();
-        for chunk in regions.chunks(BATCH) {
-            probs.extend(image.classify(chunk)?);
+    let (views, scores): (Vec<View>, Vec<Vec<f32>>) = match input {
+        Input::Panorama(pano) => {
+            let mut obs = VisionObserver::new(&image, &text, &scorer, PathBuf::new());
+            obs.tau = args.tau;
+            let v = obs.views(&pano, args.heading, args.pano_yaw)?;
+            let landmarks: Vec<String> = args.landmark.clone();
+            (View::ALL.to_vec(), obs.score(&landmarks, &v.probs)?)
         }
-        let weights = scorer.phrase_weights(&text, &phrases)?;
-        let scores = weights
-            .iter()
-            .map(|w| vec![view_score(&probs, w).0])
-            .collect();
-        (vec![View::Front], scores)
+        Input::Photo(regions) => {
+            let mut probs = Vec::new();
+            for chunk in regions.chunks(BATCH) {
+                probs.extend(image.classify(chunk)?);
+            }
+            let weights = scorer.phrase_weights(&text, &phrases)?;
+            let scores = weights
+                .iter()
+                .map(|w| vec![view_score(&probs, w).0])
+                .collect();
+            (vec![View::Front], scores)
+        }
     };
     for (l, s) in phrases.iter().zip(&scores) {
         if views.len() == 1 {
