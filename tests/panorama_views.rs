@@ -186,3 +186,29 @@ fn non_2_to_1_panoramas_are_refused_by_name() {
     let p = Panorama::load(&dir, "good").unwrap();
     assert_eq!((p.width, p.height, p.panoid.as_str()), (64, 32, "good"));
 }
+
+/// A panorama larger than one storage binding is refused naming its file and the size that
+/// fits (issue 18, item 5: the error named only "input u32 [h, w]" and the adapter).
+#[test]
+fn a_panorama_over_the_binding_limit_names_the_file() {
+    let gpu = gpu_with(Variant::Register);
+    let limit = gpu.max_binding_bytes();
+    if limit > (1 << 28) {
+        eprintln!(
+            "skipped: this adapter binds {limit} bytes, too many to build a panorama over it"
+        );
+        return;
+    }
+    // 4 bytes a pixel, 2:1: the smallest height whose panorama passes the limit.
+    let h = ((limit / 8) as f64).sqrt() as u32 + 2;
+    let path = Path::new("/data/panoramas/huge.jpg");
+    let pano = Panorama::from_rgb("huge", path, image::RgbImage::new(2 * h, h)).unwrap();
+    let err = pano
+        .upload(&gpu)
+        .err()
+        .expect("over the binding limit")
+        .to_string();
+    assert!(err.contains("/data/panoramas/huge.jpg"), "{err}");
+    assert!(err.contains(&format!("{}x{h}", 2 * h)), "{err}");
+    assert!(err.contains("downscale"), "says what fits: {err}");
+}

@@ -46,6 +46,8 @@ impl View {
 /// A decoded panorama, pixels packed for the gnomonic kernel.
 pub struct Panorama {
     pub panoid: String,
+    /// The file it came from (names it in errors).
+    pub path: PathBuf,
     pub width: usize,
     pub height: usize,
     packed: Vec<u32>,
@@ -73,14 +75,40 @@ impl Panorama {
         }
         Ok(Panorama {
             panoid: panoid.to_string(),
+            path: PathBuf::from(path),
             width: w,
             height: h,
             packed: pack_rgb8(rgb.as_raw()),
         })
     }
 
-    pub fn upload(&self, gpu: &Gpu) -> Result<Tensor, GpuError> {
-        Tensor::from_u32(gpu, &[self.height, self.width], &self.packed)
+    /// To the device as one u32 per pixel; a panorama over the adapter's binding limit is an
+    /// error naming its file and the largest 2:1 size that fits.
+    pub fn upload(&self, gpu: &Gpu) -> ModelResult<Tensor> {
+        Tensor::from_u32(gpu, &[self.height, self.width], &self.packed).map_err(|e| match e {
+            GpuError::TensorTooLarge {
+                bytes,
+                limit,
+                adapter,
+                ..
+            } => {
+                // 4 bytes a pixel, width = 2 * height.
+                let fit_h = ((limit / 8) as f64).sqrt() as u64;
+                ModelError::Format {
+                    path: self.path.clone(),
+                    format: "equirectangular panorama",
+                    message: format!(
+                        "{}x{} needs {bytes} bytes on the device but {adapter:?} binds at most \
+                         {limit} (max_storage_buffer_binding_size); downscale it to {}x{fit_h} \
+                         or less",
+                        self.width,
+                        self.height,
+                        2 * fit_h
+                    ),
+                }
+            }
+            other => other.into(),
+        })
     }
 }
 
