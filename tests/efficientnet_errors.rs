@@ -79,10 +79,11 @@ fn a_jpeg_cut_in_half_is_refused_naming_the_file() {
     let bytes = jpeg_bytes(320, 240);
     let path = scratch("half.jpg");
     std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
-    let err = load_image(&path)
-        .err()
-        .expect("half a JPEG is no photo")
-        .to_string();
+    // Not expect_err: it would print the 150k decoded values.
+    let Err(err) = load_image(&path) else {
+        panic!("half a JPEG is no photo")
+    };
+    let err = err.to_string();
     assert!(
         err.contains("half.jpg") && err.contains("truncated JPEG"),
         "{err}"

@@ -1,6 +1,4 @@
 //! Bad input fails with an error naming the file, the line and the offending value.
-use std::path::PathBuf;
-
 use navagent_gpu::nav::predictions::parse_predictions;
 use navagent_gpu::nav::sample::map2seq_sample;
 use navagent_gpu::nav::{Dataset, DatasetName, NavError, Scenario, StreetGraph};

@@ -203,11 +203,10 @@ fn a_panorama_over_the_binding_limit_names_the_file() {
     let h = ((limit / 8) as f64).sqrt() as u32 + 2;
     let path = Path::new("/data/panoramas/huge.jpg");
     let pano = Panorama::from_rgb("huge", path, image::RgbImage::new(2 * h, h)).unwrap();
-    let err = pano
-        .upload(&gpu)
-        .err()
-        .expect("over the binding limit")
-        .to_string();
+    let Err(err) = pano.upload(&gpu) else {
+        panic!("over the binding limit")
+    };
+    let err = err.to_string();
     assert!(err.contains("/data/panoramas/huge.jpg"), "{err}");
     assert!(err.contains(&format!("{}x{h}", 2 * h)), "{err}");
     assert!(err.contains("downscale"), "says what fits: {err}");
