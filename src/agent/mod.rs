@@ -108,6 +108,8 @@ pub struct NavAgent<'m> {
     slots: HashMap<usize, Slot>,
     free: Vec<usize>,
     placeholder: u32,
+    /// The placeholder token's embedding row, which the map's output is added to.
+    placeholder_embedding: Vec<f32>,
     /// prompt::SHARED_HEADER's tokens and their KV rows (one sequence), made on first use.
     shared_header: Option<(Vec<u32>, LlamaCache)>,
     /// Every token each episode's cache received, in order (only when recording is on).
@@ -154,6 +156,7 @@ impl<'m> NavAgent<'m> {
             landmarks: HashMap::new(),
             slots: HashMap::new(),
             placeholder,
+            placeholder_embedding: Vec::new(),
             shared_header: None,
             transcripts: None,
             times: StageTimes::default(),
@@ -206,6 +209,10 @@ impl<'m> NavAgent<'m> {
                 encoder.config.llm_hidden, self.llm.config.hidden
             )));
         }
+        // The map's rows are the placeholder's embedding plus the encoder's output, so an
+        // untrained encoder (zero projector) leaves the prompt as plain text, not zero rows, which
+        // a pre-norm LLM treats as anything but neutral (RMSNorm's gradient at 0 is 1/√eps).
+        self.placeholder_embedding = self.llm.embed_sequence(&[self.placeholder], None)?;
         self.map = Some(encoder);
         Ok(self)
     }
@@ -292,7 +299,18 @@ impl<'m> NavAgent<'m> {
         let values = out.read_f32(gpu)?;
         let per = enc.config.prefix_tokens * enc.config.llm_hidden;
         self.times.map_encoder += t0.elapsed();
-        Ok(Some(values.chunks(per).map(|c| c.to_vec()).collect()))
+        let h = enc.config.llm_hidden;
+        Ok(Some(
+            values
+                .chunks(per)
+                .map(|c| {
+                    c.iter()
+                        .enumerate()
+                        .map(|(i, v)| v + self.placeholder_embedding[i % h])
+                        .collect()
+                })
+                .collect(),
+        ))
     }
 }
 

@@ -1,7 +1,7 @@
 //! The topology-map encoder + projector trained with the adapters (paper: jointly, loss
 //! λ_T·Loss_T + λ_LM·Loss_LM with λ_T = λ_LM = 0.5). Per example: each step's map of the gold
 //! episode (grown as the agent's scheduler grows it) through the encoder, its prefix
-//! embeddings written over the map placeholder rows of the LLM's input, and after the LLM's
+//! embeddings added to the map placeholder rows of the LLM's input (as the agent does), and after the LLM's
 //! backward the gradient at those rows back through the encoder, with the map loss's.
 use crate::gpu::kernels::embedding::embedding;
 use crate::gpu::{Gpu, Recorder, Tensor};
@@ -118,8 +118,8 @@ impl MapTraining {
         zero_grads(rec, &self.grads)
     }
 
-    /// Encodes an example's maps and writes the prefix embeddings into `input` [T, hidden] at
-    /// `map_slots`; `share` scales this example's map loss (λ_T / sequences in the batch).
+    /// Encodes an example's maps and adds the prefix embeddings to `input` [T, hidden] (the
+    /// placeholder tokens' embeddings) at `map_slots`; `share` scales this example's map loss (λ_T / sequences in the batch).
     pub(super) fn forward(
         &self,
         gpu: &Gpu,
@@ -167,9 +167,12 @@ impl MapTraining {
         let (row_loss, d_z) = self.encoder.map_loss(&mut rec, &pass, &complete, share)?;
         rec.submit();
         let prefix = pass.prefix.read_f32(gpu)?;
+        // Added to the placeholder rows' embeddings, as the agent does at inference.
         for (i, &r) in rows.iter().enumerate() {
             let r = r as usize;
-            input[r * h..(r + 1) * h].copy_from_slice(&prefix[i * h..(i + 1) * h]);
+            for (x, p) in input[r * h..(r + 1) * h].iter_mut().zip(&prefix[i * h..]) {
+                *x += p;
+            }
         }
         let loss = row_loss.read_f32(gpu)?.iter().map(|&v| v as f64).sum();
         Ok(PendingMap {
