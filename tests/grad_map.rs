@@ -14,7 +14,7 @@ use navagent_gpu::model::topo_encoder::training::CompleteAdjacency;
 use navagent_gpu::model::topo_encoder::{HostWeights, MapInput, TopoEncoder, TopoEncoderConfig};
 
 /// exp/erf and a few products per element: a few ulps of f32 (GELU's erf_approx is within
-/// 1.5e-7 of erf, below that).
+/// 1.5e-7 of erf, below that; the reference is `Activation::apply_f64` with an erf to ~1e-15).
 const TOL_ACT: f64 = 2e-6;
 /// Sums of <= 40 pair terms of f32 dot products of width <= 64: ~1e-6 relative.
 const TOL_DECODER: f64 = 1e-5;
@@ -27,34 +27,6 @@ fn upload(gpu: &Gpu, shape: &[usize], data: &[f32]) -> Tensor {
 
 fn read(gpu: &Gpu, t: &Tensor) -> Vec<f32> {
     t.read_f32(gpu).unwrap()
-}
-
-fn erf(x: f64) -> f64 {
-    // The kernel uses Abramowitz & Stegun 7.1.26; the reference integrates 2/√π·e^(−t²) from 0
-    // to x by Simpson's rule (error ~1e-14 with 4000 intervals here), so the test also bounds
-    // the approximation.
-    let n = 4000;
-    let h = x / n as f64;
-    let f = |t: f64| (-t * t).exp();
-    let mut sum = f(0.0) + f(x);
-    for i in 1..n {
-        sum += f(i as f64 * h) * if i % 2 == 1 { 4.0 } else { 2.0 };
-    }
-    sum * h / 3.0 * 2.0 / std::f64::consts::PI.sqrt()
-}
-
-fn activate_f64(x: f64, act: Activation) -> f64 {
-    match act {
-        Activation::Silu => x / (1.0 + (-x).exp()),
-        Activation::GeluErf => 0.5 * x * (1.0 + erf(x / 2f64.sqrt())),
-        Activation::GeluTanh => {
-            let u = 0.7978845608028654 * (x + 0.044715 * x * x * x);
-            0.5 * x * (1.0 + u.tanh())
-        }
-        Activation::Relu => x.max(0.0),
-        Activation::Relu6 => x.clamp(0.0, 6.0),
-        Activation::None => x,
-    }
 }
 
 #[test]
@@ -90,7 +62,7 @@ fn activation_backward_matches_central_differences() {
                 .record(|rec| activation_backward(rec, &tx, &tw, act))
                 .unwrap();
             let loss = |xs: &[f64]| {
-                let y: Vec<f64> = xs.iter().map(|&v| activate_f64(v, act)).collect();
+                let y: Vec<f64> = xs.iter().map(|&v| act.apply_f64(v)).collect();
                 weighted_sum(&y, &w)
             };
             let want = central_difference(&loss, &to_f64(&x), FD_STEP);

@@ -6,40 +6,11 @@
 //! changes the loss by ε·‖g‖².
 mod common;
 
-use std::path::PathBuf;
+use common::training::{sample_episodes, tiny_llama};
 
-use navagent_gpu::agent::teacher_forcing::TeacherForcing;
 use navagent_gpu::gpu::Variant;
 use navagent_gpu::model::llama::training::Projection;
-use navagent_gpu::model::llama::{Llama, LoadOptions};
-use navagent_gpu::nav::sample::map2seq_sample;
-use navagent_gpu::train::{
-    gold_step_maps, ActionWeighting, AdapterSpec, Example, MapOptions, TrainOptions, Trainer,
-};
-
-fn tiny(variant: Variant) -> Llama {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny_llama");
-    Llama::load(common::gpu_with(variant), &dir, &LoadOptions::default()).unwrap()
-}
-
-/// The shortest gold episodes of the embedded sample with their maps and map slots.
-fn episodes(m: &Llama, n: usize) -> Vec<Example> {
-    let ds = map2seq_sample();
-    let teacher = TeacherForcing::new(m.tokenizer.as_ref().unwrap()).unwrap();
-    let mut all: Vec<Example> = ds
-        .instances
-        .iter()
-        .map(|inst| Example {
-            id: inst.id.clone(),
-            sequence: teacher.sequence(&ds.graph, inst, ds.name, 2).unwrap(),
-            maps: gold_step_maps(&ds.graph, inst, ds.name),
-            target_weights: Vec::new(),
-        })
-        .collect();
-    all.sort_by_key(|e| e.sequence.tokens.len());
-    all.truncate(n);
-    all
-}
+use navagent_gpu::train::{ActionWeighting, AdapterSpec, MapOptions, TrainOptions, Trainer};
 
 fn options(lr: f32) -> TrainOptions {
     TrainOptions {
@@ -75,8 +46,8 @@ fn encoder_bits(t: &Trainer) -> Vec<u32> {
 
 #[test]
 fn gold_maps_line_up_with_the_map_slots_and_grow() {
-    let m = tiny(Variant::Register);
-    for ex in episodes(&m, 6) {
+    let m = tiny_llama(Variant::Register);
+    for ex in sample_episodes(&m, 6, 2).1 {
         assert_eq!(ex.maps.len(), ex.sequence.map_slots.len(), "{}", ex.id);
         assert_eq!(ex.maps.len(), ex.sequence.actions.len(), "{}", ex.id);
         let nodes: Vec<usize> = ex.maps.iter().map(|s| s.row_ptr.len() - 1).collect();
@@ -104,8 +75,8 @@ fn gold_maps_line_up_with_the_map_slots_and_grow() {
 
 #[test]
 fn both_terms_fall_and_a_resumed_run_repeats_the_uninterrupted_one() {
-    let m = tiny(Variant::Register);
-    let ex = episodes(&m, 4);
+    let m = tiny_llama(Variant::Register);
+    let (_, ex) = sample_episodes(&m, 4, 2);
     let mut t = Trainer::new(&m, options(2e-2), ex.len(), None).unwrap();
     let logs: Vec<_> = (0..t.total_steps())
         .map(|_| t.train_step(&ex).unwrap())
@@ -149,11 +120,11 @@ fn both_terms_fall_and_a_resumed_run_repeats_the_uninterrupted_one() {
 
 #[test]
 fn a_step_along_the_chain_gradient_changes_the_loss_by_its_square_norm() {
-    let m = tiny(Variant::Register);
+    let m = tiny_llama(Variant::Register);
     let gpu = m.gpu.clone();
     // One example, batch 1: every step sees it; lr 0: a step only fills Adam's first moment,
     // m = (1 − β1)·g.
-    let ex = episodes(&m, 1);
+    let (_, ex) = sample_episodes(&m, 1, 2);
     let frozen = TrainOptions {
         adapter: AdapterSpec {
             layers: 0..2,

@@ -4,12 +4,14 @@
 //! splits (../shared/data, when present) and the teacher-forced layout.
 mod common;
 
+use common::training::{sample_episodes, tiny_llama};
+
 use std::path::{Path, PathBuf};
 
 use navagent_gpu::agent::teacher_forcing::TeacherForcing;
 use navagent_gpu::gpu::Variant;
 use navagent_gpu::model::llama::training::Projection;
-use navagent_gpu::model::llama::{Llama, LoadOptions, LogitRows, SeqInput};
+use navagent_gpu::model::llama::{Llama, LogitRows, SeqInput};
 use navagent_gpu::nav::sample::map2seq_sample;
 use navagent_gpu::nav::{
     run_episodes, Dataset, DatasetName, GoldAgent, Instance, Scenario, SchedulerConfig, StreetGraph,
@@ -20,30 +22,6 @@ use navagent_gpu::train::{
 };
 
 const REAL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data");
-
-fn tiny(variant: Variant) -> Llama {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny_llama");
-    Llama::load(common::gpu_with(variant), &dir, &LoadOptions::default()).unwrap()
-}
-
-/// The shortest gold episodes of the embedded sample (bytes are tokens in the tiny model).
-fn episodes(m: &Llama, n: usize) -> (Dataset, Vec<Example>) {
-    let ds = map2seq_sample();
-    let teacher = TeacherForcing::new(m.tokenizer.as_ref().unwrap()).unwrap();
-    let mut all: Vec<Example> = ds
-        .instances
-        .iter()
-        .map(|inst| Example {
-            id: inst.id.clone(),
-            sequence: teacher.sequence(&ds.graph, inst, ds.name, 0).unwrap(),
-            maps: Vec::new(),
-            target_weights: Vec::new(),
-        })
-        .collect();
-    all.sort_by_key(|e| e.sequence.tokens.len());
-    all.truncate(n);
-    (ds, all)
-}
 
 fn options() -> TrainOptions {
     TrainOptions {
@@ -87,8 +65,8 @@ fn run(m: &Llama, ex: &[Example], steps: usize, t: Option<Trainer<'_>>) -> (Vec<
 
 #[test]
 fn loss_falls_repeats_for_a_seed_and_resumes_bit_identically() {
-    let m = tiny(Variant::Register);
-    let (_, ex) = episodes(&m, 4);
+    let m = tiny_llama(Variant::Register);
+    let (_, ex) = sample_episodes(&m, 4, 0);
     let total = Trainer::new(&m, options(), ex.len(), None)
         .unwrap()
         .total_steps();
@@ -140,8 +118,8 @@ fn loss_falls_repeats_for_a_seed_and_resumes_bit_identically() {
 
 #[test]
 fn step_zero_is_the_base_model_and_bad_specs_are_refused() {
-    let m = tiny(Variant::Workgroup);
-    let (_, ex) = episodes(&m, 1);
+    let m = tiny_llama(Variant::Workgroup);
+    let (_, ex) = sample_episodes(&m, 1, 0);
     // B = 0 at the start: the first loss is the base model's mean token cross-entropy, which
     // an independent f64 log-softmax of the inference forward's logits gives.
     let seq = &ex[0].sequence;
@@ -227,7 +205,7 @@ fn step_zero_is_the_base_model_and_bad_specs_are_refused() {
 
 #[test]
 fn teacher_sequence_is_the_agent_prompt_with_gold_actions() {
-    let m = tiny(Variant::Register);
+    let m = tiny_llama(Variant::Register);
     let tok = m.tokenizer.as_ref().unwrap();
     let ds = map2seq_sample();
     let inst = &ds.instances[0];

@@ -69,6 +69,20 @@ def loss_of(W, cfg, emb, lora, rows, targets, weights):
     return float(np.sum(weights * (lse - logits[np.arange(len(rows)), targets])))
 
 
+def central_difference(L, M):
+    """dL/dM by central differences, perturbing M (which L reads) in place and restoring it."""
+    g = np.zeros_like(M)
+    for idx in np.ndindex(M.shape):
+        orig = M[idx]
+        M[idx] = orig + STEP
+        up = L()
+        M[idx] = orig - STEP
+        down = L()
+        M[idx] = orig
+        g[idx] = (up - down) / (2 * STEP)
+    return g
+
+
 def case(W, cfg, rng, name, layers, targets_modules, r, alpha, T, n_rows):
     shapes = {m: W[(0, m)].shape for m in MODULES}
     lora = {}
@@ -88,33 +102,13 @@ def case(W, cfg, rng, name, layers, targets_modules, r, alpha, T, n_rows):
            "tokens": tokens, "rows": rows, "targets": targets, "weights": weights.tolist(),
            "loss": L(), "adapters": []}
     for (l, m), (A, B, s) in sorted(lora.items()):
-        grads = []
-        for M in (A, B):
-            g = np.zeros_like(M)
-            for idx in np.ndindex(M.shape):
-                orig = M[idx]
-                M[idx] = orig + STEP
-                up = L()
-                M[idx] = orig - STEP
-                down = L()
-                M[idx] = orig
-                g[idx] = (up - down) / (2 * STEP)
-            grads.append(g)
+        grads = [central_difference(L, M) for M in (A, B)]
         out["adapters"].append({"layer": l, "module": m, "a": A.ravel().tolist(), "b": B.ravel().tolist(),
                                 "grad_a": grads[0].ravel().tolist(), "grad_b": grads[1].ravel().tolist()})
         print(name, l, m, file=sys.stderr)
     if min(layers) == 0:
         # dL/d(input embeddings): what flows into prefix embeddings (the map encoder's output).
-        g = np.zeros_like(emb)
-        for idx in np.ndindex(emb.shape):
-            orig = emb[idx]
-            emb[idx] = orig + STEP
-            up = L()
-            emb[idx] = orig - STEP
-            down = L()
-            emb[idx] = orig
-            g[idx] = (up - down) / (2 * STEP)
-        out["grad_input"] = g.ravel().tolist()
+        out["grad_input"] = central_difference(L, emb).ravel().tolist()
     return out
 
 
