@@ -5,7 +5,7 @@
 //! seeded inputs. Needs weights/fetch_efficientnet.sh. Also prints how far the two disagree.
 use std::time::Instant;
 
-use navagent_gpu::gpu::{AdapterChoice, Gpu};
+use navagent_gpu::gpu::{DeviceConfig, Gpu};
 use navagent_gpu::model::efficientnet::{
     EfficientNetLite0, FoldedWeights, HostConv, INPUT_SIZE, NUM_CLASSES,
 };
@@ -145,7 +145,7 @@ fn main() {
     let ckpt = TorchCheckpoint::open(&path)
         .unwrap_or_else(|e| panic!("{e}\nrun weights/fetch_efficientnet.sh first"));
     let wts = FoldedWeights::from_checkpoint(&ckpt).unwrap_or_else(|e| panic!("{e}"));
-    let gpu = Gpu::new(&AdapterChoice::from_env()).unwrap_or_else(|e| panic!("{e}"));
+    let gpu = Gpu::new(&DeviceConfig::default()).unwrap_or_else(|e| panic!("{e}"));
     let model = EfficientNetLite0::from_folded(&gpu, &wts).unwrap();
     println!(
         "adapter: {} ({:?}); CPU baseline: {} threads (matrixmultiply sgemm + direct convs)",

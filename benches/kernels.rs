@@ -1,6 +1,6 @@
 //! `cargo bench --bench kernels [KERNEL...]`: the same case table as `navagent-gpu bench`.
 use navagent_gpu::bench::{self, BenchOptions};
-use navagent_gpu::gpu::{AdapterChoice, Gpu};
+use navagent_gpu::gpu::{DeviceConfig, Gpu};
 
 fn main() {
     bench::serve_baseline_request();
@@ -9,7 +9,7 @@ fn main() {
         .skip(1)
         .filter(|a| !a.starts_with("--"))
         .collect();
-    let gpu = Gpu::new(&AdapterChoice::from_env()).unwrap_or_else(|e| panic!("{e}"));
+    let gpu = Gpu::new(&DeviceConfig::default()).unwrap_or_else(|e| panic!("{e}"));
     println!("adapter: {} ({:?})", gpu.info.name, gpu.info.backend);
     bench::run(&gpu, &filter, &BenchOptions::default(), |r| {
         println!("{}", r.line())

@@ -5,7 +5,7 @@
 use std::time::Instant;
 
 use navagent_gpu::agent::{NavAgent, NavAgentConfig};
-use navagent_gpu::gpu::{AdapterChoice, Gpu};
+use navagent_gpu::gpu::{DeviceConfig, Gpu};
 use navagent_gpu::model::llama::{Llama, LoadOptions};
 use navagent_gpu::nav::sample::map2seq_sample;
 use navagent_gpu::nav::{run_episodes, Agent, SchedulerConfig};
@@ -18,7 +18,7 @@ fn main() {
         "{} is missing: run `bash weights/fetch_smollm2.sh`",
         model.display()
     );
-    let gpu = Gpu::new(&AdapterChoice::from_env()).unwrap_or_else(|e| panic!("{e}"));
+    let gpu = Gpu::new(&DeviceConfig::default()).unwrap_or_else(|e| panic!("{e}"));
     let llm = Llama::load(gpu.clone(), &model, &LoadOptions::default()).unwrap();
     let episodes: usize = std::env::var("NAVAGENT_BENCH_EPISODES")
         .ok()

@@ -10,7 +10,7 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use navagent_gpu::gpu::{AdapterChoice, Gpu};
+use navagent_gpu::gpu::{DeviceConfig, Gpu};
 use navagent_gpu::model::bert::{BertConfig, BertEncoder, BertTokenizer, SafetensorsFile};
 
 /// Minimum timed span per measurement, and at least this many repeats.
@@ -76,7 +76,7 @@ fn time_it(mut f: impl FnMut()) -> f64 {
 
 fn main() {
     let dir = model_dir();
-    let gpu = Gpu::new(&AdapterChoice::from_env()).unwrap_or_else(|e| panic!("{e}"));
+    let gpu = Gpu::new(&DeviceConfig::default()).unwrap_or_else(|e| panic!("{e}"));
     let adapter = format!("{} ({:?})", gpu.info.name, gpu.info.backend);
     let encoder = BertEncoder::load(gpu, &dir).unwrap_or_else(|e| panic!("{e}"));
     let cpu = CpuBert::load(&dir);

@@ -4,7 +4,7 @@
 //! time per iteration; `perf record -p PID` or `/usr/bin/time` around it shows where the
 //! adapter's threads spend it.
 use navagent_gpu::bench::all_cases;
-use navagent_gpu::gpu::{AdapterChoice, Gpu, Recorder};
+use navagent_gpu::gpu::{DeviceConfig, Gpu, Recorder};
 use std::time::Instant;
 
 fn arg<T: std::str::FromStr>(i: usize, default: T) -> T {
@@ -27,7 +27,7 @@ fn main() {
         eprintln!("no bench case matches {want:?} (run without arguments for the list)");
         std::process::exit(2);
     };
-    let gpu = Gpu::new(&AdapterChoice::from_env()).unwrap_or_else(|e| panic!("{e}"));
+    let gpu = Gpu::new(&DeviceConfig::default()).unwrap_or_else(|e| panic!("{e}"));
     let mut work = (case.device)(&gpu).unwrap_or_else(|e| panic!("{e}"));
     for round in 0..rounds {
         let t = Instant::now();

@@ -4,7 +4,7 @@
 mod common;
 
 use std::path::PathBuf;
-use std::sync::{Arc, OnceLock};
+use std::sync::{Arc, Mutex};
 
 use common::*;
 use navagent_gpu::gpu::Variant;
@@ -30,19 +30,20 @@ fn model_dir() -> PathBuf {
     dir
 }
 
-fn encoder(variant: Variant) -> Arc<BertEncoder> {
-    static REGISTER: OnceLock<Arc<BertEncoder>> = OnceLock::new();
-    static WORKGROUP: OnceLock<Arc<BertEncoder>> = OnceLock::new();
-    let cell = match variant {
-        Variant::Register => &REGISTER,
-        Variant::Workgroup => &WORKGROUP,
-    };
-    cell.get_or_init(|| {
+fn encoder(variant: impl Into<Setup>) -> Arc<BertEncoder> {
+    static ENCODERS: Mutex<Vec<(Setup, Arc<BertEncoder>)>> = Mutex::new(Vec::new());
+    let variant = variant.into();
+    let mut encoders = ENCODERS.lock().unwrap();
+    if let Some((_, enc)) = encoders.iter().find(|(s, _)| *s == variant) {
+        return enc.clone();
+    }
+    let enc = {
         let enc =
             BertEncoder::load(gpu_with(variant), &model_dir()).unwrap_or_else(|e| panic!("{e}"));
         Arc::new(enc)
-    })
-    .clone()
+    };
+    encoders.push((variant, enc.clone()));
+    enc
 }
 
 struct Case {

@@ -120,7 +120,7 @@ fn config() -> BertConfig {
     BertConfig::from_json(&config_json(), Path::new("config.json")).unwrap()
 }
 
-fn load(variant: Variant, file: &Path) -> Result<BertModel, BertError> {
+fn load(variant: impl Into<Setup>, file: &Path) -> Result<BertModel, BertError> {
     let gpu = gpu_with(variant);
     let weights = BertWeights::load(&gpu, &config(), file)?;
     BertModel::new(gpu, config(), weights)

@@ -5,9 +5,11 @@
 //! (lavapipe) device memory is host memory, so the limit makes the driver's allocation fail.
 #![cfg(target_os = "linux")]
 
+mod common;
+
 use std::process::Command;
 
-use navagent_gpu::gpu::{AdapterChoice, DType, Gpu, GpuError, Tensor};
+use navagent_gpu::gpu::{DType, DeviceConfig, GpuError, Tensor};
 
 const CHILD: &str = "NAVAGENT_ALLOC_CHILD";
 const TENSOR_BYTES: usize = 128 << 20;
@@ -26,7 +28,7 @@ fn allocation_child() {
     if std::env::var(CHILD).is_err() {
         return;
     }
-    let gpu = Gpu::new(&AdapterChoice::default()).unwrap_or_else(|e| panic!("{e}"));
+    let gpu = common::open_gpu(&DeviceConfig::default()).unwrap_or_else(|e| panic!("{e}"));
     if gpu.info.device_type != wgpu::DeviceType::Cpu {
         println!("RESULT skipped: {} is not a CPU adapter", gpu.info.name);
         return;

@@ -4,16 +4,16 @@
 mod common;
 
 use navagent_gpu::gpu::{
-    AdapterChoice, DType, Gpu, GpuError, Recorder, Tensor, TexelTensor, Variant,
+    AdapterChoice, DType, DeviceConfig, GpuError, Recorder, Tensor, TexelTensor, Variant,
 };
 
 #[test]
 fn unknown_adapter_name_is_a_clear_error_naming_the_fix() {
-    let choice = AdapterChoice {
+    let config = DeviceConfig::for_adapter(AdapterChoice {
         backend: None,
         adapter_name: Some("no-such-adapter-xyz".into()),
-    };
-    let err = Gpu::new(&choice).unwrap_err();
+    });
+    let err = common::open_gpu(&config).unwrap_err();
     assert!(matches!(err, GpuError::NoAdapter { .. }), "{err:?}");
     let msg = err.to_string();
     assert!(msg.contains("no-such-adapter-xyz"), "{msg}");
@@ -113,7 +113,7 @@ fn info_lists_adapters_and_limits() {
 fn pipelines_are_compiled_once_per_kernel_variant() {
     use navagent_gpu::gpu::kernels::matmul::{matmul, MatmulOptions};
     // A device of its own, so other tests' pipelines do not change the count.
-    let gpu = Gpu::new(&AdapterChoice::default()).unwrap();
+    let gpu = common::open_gpu(&DeviceConfig::default()).unwrap();
     let a = Tensor::from_f32(&gpu, &[3, 8], &[0.5; 24]).unwrap();
     let b = Tensor::from_f32(&gpu, &[8, 5], &[0.25; 40]).unwrap();
     let before = gpu.pipeline_count();
@@ -145,7 +145,7 @@ fn generated_kernel_code_is_built_only_when_its_pipeline_is_missing() {
 fn main(@builtin(global_invocation_id) id: vec3<u32>) {
     if (id.x < p.x) { y[id.x] = {{BODY}}; }
 }";
-    let gpu = Gpu::new(&AdapterChoice::default()).unwrap();
+    let gpu = common::open_gpu(&DeviceConfig::default()).unwrap();
     let x = Tensor::from_f32(&gpu, &[5], &[1.0, -2.0, 3.0, 0.5, 4.0]).unwrap();
     let builds = Cell::new(0);
     let run = |key: &str, factor: f32| {
@@ -287,7 +287,7 @@ fn texel_tensor_copies_match_host_copies() {
 fn profiling_times_each_dispatch_under_its_kernel_and_grid() {
     use navagent_gpu::gpu::kernels::elementwise::add;
     // A device of its own: profiling is device-wide and would time the other tests' dispatches.
-    let gpu = Gpu::new(&AdapterChoice::default()).unwrap();
+    let gpu = common::open_gpu(&DeviceConfig::default()).unwrap();
     if !gpu.features.contains(wgpu::Features::TIMESTAMP_QUERY) {
         let err = gpu.set_profiling(true).unwrap_err().to_string();
         assert!(err.contains("TIMESTAMP_QUERY"), "{err}");

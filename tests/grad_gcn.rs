@@ -351,7 +351,7 @@ fn batched(c: &Case, last: usize) -> Vec<usize> {
 /// Dense and block-diagonal CSR runs of `layer` on `gpu`, each gradient against `want`.
 #[allow(clippy::too_many_arguments)]
 fn check_graph(
-    variant: Variant,
+    variant: Setup,
     layer: Layer,
     a: &[f32],
     c: &Case,

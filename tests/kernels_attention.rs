@@ -85,7 +85,7 @@ struct Case {
     causal: bool,
 }
 
-fn run_case(variant: Variant, c: &Case, seed: u64) {
+fn run_case(variant: Setup, c: &Case, seed: u64) {
     let gpu = gpu_with(variant);
     let s = &c.shape;
     let q_shape = [s.batch, s.q_len, s.n_heads, s.head_dim];
@@ -193,7 +193,7 @@ fn shape(
     }
 }
 
-fn sweep(variant: Variant) {
+fn sweep(variant: Setup) {
     let mut seed = 7000;
     // Self-attention over the whole cache, no seq tensor: head_dim and key lengths vary.
     for &(q_len, heads, kv_heads, d) in &[
@@ -248,12 +248,17 @@ fn sweep(variant: Variant) {
 
 #[test]
 fn attention_register_variant_matches_f64_reference() {
-    sweep(Variant::Register);
+    sweep(Setup::Register);
 }
 
 #[test]
 fn attention_workgroup_variant_matches_f64_reference() {
-    sweep(Variant::Workgroup);
+    sweep(Setup::Workgroup);
+}
+
+#[test]
+fn attention_register_variant_without_texel_copies_matches_f64_reference() {
+    sweep(Setup::RegisterNoTexels);
 }
 
 /// Eight sequences of different lengths decode one token each in one dispatch.
@@ -338,7 +343,8 @@ fn kv_cache_appended_over_steps_equals_full_attention() {
             // Every step here has at most 10 query rows: on the register variant they take the
             // few-rows passes, which also write a texel copy of the output where the device
             // keeps texel activations.
-            let want_texels = variant == Variant::Register && gpu.registry.texel_activations();
+            let want_texels =
+                variant.variant() == Variant::Register && gpu.registry.texel_activations();
             assert_eq!(
                 out.texels().is_some(),
                 want_texels,

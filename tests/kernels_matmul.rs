@@ -38,7 +38,7 @@ struct Case {
     act: Activation,
 }
 
-fn run_case(variant: Variant, c: &Case, seed: u64) {
+fn run_case(variant: Setup, c: &Case, seed: u64) {
     let gpu = gpu_with(variant);
     let nb = if c.batched_b { c.batch } else { 1 };
     let a = random(seed, c.batch * c.m * c.k);
@@ -113,7 +113,7 @@ fn run_case(variant: Variant, c: &Case, seed: u64) {
     assert_close(&label, &got, &want, tol);
 }
 
-fn sweep(variant: Variant) {
+fn sweep(variant: Setup) {
     let mut seed = 100;
     for &(batch, m, k, n) in SHAPES {
         for transpose_b in [false, true] {
@@ -138,12 +138,17 @@ fn sweep(variant: Variant) {
 
 #[test]
 fn matmul_register_variant_matches_f64_reference() {
-    sweep(Variant::Register);
+    sweep(Setup::Register);
 }
 
 #[test]
 fn matmul_workgroup_variant_matches_f64_reference() {
-    sweep(Variant::Workgroup);
+    sweep(Setup::Workgroup);
+}
+
+#[test]
+fn matmul_register_variant_without_texel_copies_matches_f64_reference() {
+    sweep(Setup::RegisterNoTexels);
 }
 
 #[test]

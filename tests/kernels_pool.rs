@@ -53,7 +53,7 @@ enum MaskKind {
     F32Weights,
 }
 
-fn run(variant: Variant, (batch, rows, d): (usize, usize, usize), kind: MaskKind, seed: u64) {
+fn run(variant: Setup, (batch, rows, d): (usize, usize, usize), kind: MaskKind, seed: u64) {
     let gpu = gpu_with(variant);
     let x = random(seed, batch * rows * d);
     let r = random(seed + 1, batch * rows);

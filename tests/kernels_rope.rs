@@ -104,7 +104,8 @@ const CASES: &[Case] = &[
     },
 ];
 
-fn run(variant: Variant, c: &Case, layout: RopeLayout, pos: &[u32], seed: u64) {
+fn run(variant: impl Into<Setup>, c: &Case, layout: RopeLayout, pos: &[u32], seed: u64) {
+    let variant: Setup = variant.into();
     let gpu = gpu_with(variant);
     let x = random(seed, c.tokens * c.heads * c.head_dim);
     let theta = 10000.0;

@@ -1,9 +1,11 @@
 //! A PEFT adapter folder whose config cannot adapt anything is refused naming the file and the
 //! key, with and without --merge-lora (issue 18, item 5: `r: 0` divided by zero in alpha / r,
 //! and merged it printed nothing and exited 0).
+mod common;
+
 use std::path::{Path, PathBuf};
 
-use navagent_gpu::gpu::{AdapterChoice, Gpu};
+use navagent_gpu::gpu::DeviceConfig;
 use navagent_gpu::model::llama::{Llama, LoadOptions};
 
 fn tiny() -> PathBuf {
@@ -57,7 +59,7 @@ fn adapter_folder(tag: &str, r: usize, modules: serde_json::Value) -> PathBuf {
 }
 
 fn load_error(dir: &Path, merge_lora: bool) -> String {
-    let gpu = Gpu::new(&AdapterChoice::default()).unwrap();
+    let gpu = common::open_gpu(&DeviceConfig::default()).unwrap();
     let opts = LoadOptions {
         adapters: vec![("nav".into(), dir.to_path_buf())],
         merge_lora,

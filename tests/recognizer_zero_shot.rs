@@ -7,7 +7,7 @@ mod common;
 use std::sync::Arc;
 
 use common::fetched;
-use navagent_gpu::gpu::{AdapterChoice, Gpu};
+use navagent_gpu::gpu::{DeviceConfig, Gpu};
 use navagent_gpu::model::bert::{BertEncoder, BertError};
 use navagent_gpu::model::efficientnet::{class_names, EfficientNetLite0};
 use navagent_gpu::model::error::ModelError;
@@ -30,7 +30,7 @@ fn models() -> Models {
         "fetch_efficientnet.sh",
     );
     let minilm = fetched("weights/cache/minilm", "fetch_minilm.sh");
-    let gpu = Gpu::new(&AdapterChoice::default()).unwrap_or_else(|e| panic!("{e}"));
+    let gpu = common::open_gpu(&DeviceConfig::default()).unwrap_or_else(|e| panic!("{e}"));
     let image = EfficientNetLite0::load(&gpu, &pth).unwrap_or_else(|e| panic!("{e}"));
     let text = BertEncoder::load(gpu.clone(), &minilm).unwrap_or_else(|e| panic!("{e}"));
     let scorer = ZeroShotScorer::new(&text, Calibration::DEFAULT).unwrap_or_else(|e| panic!("{e}"));

@@ -7,8 +7,8 @@ mod common;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-use common::{assert_close, fixture_cases, gpu_with, json_f32, json_f64, json_usize};
-use navagent_gpu::gpu::{Tensor, Variant};
+use common::{assert_close, fixture_cases, gpu_with, json_f32, json_f64, json_usize, Setup};
+use navagent_gpu::gpu::Tensor;
 use navagent_gpu::model::llama::training::{LoraPair, LoraSet, LossTargets, Projection};
 use navagent_gpu::model::llama::{Llama, LoadOptions};
 
@@ -17,7 +17,7 @@ use navagent_gpu::model::llama::{Llama, LoadOptions};
 const TOL_GRAD: f64 = 2e-4;
 const TOL_LOSS: f64 = 1e-5;
 
-fn load(variant: Variant) -> Llama {
+fn load(variant: impl Into<Setup>) -> Llama {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny_llama");
     Llama::load(gpu_with(variant), &dir, &LoadOptions::default()).unwrap()
 }

@@ -267,7 +267,7 @@ pub fn load_bench_smollm2() -> (std::sync::Arc<Gpu>, crate::model::llama::Llama)
             path.display()
         );
     }
-    let gpu = Gpu::new(&crate::gpu::AdapterChoice::from_env()).unwrap_or_else(|e| panic!("{e}"));
+    let gpu = Gpu::new(&crate::gpu::DeviceConfig::default()).unwrap_or_else(|e| panic!("{e}"));
     let llm = crate::model::llama::Llama::load(gpu.clone(), &path, &Default::default())
         .unwrap_or_else(|e| panic!("{e}"));
     (gpu, llm)

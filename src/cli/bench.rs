@@ -39,7 +39,7 @@ pub struct BenchArgs {
 }
 
 pub fn bench(args: &BenchArgs) -> anyhow::Result<()> {
-    let gpu = Gpu::new(&args.adapter.choice())?;
+    let gpu = Gpu::new(&args.adapter.config())?;
     if !args.json {
         println!(
             "adapter: {} ({:?}), kernel profile {:?}",

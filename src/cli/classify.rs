@@ -35,7 +35,7 @@ pub fn classify(args: &ClassifyArgs) -> anyhow::Result<()> {
         .iter()
         .map(|p| load_image(p))
         .collect::<Result<Vec<_>, _>>()?;
-    let gpu = Gpu::new(&args.adapter.choice())?;
+    let gpu = Gpu::new(&args.adapter.config())?;
     let model = EfficientNetLite0::load(&gpu, &args.model)
         .with_context(|| format!("loading EfficientNet-Lite0 from {}", args.model.display()))?;
     let names = class_names();

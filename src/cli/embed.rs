@@ -23,7 +23,7 @@ pub struct EmbedArgs {
 }
 
 pub fn embed(args: &EmbedArgs) -> anyhow::Result<()> {
-    let gpu = Gpu::new(&args.adapter.choice())?;
+    let gpu = Gpu::new(&args.adapter.config())?;
     let encoder = BertEncoder::load(gpu, &args.model)
         .with_context(|| format!("loading the text encoder from {}", args.model.display()))?;
     let texts: Vec<&str> = args.texts.iter().map(String::as_str).collect();

@@ -68,7 +68,7 @@ fn parse_top_p(s: &str) -> Result<f32, String> {
 }
 
 pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
-    let gpu = Gpu::new(&args.adapter.choice())?;
+    let gpu = Gpu::new(&args.adapter.config())?;
     if args.profile {
         gpu.set_profiling(true)?;
     }

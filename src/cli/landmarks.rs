@@ -101,7 +101,7 @@ pub fn landmarks(args: &LandmarksArgs) -> anyhow::Result<()> {
         Some(p) => p.clone(),
         None => super::navagent::default_model()?,
     };
-    let gpu = Gpu::new(&args.adapter.choice())?;
+    let gpu = Gpu::new(&args.adapter.config())?;
     let llm = Llama::load(gpu, &model, &LoadOptions::default())
         .with_context(|| format!("loading {}", model.display()))?;
     let config = ExtractorConfig {

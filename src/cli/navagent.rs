@@ -192,7 +192,7 @@ pub fn decision_lora(args: &NavAgentArgs) -> Option<PathBuf> {
 
 impl Models {
     pub fn load(args: &NavAgentArgs) -> anyhow::Result<Models> {
-        let gpu = Gpu::new(&args.adapter.choice())?;
+        let gpu = Gpu::new(&args.adapter.config())?;
         let model = match &args.model {
             Some(p) => p.clone(),
             None => default_model()?,

@@ -80,7 +80,7 @@ pub fn recognize(args: &RecognizeArgs) -> anyhow::Result<()> {
             image_regions(&img).map_err(|m| anyhow::anyhow!("{}: {m}", args.image.display()))?;
         Input::Photo(regions)
     };
-    let gpu = Gpu::new(&args.adapter.choice())?;
+    let gpu = Gpu::new(&args.adapter.config())?;
     let image = EfficientNetLite0::load(&gpu, &args.efficientnet)
         .with_context(|| format!("loading {}", args.efficientnet.display()))?;
     let text = BertEncoder::load(gpu.clone(), &args.minilm)

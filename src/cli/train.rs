@@ -264,7 +264,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         Some(p) => p.clone(),
         None => super::navagent::default_model()?,
     };
-    let gpu = Gpu::new(&args.adapter.choice())?;
+    let gpu = Gpu::new(&args.adapter.config())?;
     let llm = Llama::load(gpu, &model_path, &LoadOptions::default())
         .with_context(|| format!("loading {}", model_path.display()))?;
     let opts = options(args, llm.config.n_layers)?;

@@ -15,7 +15,7 @@
 //! microseconds to receive (`perf sched latency` over a loop of GEMVs: lavapipe's threads
 //! waited 59 µs on average per wake-up with a pure spin and 38 µs yielding every 16 spins, and
 //! their share of the two cores rose from 68 to 88 %); a decode step wakes them ~360 times. Off for GPUs; off where the process has a CPU quota (a cgroup `cpu.max`), where
-//! spinning would spend the quota; `NAVAGENT_KEEP_CORES_AWAKE=0` turns it off, `=1` on.
+//! spinning would spend the quota; `DeviceConfig::keep_cores_awake` (`NAVAGENT_KEEP_CORES_AWAKE=0`/`1`, `--keep-cores-awake`) turns it off or on.
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Condvar, Mutex, OnceLock};
 use std::time::{Duration, Instant};
@@ -29,13 +29,10 @@ const SPINS_BETWEEN_YIELDS: usize = 16;
 /// Name prefix of the spinning threads (benchmarks leave them out of CPU-time figures).
 pub const THREAD_PREFIX: &str = "core-keeper";
 
-/// Whether keeping cores awake is wanted for a CPU adapter in this process.
-pub fn wanted() -> bool {
-    match std::env::var("NAVAGENT_KEEP_CORES_AWAKE").as_deref() {
-        Ok("0") => false,
-        Ok("1") => true,
-        _ => cfg!(target_os = "linux") && !has_cpu_quota(),
-    }
+/// Whether keeping a CPU adapter's cores awake is wanted unless the device's configuration
+/// says otherwise (`DeviceConfig::keep_cores_awake`).
+pub fn wanted_by_default() -> bool {
+    cfg!(target_os = "linux") && !has_cpu_quota()
 }
 
 /// A cgroup v2 CPU quota ("200000 100000"), as opposed to "max": spinning would count against it.

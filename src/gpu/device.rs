@@ -2,56 +2,12 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
+use super::config::{AdapterChoice, DeviceConfig};
 use super::core_keeper::{self, CoreKeeper};
 use super::error::{GpuError, GpuResult};
+use super::kernel_times::KernelProfile;
 use super::pipelines::PipelineCache;
-use super::profiler::KernelProfile;
-use super::registry::{AdapterProfile, KernelRegistry};
-
-/// How the caller wants the adapter chosen. Empty fields fall back to `WGPU_BACKEND` /
-/// `WGPU_ADAPTER_NAME`, then to "prefer a discrete GPU, accept anything, software included".
-#[derive(Clone, Debug, Default)]
-pub struct AdapterChoice {
-    /// Comma list understood by wgpu: vulkan, metal, dx12, gl.
-    pub backend: Option<String>,
-    /// Case-insensitive substring of the adapter name, e.g. "llvmpipe" or "H100".
-    pub adapter_name: Option<String>,
-}
-
-impl AdapterChoice {
-    pub fn from_env() -> Self {
-        Self {
-            backend: std::env::var("WGPU_BACKEND").ok().filter(|s| !s.is_empty()),
-            adapter_name: std::env::var("WGPU_ADAPTER_NAME")
-                .ok()
-                .filter(|s| !s.is_empty()),
-        }
-    }
-
-    /// Flags win over the environment.
-    pub fn or_env(self) -> Self {
-        let env = Self::from_env();
-        Self {
-            backend: self.backend.or(env.backend),
-            adapter_name: self.adapter_name.or(env.adapter_name),
-        }
-    }
-
-    /// Backends to try, in order: what was asked for, else the primary ones (Vulkan, Metal,
-    /// DX12) and only then GL, whose EGL probing is slow and noisy on headless machines.
-    fn backend_tiers(&self) -> Vec<wgpu::Backends> {
-        match &self.backend {
-            Some(list) => vec![wgpu::Backends::from_comma_list(list)],
-            None => vec![wgpu::Backends::PRIMARY, wgpu::Backends::GL],
-        }
-    }
-
-    fn backends(&self) -> wgpu::Backends {
-        self.backend_tiers()
-            .into_iter()
-            .fold(wgpu::Backends::empty(), |a, b| a | b)
-    }
-}
+use super::registry::{AdapterProfile, KernelPaths, KernelRegistry};
 
 /// Turns off Mesa's Vulkan device-select layer on a machine without a display, unless the
 /// user asked for it (`MESA_VK_DEVICE_SELECT`, `NODEVICE_SELECT`). The layer only reorders
@@ -71,6 +27,26 @@ pub fn quiet_headless_vulkan_layers() {
     if !user_choice && !display_reachable {
         // The layer's manifest names this variable as its off switch.
         std::env::set_var("NODEVICE_SELECT", "1");
+    }
+}
+
+/// The kernel paths `config` asks for, within what the adapter can do.
+fn kernel_paths(
+    config: &DeviceConfig,
+    profile: AdapterProfile,
+    limits: &wgpu::Limits,
+    min_subgroup: u32,
+) -> KernelPaths {
+    let cpu = profile == AdapterProfile::Cpu;
+    // The fused QKV projection with texel caches and texel activations binds 6 storage
+    // textures, few-rows attention 5; WebGPU's default limit is 4.
+    let texel_textures_fit =
+        limits.max_storage_textures_per_shader_stage >= TEXEL_ACTIVATION_TEXTURES;
+    KernelPaths {
+        variant: config.variant,
+        subgroup_loads: min_subgroup >= 8 && config.subgroup_loads.resolve(true),
+        texture_weights: config.texture_weights.resolve(cpu),
+        texel_activations: texel_textures_fit && config.texel_activations.resolve(cpu),
     }
 }
 
@@ -152,9 +128,11 @@ impl std::fmt::Debug for Gpu {
 
 impl Gpu {
     /// Choose an adapter (flags, then environment, then preference order) and open a device
-    /// with the adapter's own limits and the optional features it has.
-    pub fn new(choice: &AdapterChoice) -> GpuResult<Arc<Gpu>> {
-        let choice = choice.clone().or_env();
+    /// with the adapter's own limits and the optional features it has. `config`'s fields left
+    /// at their defaults take the environment's values (read here, once).
+    pub fn new(config: &DeviceConfig) -> GpuResult<Arc<Gpu>> {
+        let config = config.clone().or_env()?;
+        let choice = &config.adapter;
         let mut adapters = Vec::new();
         for tier in choice.backend_tiers() {
             let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
@@ -188,10 +166,10 @@ impl Gpu {
         // Stable sort: ties keep wgpu's enumeration order.
         adapters.sort_by_key(|a| type_rank(a.get_info().device_type));
         let adapter = adapters.remove(0);
-        Self::open(adapter)
+        Self::open(adapter, &config)
     }
 
-    fn open(adapter: wgpu::Adapter) -> GpuResult<Arc<Gpu>> {
+    fn open(adapter: wgpu::Adapter, config: &DeviceConfig) -> GpuResult<Arc<Gpu>> {
         let info = adapter.get_info();
         let limits = adapter.limits();
         let features = adapter.features() & WANTED_FEATURES;
@@ -211,29 +189,46 @@ impl Gpu {
                 }
             })?;
         let profile = AdapterProfile::of(&info);
-        let registry = KernelRegistry::for_profile(profile, subgroup_min(&features, &info));
-        // The fused QKV projection with texel caches and texel activations binds 6 storage
-        // textures, few-rows attention 5; WebGPU's default limit is 4.
-        if limits.max_storage_textures_per_shader_stage < TEXEL_ACTIVATION_TEXTURES {
-            registry.set_texel_activations(false);
-        }
+        let paths = kernel_paths(config, profile, &limits, subgroup_min(&features, &info));
         let gpu = Arc::new(Gpu {
             device,
             queue,
-            registry,
+            registry: KernelRegistry::new(profile, paths),
             info,
             limits,
             features,
             pipelines: PipelineCache::default(),
             kernel_profile: KernelProfile::default(),
             poison_new_tensors: AtomicBool::new(false),
-            keeper: (profile == AdapterProfile::Cpu && core_keeper::wanted())
-                .then(core_keeper::global),
+            keeper: (profile == AdapterProfile::Cpu
+                && config
+                    .keep_cores_awake
+                    .resolve(core_keeper::wanted_by_default()))
+            .then(core_keeper::global),
         });
-        if std::env::var("NAVAGENT_PROFILE").is_ok_and(|v| v == "1") {
-            gpu.set_profiling(true)?;
-        }
+        gpu.set_profiling(config.profiling)?;
         Ok(gpu)
+    }
+
+    /// Time every dispatch from now on (see gpu::profiler), or stop. An adapter without
+    /// timestamp queries gets an error.
+    pub fn set_profiling(&self, on: bool) -> GpuResult<()> {
+        if on && !self.features.contains(wgpu::Features::TIMESTAMP_QUERY) {
+            return Err(GpuError::Validation {
+                what: "kernel profile".into(),
+                message: format!(
+                    "adapter {} has no timestamp queries (TIMESTAMP_QUERY), so dispatches \
+                     cannot be timed; profile on another adapter",
+                    self.info.name
+                ),
+            });
+        }
+        self.kernel_profile.set(on);
+        Ok(())
+    }
+
+    pub fn is_profiling(&self) -> bool {
+        self.kernel_profile.is_on()
     }
 
     /// Tests turn this on so every freshly allocated tensor starts as NaN: an element a kernel

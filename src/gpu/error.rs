@@ -10,6 +10,9 @@ pub enum GpuError {
     )]
     NoAdapter { detail: String },
 
+    #[error("device configuration: {message}")]
+    Config { message: String },
+
     #[error("the adapter {adapter:?} refused a device: {source}")]
     DeviceRequest {
         adapter: String,

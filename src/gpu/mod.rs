@@ -1,7 +1,9 @@
 //! The only layer that talks to wgpu: device, tensors, pipelines, kernel launchers.
+pub mod config;
 pub mod core_keeper;
 pub mod device;
 pub mod error;
+pub mod kernel_times;
 pub mod kernels;
 pub mod pipelines;
 pub mod profiler;
@@ -11,11 +13,13 @@ pub mod tensor;
 pub mod texel_tensor;
 pub mod weight_texture;
 
-pub use device::{list_adapters, quiet_headless_vulkan_layers, AdapterChoice, AdapterSummary, Gpu};
+pub use config::{AdapterChoice, DeviceConfig, Switch};
+pub use device::{list_adapters, quiet_headless_vulkan_layers, AdapterSummary, Gpu};
 pub use error::{GpuError, GpuResult};
+pub use kernel_times::KernelTime;
 pub use pipelines::{Access, Defines, KernelSpec};
-pub use profiler::{format_kernel_times, KernelTime};
+pub use profiler::format_kernel_times;
 pub use recorder::{grid_1d, Binding, Recorder};
-pub use registry::{AdapterProfile, KernelRegistry, Variant};
+pub use registry::{AdapterProfile, KernelPaths, KernelRegistry, Variant};
 pub use tensor::{DType, Tensor};
 pub use texel_tensor::TexelTensor;

@@ -9,67 +9,13 @@
 //! `set_profiling` refuses with an error that says so. lavapipe compiles a pipeline's machine
 //! code at its first dispatch, inside that dispatch's time: reset the totals after a warm-up
 //! (`kernel_times(true)`), as the llm bench does.
-use std::collections::HashMap;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Mutex;
-
 use super::device::Gpu;
-use super::error::{GpuError, GpuResult};
+use super::error::GpuResult;
+use super::kernel_times::KernelTime;
 use super::tensor::read_buffer_words;
 
 /// A query set holds at most this many timestamps (wgpu's QUERY_SET_MAX_QUERIES).
 const QUERIES_PER_SET: u32 = wgpu::QUERY_SET_MAX_QUERIES;
-
-/// Device time of one kernel (entry point and grid) summed over its dispatches.
-#[derive(Clone, Debug, PartialEq)]
-pub struct KernelTime {
-    /// `family/entry [x, y, z]`: the same kernel on another grid (another shape) is its own row.
-    pub kernel: String,
-    pub dispatches: u64,
-    pub seconds: f64,
-}
-
-/// The device's running totals, and whether dispatches are being timed.
-#[derive(Default)]
-pub(crate) struct KernelProfile {
-    on: AtomicBool,
-    totals: Mutex<HashMap<String, (u64, f64)>>,
-}
-
-impl KernelProfile {
-    pub(crate) fn is_on(&self) -> bool {
-        self.on.load(Ordering::Relaxed)
-    }
-
-    pub(crate) fn set(&self, on: bool) {
-        self.on.store(on, Ordering::Relaxed);
-    }
-
-    fn add(&self, kernel: &str, seconds: f64) {
-        let mut totals = self.totals.lock().expect("kernel profile lock");
-        let entry = totals.entry(kernel.to_string()).or_insert((0, 0.0));
-        entry.0 += 1;
-        entry.1 += seconds;
-    }
-
-    /// The totals so far, most time first; `reset` clears them.
-    pub(crate) fn snapshot(&self, reset: bool) -> Vec<KernelTime> {
-        let mut totals = self.totals.lock().expect("kernel profile lock");
-        let mut rows: Vec<KernelTime> = totals
-            .iter()
-            .map(|(kernel, &(dispatches, seconds))| KernelTime {
-                kernel: kernel.clone(),
-                dispatches,
-                seconds,
-            })
-            .collect();
-        if reset {
-            totals.clear();
-        }
-        rows.sort_by(|a, b| b.seconds.total_cmp(&a.seconds));
-        rows
-    }
-}
 
 /// The timestamps of one recorder's dispatches: two per dispatch, in query sets of
 /// QUERIES_PER_SET.
@@ -149,27 +95,6 @@ impl DispatchTimer {
 }
 
 impl Gpu {
-    /// Time every dispatch from now on (see gpu::profiler), or stop. An adapter without
-    /// timestamp queries gets an error.
-    pub fn set_profiling(&self, on: bool) -> GpuResult<()> {
-        if on && !self.features.contains(wgpu::Features::TIMESTAMP_QUERY) {
-            return Err(GpuError::Validation {
-                what: "kernel profile".into(),
-                message: format!(
-                    "adapter {} has no timestamp queries (TIMESTAMP_QUERY), so dispatches \
-                     cannot be timed; profile on another adapter",
-                    self.info.name
-                ),
-            });
-        }
-        self.kernel_profile.set(on);
-        Ok(())
-    }
-
-    pub fn is_profiling(&self) -> bool {
-        self.kernel_profile.is_on()
-    }
-
     /// Device time per kernel since the last reset, most time first; `reset` starts afresh.
     pub fn kernel_times(&self, reset: bool) -> Vec<KernelTime> {
         self.kernel_profile.snapshot(reset)

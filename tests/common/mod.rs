@@ -7,46 +7,104 @@ pub mod training;
 
 use std::sync::{Arc, OnceLock};
 
-use navagent_gpu::gpu::{AdapterChoice, Gpu, Variant};
+use navagent_gpu::gpu::{DeviceConfig, Gpu, Switch, Variant};
 use navagent_gpu::rng::SplitMix64;
 
-fn open(variant: Variant) -> Arc<Gpu> {
-    let gpu = Gpu::new(&AdapterChoice::default()).unwrap_or_else(|e| panic!("{e}"));
-    gpu.registry.force_all(Some(variant));
+/// A device configuration a real adapter can get; kernel tests loop over all of them.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Setup {
+    /// A CPU adapter such as lavapipe: register kernels, subgroup-shared loads where there are
+    /// subgroups, texture copies of weights, texel copies of activations.
+    Register,
+    /// A CPU adapter whose shaders bind fewer than 6 storage textures: the same without texel
+    /// copies of activations.
+    RegisterNoTexels,
+    /// A GPU: workgroup kernels reading buffers, no subgroup-shared loads (so the plain
+    /// buffer paths are checked too).
+    Workgroup,
+}
+
+impl Setup {
+    pub fn variant(self) -> Variant {
+        match self {
+            Setup::Register | Setup::RegisterNoTexels => Variant::Register,
+            Setup::Workgroup => Variant::Workgroup,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Setup::Register => "register",
+            Setup::RegisterNoTexels => "register-no-texels",
+            Setup::Workgroup => "workgroup",
+        }
+    }
+
+    pub fn config(self) -> DeviceConfig {
+        let on_off = |on: bool| if on { Switch::On } else { Switch::Off };
+        let register = self.variant() == Variant::Register;
+        DeviceConfig {
+            variant: Some(self.variant()),
+            subgroup_loads: on_off(register),
+            texture_weights: on_off(register),
+            texel_activations: on_off(self == Setup::Register),
+            ..DeviceConfig::default()
+        }
+    }
+}
+
+impl From<Variant> for Setup {
+    fn from(v: Variant) -> Setup {
+        match v {
+            Variant::Register => Setup::Register,
+            Variant::Workgroup => Setup::Workgroup,
+        }
+    }
+}
+
+/// Every device a test opens comes through here: the first caller turns off the Vulkan layer
+/// that prints XDG_RUNTIME_DIR errors on a headless machine (it sets an environment variable,
+/// so it must happen before any thread is inside the Vulkan loader; `Once` makes the others
+/// wait for it).
+pub fn quiet_vulkan() {
+    static QUIET: std::sync::Once = std::sync::Once::new();
+    QUIET.call_once(navagent_gpu::gpu::quiet_headless_vulkan_layers);
+}
+
+/// A device of its own with `config` (after `quiet_vulkan`), for tests that need one no other
+/// test shares.
+pub fn open_gpu(config: &DeviceConfig) -> navagent_gpu::gpu::GpuResult<Arc<Gpu>> {
+    quiet_vulkan();
+    Gpu::new(config)
+}
+
+fn open(setup: Setup) -> Arc<Gpu> {
+    let gpu = open_gpu(&setup.config()).unwrap_or_else(|e| panic!("{e}"));
     gpu.set_poison_new_tensors(true);
-    // Subgroup-shared loads (where the adapter has them), texture copies of weights and texel
-    // copies of activations on the register device only, so a test that loops over VARIANTS checks kernels with and
-    // without them.
-    let shared = gpu
-        .registry
-        .set_subgroup_loads(variant == Variant::Register);
-    gpu.registry
-        .set_texture_weights(variant == Variant::Register);
-    gpu.registry
-        .set_texel_activations(variant == Variant::Register);
+    let paths = gpu.registry.paths();
     eprintln!(
-        "testing on {} ({:?}), variant {}, subgroup loads {shared}, texture weights and texel \
-         activations {}",
+        "testing on {} ({:?}), setup {}: {paths:?}",
         gpu.info.name,
         gpu.info.backend,
-        variant.name(),
-        variant == Variant::Register
+        setup.name(),
     );
     gpu
 }
 
-/// A device whose launchers all record `variant`, whatever the adapter prefers, so both
-/// variants are checked on lavapipe here and on a real GPU where there is one.
-pub fn gpu_with(variant: Variant) -> Arc<Gpu> {
-    static REGISTER: OnceLock<Arc<Gpu>> = OnceLock::new();
-    static WORKGROUP: OnceLock<Arc<Gpu>> = OnceLock::new();
-    match variant {
-        Variant::Register => REGISTER.get_or_init(|| open(variant)).clone(),
-        Variant::Workgroup => WORKGROUP.get_or_init(|| open(variant)).clone(),
-    }
+/// A device of `setup` (a `Variant` means its full setup), whatever the adapter prefers, so
+/// every configuration is checked on lavapipe here and on a real GPU where there is one.
+pub fn gpu_with(setup: impl Into<Setup>) -> Arc<Gpu> {
+    static DEVICES: [OnceLock<Arc<Gpu>>; 3] = [OnceLock::new(), OnceLock::new(), OnceLock::new()];
+    let setup = setup.into();
+    let slot = match setup {
+        Setup::Register => 0,
+        Setup::RegisterNoTexels => 1,
+        Setup::Workgroup => 2,
+    };
+    DEVICES[slot].get_or_init(|| open(setup)).clone()
 }
 
-pub const VARIANTS: [Variant; 2] = [Variant::Register, Variant::Workgroup];
+pub const VARIANTS: [Setup; 3] = [Setup::Register, Setup::RegisterNoTexels, Setup::Workgroup];
 
 /// Seeded inputs in [-1, 1): a fresh stream per (test, case) so cases don't share data.
 pub fn random(seed: u64, n: usize) -> Vec<f32> {
