@@ -38,7 +38,19 @@ fn options_text(t: &Trainer) -> String {
     format!("{:?}", t.opts)
 }
 
-pub(super) fn save(t: &Trainer, dir: &Path) -> ModelResult<()> {
+impl Trainer<'_> {
+    /// Write everything the next step depends on to `dir` (replaced whole, via a rename).
+    pub fn save_checkpoint(&self, dir: &Path) -> ModelResult<()> {
+        save(self, dir)
+    }
+
+    /// Continue from a checkpoint written by a run with the same options.
+    pub fn resume(&mut self, dir: &Path) -> ModelResult<()> {
+        load(self, dir)
+    }
+}
+
+fn save(t: &Trainer, dir: &Path) -> ModelResult<()> {
     let gpu = &t.llm().gpu;
     let tmp = dir.with_extension("partial");
     if tmp.exists() {
@@ -63,7 +75,7 @@ pub(super) fn save(t: &Trainer, dir: &Path) -> ModelResult<()> {
     std::fs::rename(&tmp, dir).map_err(io_err(dir))
 }
 
-pub(super) fn load(t: &mut Trainer, dir: &Path) -> ModelResult<()> {
+fn load(t: &mut Trainer, dir: &Path) -> ModelResult<()> {
     let state_path = dir.join(STATE);
     let text = std::fs::read_to_string(&state_path).map_err(io_err(&state_path))?;
     let bad = |message: String| ModelError::Format {

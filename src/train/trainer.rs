@@ -16,7 +16,6 @@ use crate::model::llama::Llama;
 use crate::rng::SplitMix64;
 
 use super::adapter::{init_lora, zeros_like, AdapterSpec};
-use super::checkpoint;
 use super::map_training::{MapOptions, MapTraining, StepMap};
 use super::weighting::ActionWeighting;
 
@@ -394,16 +393,6 @@ impl<'m> Trainer<'m> {
             grad_norm,
             tokens,
         })
-    }
-
-    /// Write everything the next step depends on to `dir` (replaced whole, via a rename).
-    pub fn save_checkpoint(&self, dir: &Path) -> ModelResult<()> {
-        checkpoint::save(self, dir)
-    }
-
-    /// Continue from a checkpoint written by a run with the same options.
-    pub fn resume(&mut self, dir: &Path) -> ModelResult<()> {
-        checkpoint::load(self, dir)
     }
 }
 

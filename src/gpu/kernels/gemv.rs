@@ -1,5 +1,5 @@
 //! Launcher for shaders/gemv.wgsl: y = act(x · B + bias) for a single row x (decode steps).
-use super::matmul::{b_defines, check_operands, MatmulOptions, MatmulParams};
+use super::matmul_operands::{b_defines, check_operands, MatmulOptions, MatmulParams};
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
 use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor, Variant};

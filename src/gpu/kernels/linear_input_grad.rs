@@ -8,7 +8,7 @@
 //! 3-5.5x (Q4_1, Q4_0, Q8_0) and 9-17x (f16, f32) faster: 0.75-1.7x qmatmul's time on the
 //! same weights (2026-12-17, `NAVAGENT_BENCH_PAIRS_ONLY=linear_input_grad navagent-gpu
 //! bench train`, alternating with the previous build).
-use super::matmul_backward::{
+use super::matmul_backward_split::{
     check_accumulate, defines, run_split, split_reduction, ProductParams, KERNEL, SOURCE,
     TARGET_WORKGROUPS, VARIANT_FAMILY,
 };

@@ -21,12 +21,15 @@ pub mod lora;
 pub mod map_decoder;
 pub mod matmul;
 pub mod matmul_backward;
+mod matmul_backward_split;
+mod matmul_operands;
 pub mod norm;
 pub mod optimizer;
 pub mod panorama;
 pub mod pool;
 pub mod qkv_rope;
 pub mod qmatmul;
+mod qmatmul_wgsl;
 pub mod rope;
 pub mod softmax;
 #[cfg(test)]

@@ -276,7 +276,7 @@ fn linear_input_grad_variants_validate() {
                     w_texture,
                     dy_texture,
                 };
-                let defines = super::matmul_backward::defines(dtype, kernel.source());
+                let defines = super::matmul_backward_split::defines(dtype, kernel.source());
                 let bindings = kernel.bindings();
                 let spec = spec(
                     "matmul_backward",
@@ -316,10 +316,10 @@ fn given_families() -> Vec<(&'static str, &'static str, Vec<DefineList>)> {
         d.extend([("K", k.to_string()), ("STRIDE", stride.to_string())]);
         conv.push(d);
     }
-    let backward = |dtype| super::matmul_backward::defines(dtype, String::new());
+    let backward = |dtype| super::matmul_backward_split::defines(dtype, String::new());
     vec![
-        family!("matmul.wgsl", by_dtype(super::matmul::b_defines)),
-        family!("gemv.wgsl", by_dtype(super::matmul::b_defines)),
+        family!("matmul.wgsl", by_dtype(super::matmul_operands::b_defines)),
+        family!("gemv.wgsl", by_dtype(super::matmul_operands::b_defines)),
         family!(
             "matmul_backward.wgsl",
             vec![backward(DType::F32), backward(DType::F16)]
