@@ -22,7 +22,7 @@ use crate::model::error::{ModelError, ModelResult};
 use crate::model::llama::{Llama, LlamaCache, LogitRows, SeqInput};
 use crate::model::topo_encoder::{MapInput, TopoEncoder};
 use crate::nav::topology_map::Adjacency;
-use crate::nav::{Action, Agent, Instance, NavError, NavResult, StepRequest};
+use crate::nav::{Action, Agent, DecisionRecord, Instance, NavError, NavResult, StepRequest};
 use choice::{ActionChoices, DecisionRule};
 use step::WordState;
 
@@ -114,6 +114,8 @@ pub struct NavAgent<'m> {
     shared_header: Option<(Vec<u32>, LlamaCache)>,
     /// Every token each episode's cache received, in order (only when recording is on).
     transcripts: Option<HashMap<usize, Vec<u32>>>,
+    /// Each live episode's decisions so far, handed to the scheduler when it ends.
+    decisions: HashMap<usize, Vec<DecisionRecord>>,
     pub times: StageTimes,
 }
 
@@ -159,6 +161,7 @@ impl<'m> NavAgent<'m> {
             placeholder_embedding: Vec::new(),
             shared_header: None,
             transcripts: None,
+            decisions: HashMap::new(),
             times: StageTimes::default(),
         })
     }
@@ -347,7 +350,12 @@ impl Agent for NavAgent<'_> {
         Ok(())
     }
 
+    fn take_decisions(&mut self, episode: usize) -> Vec<DecisionRecord> {
+        self.decisions.remove(&episode).unwrap_or_default()
+    }
+
     fn end_episode(&mut self, episode: usize) {
+        self.decisions.remove(&episode);
         if let Some(slot) = self.slots.remove(&episode) {
             self.free.push(slot.index);
         }

@@ -11,10 +11,13 @@ use std::time::Instant;
 
 use crate::model::error::ModelResult;
 use crate::model::llama::{LogitRows, Prefix, SeqInput};
-use crate::nav::{Action, StepRequest};
+use crate::nav::{Action, DecisionRecord, StepRequest};
 
 use super::choice::{argmax, velma_word, ActionChoices, DecisionRule, Progress};
 use super::{prompt, NavAgent, Observation};
+
+/// How many of the most likely next tokens a decision record keeps.
+pub(super) const RECORDED_CANDIDATES: usize = 5;
 
 /// What one episode's cache holds of its last chosen action word.
 #[derive(Clone, Debug, Default)]
@@ -69,6 +72,10 @@ impl NavAgent<'_> {
         let mut slot_request: Vec<Option<usize>> = vec![None; n_slots];
         let mut chosen: Vec<Vec<u32>> = vec![Vec::new(); batch.len()];
         let mut result: Vec<Option<Action>> = vec![None; batch.len()];
+        // For the decision records: the observation line each episode is shown and the most
+        // likely tokens of its first decision forward.
+        let mut observed: Vec<Vec<String>> = vec![Vec::new(); batch.len()];
+        let mut scored: Vec<Vec<(String, f32)>> = vec![Vec::new(); batch.len()];
         let k = self.map.map_or(0, |m| m.config.prefix_tokens);
         for (i, r) in batch.iter().enumerate() {
             let slot_index = self.slots[&r.episode].index;
@@ -86,6 +93,7 @@ impl NavAgent<'_> {
                 tokens.extend(self.encode("\n")?);
             }
             let line = prompt::current_observation(r, &obs[i].lines);
+            observed[i].extend(line.clone());
             let (before, after) = prompt::step_text(
                 prompt::step_number(r.step, r.dataset),
                 line.as_deref(),
@@ -169,6 +177,14 @@ impl NavAgent<'_> {
                 self.config.adapter.as_deref(),
             )?;
             self.times.llm_forwards += 1;
+            for (i, r) in batch.iter().enumerate() {
+                let asked = options[i].is_some()
+                    || (self.decision == DecisionRule::Velma && result[i].is_none());
+                if asked && scored[i].is_empty() {
+                    let s = self.slots[&r.episode].index;
+                    scored[i] = self.most_likely_tokens(&logits[s], RECORDED_CANDIDATES);
+                }
+            }
             for f in feed.iter_mut() {
                 f.clear();
             }
@@ -214,10 +230,55 @@ impl NavAgent<'_> {
             self.times.llm_later_steps += t1.elapsed();
             self.times.later_decisions += batch.len();
         }
-        Ok(result
+        let actions: Vec<Action> = result
             .into_iter()
             .map(|a| a.expect("every request decided"))
-            .collect())
+            .collect();
+        for (((r, &chosen), observation), candidates) in
+            batch.iter().zip(&actions).zip(observed).zip(scored)
+        {
+            self.decisions
+                .entry(r.episode)
+                .or_default()
+                .push(DecisionRecord {
+                    step: r.step,
+                    observation,
+                    chosen,
+                    candidates,
+                });
+        }
+        Ok(actions)
+    }
+
+    /// The `k` most likely next tokens as text with their probabilities (softmax over the
+    /// whole vocabulary, in f64), most likely first; ties to the lower token id.
+    fn most_likely_tokens(&self, logits: &[f32], k: usize) -> Vec<(String, f32)> {
+        let Some(max) = logits
+            .iter()
+            .copied()
+            .filter(|x| x.is_finite())
+            .reduce(f32::max)
+        else {
+            return Vec::new();
+        };
+        let total: f64 = logits.iter().map(|&x| ((x - max) as f64).exp()).sum();
+        let mut best: Vec<(u32, f32)> = Vec::with_capacity(k + 1);
+        for (id, &x) in logits.iter().enumerate() {
+            if best.len() < k || x > best[best.len() - 1].1 {
+                let at = best.partition_point(|&(_, b)| b >= x);
+                best.insert(at, (id as u32, x));
+                best.truncate(k);
+            }
+        }
+        let tok = self.llm.tokenizer.as_ref().expect("checked in new");
+        best.into_iter()
+            .map(|(id, x)| {
+                let text = tok
+                    .decode(&[id])
+                    .unwrap_or_else(|_| format!("<token {id}>"));
+                (text, (((x - max) as f64).exp() / total) as f32)
+            })
+            .collect()
     }
 
     /// VELMA's rule on one episode's next-token logits: the argmax over the whole vocabulary,

@@ -54,6 +54,22 @@ impl<'a> StepRequest<'a> {
     }
 }
 
+/// One decision as the agent made it, kept for the run report: what it was shown, what it
+/// chose and what else it weighed.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DecisionRecord {
+    /// The agent's step (0 = its first decision in the episode).
+    pub step: usize,
+    /// The observation lines the agent was shown for this step (none on a plain street).
+    pub observation: Vec<String>,
+    /// The action the agent chose, before the environment's validation.
+    pub chosen: Action,
+    /// The agent's most likely options and their probabilities, most likely first (for an
+    /// LLM: next tokens as text, softmax over the whole vocabulary); empty when it chose
+    /// without scoring (e.g. a stop at the context limit).
+    pub candidates: Vec<(String, f32)>,
+}
+
 pub trait Agent {
     fn name(&self) -> &str;
     /// Whether the scheduler should keep a [`TopologyMap`] per episode.
@@ -67,6 +83,11 @@ pub trait Agent {
     /// Pushes exactly one action per request onto `actions` (which arrives empty), in order.
     /// Actions are validated by the environment afterwards, as in the reference.
     fn act(&mut self, batch: &[StepRequest<'_>], actions: &mut Vec<Action>) -> NavResult<()>;
+    /// The decisions the agent recorded for `episode` (handed over once, when it ends); none
+    /// for an agent that keeps no record.
+    fn take_decisions(&mut self, _episode: usize) -> Vec<DecisionRecord> {
+        Vec::new()
+    }
     /// Called when an episode has finished (to free per-episode state such as a KV cache).
     fn end_episode(&mut self, _episode: usize) {}
     /// A few lines for the end of a run (time per stage, memory), if the agent keeps any.

@@ -6,6 +6,8 @@ use std::path::{Path, PathBuf};
 
 use serde_json::json;
 
+use super::action::Action;
+use super::agent::DecisionRecord;
 use super::dataset::Dataset;
 use super::error::{io_err, NavError, NavResult};
 use super::graph::PanoIdx;
@@ -19,16 +21,92 @@ fn panoids(dataset: &Dataset, path: &[PanoIdx]) -> Vec<String> {
         .collect()
 }
 
-/// `{"id", "actions", "path", "stopped", "tc", "spd", "kpa", "ndtw", "sed"}` per line.
+/// `{"id", "actions", "path", "stopped", "tc", "spd", "kpa", "ndtw", "sed"}` per line, plus
+/// `"decisions"` when the agent recorded them (see [`decision_json`]).
 pub fn trajectory_line(dataset: &Dataset, r: &EpisodeResult) -> serde_json::Value {
     let m = &r.metrics;
-    json!({
+    let mut line = json!({
         "id": r.id,
         "actions": r.actions.iter().map(|a| a.as_str()).collect::<Vec<_>>(),
         "path": panoids(dataset, &r.path),
         "stopped": r.stopped,
         "tc": m.tc, "spd": m.spd, "kpa": m.kpa, "ndtw": m.ndtw, "sed": m.sed,
+    });
+    if !r.decisions.is_empty() {
+        line["decisions"] = r.decisions.iter().map(decision_json).collect();
+    }
+    line
+}
+
+/// One recorded decision: `{"step", "observation": [line, ...], "chosen": action,
+/// "top": [[token, probability], ...]}` (probabilities rounded to 4 decimals: the report shows
+/// percentages, and 800 episodes stay a few MB).
+pub fn decision_json(d: &DecisionRecord) -> serde_json::Value {
+    json!({
+        "step": d.step,
+        "observation": d.observation,
+        "chosen": d.chosen.as_str(),
+        "top": d.candidates.iter()
+            .map(|(t, p)| json!([t, (*p as f64 * 1e4).round() / 1e4]))
+            .collect::<Vec<_>>(),
     })
+}
+
+/// The `"decisions"` of a trajectories line, read back; None when the line has none (older
+/// files, agents that keep no record, `eval` inputs) or when they are not in
+/// [`decision_json`]'s shape, which `what` then says.
+pub fn parse_decisions(line: &serde_json::Value) -> Result<Option<Vec<DecisionRecord>>, String> {
+    let Some(list) = line.get("decisions") else {
+        return Ok(None);
+    };
+    let list = list.as_array().ok_or("\"decisions\" is not an array")?;
+    let mut out = Vec::with_capacity(list.len());
+    for (i, d) in list.iter().enumerate() {
+        let bad = |what: &str| format!("decisions[{i}]: {what}");
+        let step = d
+            .get("step")
+            .and_then(|v| v.as_u64())
+            .ok_or_else(|| bad("no \"step\" number"))?;
+        let chosen = d
+            .get("chosen")
+            .and_then(|v| v.as_str())
+            .ok_or_else(|| bad("no \"chosen\" action"))?;
+        let observation = match d.get("observation") {
+            None => Vec::new(),
+            Some(v) => v
+                .as_array()
+                .ok_or_else(|| bad("\"observation\" is not an array"))?
+                .iter()
+                .map(|l| {
+                    l.as_str()
+                        .map(String::from)
+                        .ok_or_else(|| bad("an observation line is not text"))
+                })
+                .collect::<Result<_, _>>()?,
+        };
+        let mut candidates = Vec::new();
+        for c in d
+            .get("top")
+            .and_then(|v| v.as_array())
+            .into_iter()
+            .flatten()
+        {
+            match (
+                c.get(0).and_then(|t| t.as_str()),
+                c.get(1).and_then(|p| p.as_f64()),
+            ) {
+                (Some(t), Some(p)) => candidates.push((t.to_string(), p as f32)),
+                _ => return Err(bad("a \"top\" entry is not [token, probability]")),
+            }
+        }
+        out.push(DecisionRecord {
+            step: step as usize,
+            observation,
+            chosen: Action::parse(chosen),
+            candidates,
+        });
+    }
+    Ok(Some(out))
 }
 
 /// `eval`'s per-instance line: `{"id", "path", "tc", "spd", "kpa"}`.

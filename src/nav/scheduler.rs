@@ -4,7 +4,7 @@
 use std::time::{Duration, Instant};
 
 use super::action::Action;
-use super::agent::{Agent, StepRequest};
+use super::agent::{Agent, DecisionRecord, StepRequest};
 use super::dataset::Dataset;
 use super::episode::Episode;
 use super::error::{NavError, NavResult};
@@ -42,6 +42,8 @@ pub struct EpisodeResult {
     /// Ended by stop rather than by the step cap.
     pub stopped: bool,
     pub metrics: InstanceMetrics,
+    /// What the agent recorded of each decision (empty for agents that keep no record).
+    pub decisions: Vec<DecisionRecord>,
 }
 
 pub struct RunSummary {
@@ -171,6 +173,7 @@ pub fn run_selected(
             actions.swap_remove(i);
             let inst = &dataset.instances[finished.episode];
             let metrics = evaluate_path(graph, &inst.route, finished.ep.nav.path())?;
+            let decisions = agent.take_decisions(finished.episode);
             agent.end_episode(finished.episode);
             done += 1;
             correct += metrics.tc as usize;
@@ -181,6 +184,7 @@ pub fn run_selected(
                 path: finished.ep.nav.path().to_vec(),
                 stopped: finished.ep.stopped(),
                 metrics,
+                decisions,
             };
             on_finished(&result)?;
             results[finished.slot] = Some(result);
