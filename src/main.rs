@@ -35,6 +35,8 @@ enum Command {
     Landmarks(cli::landmarks::LandmarksArgs),
     /// Join the trajectories files of a sharded run (`run --shard K/N`) and score the whole.
     Merge(cli::merge::MergeArgs),
+    /// Write the HTML report of a trajectories file: metrics, failure breakdown, maps, steps.
+    Report(cli::report::ReportArgs),
     /// LoRA-train the decision LLM on teacher-forced gold episodes (leak-free instances only).
     Train(cli::train::TrainArgs),
 }
@@ -56,6 +58,7 @@ fn main() {
         Command::Generate(args) => cli::generate::generate(&args),
         Command::Landmarks(args) => cli::landmarks::landmarks(&args),
         Command::Merge(args) => cli::merge::merge(&args),
+        Command::Report(args) => cli::report::report(&args),
         Command::Train(args) => cli::train::train(&args),
     };
     if let Err(err) = result {

@@ -9,6 +9,7 @@ pub mod landmarks;
 pub mod merge;
 pub mod navagent;
 pub mod recognize;
+pub mod report;
 pub mod run;
 pub mod train;
 

@@ -279,6 +279,18 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         lines.sort_by_key(|(p, _)| *p);
         output::write_atomic(out, joined_lines(lines.iter().map(|(_, l)| l)).as_bytes())?;
         println!("trajectories: {}", out.display());
+        // Read back from the file just written, so a resumed run's report holds every episode.
+        let landmarks = super::report::landmark_phrases(
+            args.data_dir.as_deref(),
+            args.dataset,
+            args.navagent.landmarks.as_deref(),
+        )?;
+        super::report::write_report(
+            &dataset,
+            out,
+            landmarks,
+            &super::report::report_path_beside(out),
+        )?;
     }
     if let Some(out) = &args.metrics_out {
         output::write_json(out, &output::aggregate_json(&dataset, agent.name(), &all))?;
@@ -298,7 +310,8 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
             },
         };
         let gold = &dataset.instances[r.episode].route;
-        plot::plot_episode(&dataset.graph, gold, &r.path, png)?;
+        let title = plot::episode_title(&r.id, r.metrics.tc, r.metrics.spd);
+        plot::plot_episode(&dataset.graph, gold, &r.path, &title, png)?;
         println!("plotted episode {} to {}", r.id, png.display());
     }
     Ok(())

@@ -1,12 +1,13 @@
 //! The navigation environment, with no GPU code: the Touchdown street graph, VELMA-layout
 //! datasets, the navigator and episode rules of the reference implementation, the gold
 //! teacher, metrics (TC, SPD, KPA, nDTW, SED), NavAgent's topology map, the agent trait and
-//! the batched episode scheduler, plus writers and a path plot.
+//! the batched episode scheduler, plus writers, a path plot and the HTML run report.
 pub mod action;
 pub mod agent;
 pub mod dataset;
 pub mod episode;
 pub mod error;
+pub mod glyphs;
 pub mod graph;
 pub mod merge;
 pub mod metrics;
@@ -15,6 +16,7 @@ pub mod output;
 pub mod plot;
 pub mod predictions;
 pub mod progress;
+pub mod report;
 pub mod sample;
 pub mod scheduler;
 pub mod shard;
@@ -22,7 +24,7 @@ pub mod teacher;
 pub mod topology_map;
 
 pub use action::Action;
-pub use agent::{Agent, GoldAgent, RandomAgent, StepRequest};
+pub use agent::{Agent, DecisionRecord, GoldAgent, RandomAgent, StepRequest};
 pub use dataset::{Dataset, DatasetName, Instance, Scenario};
 pub use episode::{replay, Episode, MAX_STEPS};
 pub use error::{NavError, NavResult};

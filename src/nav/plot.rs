@@ -1,14 +1,25 @@
 //! A PNG of one episode: the street graph around it in grey, the gold route in green, the
-//! agent's path in red (drawn on top, thinner), the start in blue and the target in orange.
+//! agent's path in red (drawn on top, thinner), the start in blue, the target in orange and
+//! the agent's stop as a red square; a title, a legend and a scale bar in metres.
 use std::path::Path;
 
 use image::{Rgb, RgbImage};
 
 use super::error::{NavError, NavResult};
+use super::glyphs::{draw_text, fill_rect, text_width, GLYPH_ROWS};
 use super::graph::{PanoIdx, StreetGraph};
 
 const SIZE_PX: u32 = 900;
 const MARGIN_FRACTION: f64 = 0.15;
+/// Metres per degree of latitude (mean Earth radius 6,371 km).
+const METRES_PER_DEG: f64 = 6_371_000.0 * std::f64::consts::PI / 180.0;
+const TEXT_SCALE: u32 = 2;
+
+const GOLD: Rgb<u8> = Rgb([30, 160, 60]);
+const AGENT: Rgb<u8> = Rgb([210, 40, 40]);
+const START: Rgb<u8> = Rgb([40, 80, 220]);
+const TARGET: Rgb<u8> = Rgb([240, 150, 0]);
+const INK: Rgb<u8> = Rgb([20, 20, 20]);
 
 struct View {
     min_x: f64,
@@ -27,10 +38,16 @@ impl View {
     }
 }
 
+/// The title of an episode's plot: its id, TC and SPD.
+pub fn episode_title(id: &str, tc: u8, spd: u32) -> String {
+    format!("episode {id}  TC {tc}  SPD {spd}")
+}
+
 pub fn plot_episode(
     graph: &StreetGraph,
     gold: &[PanoIdx],
     agent: &[PanoIdx],
+    title: &str,
     out: &Path,
 ) -> NavResult<()> {
     let all: Vec<PanoIdx> = gold.iter().chain(agent).copied().collect();
@@ -74,19 +91,76 @@ pub fn plot_episode(
             );
         }
     }
-    draw_path(&mut img, &view, graph, gold, 4, Rgb([30, 160, 60]));
-    draw_path(&mut img, &view, graph, agent, 2, Rgb([210, 40, 40]));
-    dot(&mut img, view.px(graph, gold[0]), 7, Rgb([40, 80, 220]));
-    dot(
-        &mut img,
-        view.px(graph, *gold.last().unwrap()),
-        7,
-        Rgb([240, 150, 0]),
-    );
+    draw_path(&mut img, &view, graph, gold, 4, GOLD);
+    draw_path(&mut img, &view, graph, agent, 2, AGENT);
+    dot(&mut img, view.px(graph, gold[0]), 7, START);
+    dot(&mut img, view.px(graph, *gold.last().unwrap()), 7, TARGET);
+    dot(&mut img, view.px(graph, *agent.last().unwrap()), 9, AGENT);
+    annotate(&mut img, title, span * METRES_PER_DEG / SIZE_PX as f64);
     img.save(out).map_err(|e| NavError::Output {
         path: out.to_path_buf(),
         why: e.to_string(),
     })
+}
+
+/// The title band, the legend (top left) and a scale bar (bottom right) of a round length
+/// near a fifth of the width.
+fn annotate(img: &mut RgbImage, title: &str, metres_per_px: f64) {
+    let line_h = GLYPH_ROWS * TEXT_SCALE + 8;
+    let white = Rgb([255, 255, 255]);
+    fill_rect(img, 0, 0, SIZE_PX, line_h + 8, white);
+    draw_text(img, 10, 8, title, TEXT_SCALE, INK);
+    let items: [(&str, Rgb<u8>, bool); 5] = [
+        ("gold route", GOLD, true),
+        ("agent path", AGENT, true),
+        ("start", START, false),
+        ("target", TARGET, false),
+        ("agent stop", AGENT, false),
+    ];
+    let top = line_h + 14;
+    let width = 44 + text_width("agent path", TEXT_SCALE);
+    fill_rect(
+        img,
+        10,
+        top,
+        10 + width,
+        top + line_h * items.len() as u32 + 8,
+        white,
+    );
+    for (i, (name, c, is_line)) in items.iter().enumerate() {
+        let y = top + 6 + i as u32 * line_h;
+        let mid = (y + GLYPH_ROWS * TEXT_SCALE / 2) as f64;
+        if *is_line {
+            line(img, (18.0, mid), (40.0, mid), 4, *c);
+        } else {
+            dot(img, (29.0, mid), 9, *c);
+        }
+        draw_text(img, 50, y, name, TEXT_SCALE, INK);
+    }
+    let want_m = SIZE_PX as f64 / 5.0 * metres_per_px;
+    let step = 10f64.powf(want_m.log10().floor());
+    let bar_m = [5.0, 2.0, 1.0]
+        .iter()
+        .map(|m| m * step)
+        .find(|&v| v <= want_m)
+        .unwrap_or(step);
+    let bar_px = (bar_m / metres_per_px).round() as u32;
+    let label = format!("{bar_m} m");
+    let (x1, y) = (SIZE_PX - 20, SIZE_PX - 20);
+    let x0 = x1 - bar_px;
+    fill_rect(img, x0 - 8, y - line_h - 12, x1 + 8, y + 8, white);
+    fill_rect(img, x0, y - 2, x1, y + 1, INK);
+    fill_rect(img, x0, y - 10, x0 + 3, y + 1, INK);
+    fill_rect(img, x1 - 3, y - 10, x1, y + 1, INK);
+    let tw = text_width(&label, TEXT_SCALE);
+    draw_text(
+        img,
+        x0 + bar_px / 2 - tw / 2,
+        y - line_h - 6,
+        &label,
+        TEXT_SCALE,
+        INK,
+    );
 }
 
 fn draw_path(
