@@ -1,5 +1,5 @@
 //! A 5×7 pixel font for the few words a PNG plot writes (titles, legends, scale bars): digits,
-//! letters (lower case drawn as upper case) and some punctuation; anything else draws as `?`.
+//! letters (lower case drawn as upper case, but for `m`) and some punctuation; anything else draws as `?`.
 use image::{Rgb, RgbImage};
 
 /// Rows top to bottom, bit 4 the leftmost column.
@@ -52,6 +52,8 @@ const GLYPHS: &[(char, [u8; 7])] = &[
     ('=', [0x00, 0x00, 0x1F, 0x00, 0x1F, 0x00, 0x00]),
     ('%', [0x18, 0x19, 0x02, 0x04, 0x08, 0x13, 0x03]),
     ('?', [0x0E, 0x11, 0x01, 0x02, 0x04, 0x00, 0x04]),
+    // Lower case only where upper case would change the meaning (m for metres, not M).
+    ('m', [0x00, 0x00, 0x1A, 0x15, 0x15, 0x11, 0x11]),
 ];
 
 pub const GLYPH_ROWS: u32 = 7;
@@ -59,11 +61,10 @@ pub const GLYPH_ROWS: u32 = 7;
 pub const ADVANCE: u32 = 6;
 
 fn glyph(c: char) -> [u8; 7] {
-    let c = c.to_ascii_uppercase();
-    GLYPHS
-        .iter()
-        .find(|(g, _)| *g == c)
-        .or_else(|| GLYPHS.iter().find(|(g, _)| *g == '?'))
+    let find = |c: char| GLYPHS.iter().find(|(g, _)| *g == c);
+    find(c)
+        .or_else(|| find(c.to_ascii_uppercase()))
+        .or_else(|| find('?'))
         .map(|(_, rows)| *rows)
         .expect("the table has '?'")
 }

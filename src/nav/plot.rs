@@ -9,17 +9,17 @@ use super::error::{NavError, NavResult};
 use super::glyphs::{draw_text, fill_rect, text_width, GLYPH_ROWS};
 use super::graph::{PanoIdx, StreetGraph};
 
-const SIZE_PX: u32 = 900;
+pub const SIZE_PX: u32 = 900;
 const MARGIN_FRACTION: f64 = 0.15;
 /// Metres per degree of latitude (mean Earth radius 6,371 km).
 const METRES_PER_DEG: f64 = 6_371_000.0 * std::f64::consts::PI / 180.0;
-const TEXT_SCALE: u32 = 2;
+pub const TEXT_SCALE: u32 = 2;
 
-const GOLD: Rgb<u8> = Rgb([30, 160, 60]);
-const AGENT: Rgb<u8> = Rgb([210, 40, 40]);
-const START: Rgb<u8> = Rgb([40, 80, 220]);
-const TARGET: Rgb<u8> = Rgb([240, 150, 0]);
-const INK: Rgb<u8> = Rgb([20, 20, 20]);
+pub const GOLD: Rgb<u8> = Rgb([30, 160, 60]);
+pub const AGENT: Rgb<u8> = Rgb([210, 40, 40]);
+pub const START: Rgb<u8> = Rgb([40, 80, 220]);
+pub const TARGET: Rgb<u8> = Rgb([240, 150, 0]);
+pub const INK: Rgb<u8> = Rgb([20, 20, 20]);
 
 struct View {
     min_x: f64,
@@ -93,9 +93,10 @@ pub fn plot_episode(
     }
     draw_path(&mut img, &view, graph, gold, 4, GOLD);
     draw_path(&mut img, &view, graph, agent, 2, AGENT);
+    // The stop under the start and target, larger, so a stop on either leaves both visible.
+    dot(&mut img, view.px(graph, *agent.last().unwrap()), 13, AGENT);
     dot(&mut img, view.px(graph, gold[0]), 7, START);
     dot(&mut img, view.px(graph, *gold.last().unwrap()), 7, TARGET);
-    dot(&mut img, view.px(graph, *agent.last().unwrap()), 9, AGENT);
     annotate(&mut img, title, span * METRES_PER_DEG / SIZE_PX as f64);
     img.save(out).map_err(|e| NavError::Output {
         path: out.to_path_buf(),
