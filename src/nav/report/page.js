@@ -110,12 +110,13 @@
     box.appendChild(t);
   }
 
-  // The instruction with every landmark phrase marked (case-insensitive, overlaps merged).
+  // The instruction with every landmark phrase marked (case-insensitive, a leading article
+  // left out so "a bagel shop" marks "the bagel shop", overlaps merged).
   function instruction(e) {
     const text = e.text, lower = text.toLowerCase();
     const spans = [];
     e.marks.forEach((m) => {
-      const p = m.toLowerCase().trim();
+      const p = m.toLowerCase().trim().replace(/^(a|an|the) /, "");
       if (!p) return;
       for (let at = lower.indexOf(p); at >= 0; at = lower.indexOf(p, at + p.length)) {
         spans.push([at, at + p.length]);
