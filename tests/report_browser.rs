@@ -18,7 +18,9 @@ fn bin() -> Command {
 /// The browser: $CHROMIUM, else `chromium` or `chromium-browser` on PATH. Missing, the test
 /// fails and says how to install it.
 fn chromium() -> PathBuf {
-    let names = std::env::var("CHROMIUM").into_iter().chain(["chromium".into(), "chromium-browser".into()]);
+    let names = std::env::var("CHROMIUM")
+        .into_iter()
+        .chain(["chromium".into(), "chromium-browser".into()]);
     for name in names {
         let ok = Command::new(&name)
             .arg("--version")
@@ -40,8 +42,17 @@ fn chromium() -> PathBuf {
 /// Runs headless Chromium on `page` with `args`; returns (stdout, stderr). Killed after 120 s.
 fn browse(page: &Path, profile: &Path, args: &[&str]) -> (String, String) {
     let mut child = Command::new(chromium())
-        .args(["--headless", "--disable-gpu", "--no-sandbox", "--hide-scrollbars"])
-        .args(["--enable-logging=stderr", "--v=0", "--window-size=1400,1000"])
+        .args([
+            "--headless",
+            "--disable-gpu",
+            "--no-sandbox",
+            "--hide-scrollbars",
+        ])
+        .args([
+            "--enable-logging=stderr",
+            "--v=0",
+            "--window-size=1400,1000",
+        ])
         .arg(format!("--user-data-dir={}", profile.display()))
         .args(args)
         .arg(format!("file://{}", page.canonicalize().unwrap().display()))
@@ -63,7 +74,10 @@ fn browse(page: &Path, profile: &Path, args: &[&str]) -> (String, String) {
     while child.try_wait().unwrap().is_none() {
         if started.elapsed() > Duration::from_secs(120) {
             child.kill().ok();
-            panic!("chromium did not finish loading {} in 120 s", page.display());
+            panic!(
+                "chromium did not finish loading {} in 120 s",
+                page.display()
+            );
         }
         std::thread::sleep(Duration::from_millis(100));
     }
@@ -77,7 +91,9 @@ fn console_lines(stderr: &str) -> Vec<&str> {
 
 /// The ids of the episode table's rows, read back from the DOM.
 fn table_ids(dom: &str) -> Vec<String> {
-    let table = &dom[dom.find("id=\"episode-table\"").expect("the episode table is in the DOM")..];
+    let table = &dom[dom
+        .find("id=\"episode-table\"")
+        .expect("the episode table is in the DOM")..];
     table
         .split("<tr class=\"row")
         .skip(1)
@@ -99,22 +115,57 @@ fn the_report_of_a_real_run_loads_in_chromium_without_errors_and_lists_every_epi
         .arg(&trajectories)
         .output()
         .unwrap();
-    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
     let page = dir.join("report.html");
-    assert!(page.is_file(), "run writes report.html beside the trajectories");
+    assert!(
+        page.is_file(),
+        "run writes report.html beside the trajectories"
+    );
 
     let (dom, stderr) = browse(&page, &dir.join("profile"), &["--dump-dom"]);
-    assert!(console_lines(&stderr).is_empty(), "console: {:#?}", console_lines(&stderr));
-    let ids: Vec<String> = map2seq_sample().instances.iter().map(|i| i.id.clone()).collect();
-    assert_eq!(table_ids(&dom), ids, "the table lists every episode, in split order");
+    assert!(
+        console_lines(&stderr).is_empty(),
+        "console: {:#?}",
+        console_lines(&stderr)
+    );
+    let ids: Vec<String> = map2seq_sample()
+        .instances
+        .iter()
+        .map(|i| i.id.clone())
+        .collect();
+    assert_eq!(
+        table_ids(&dom),
+        ids,
+        "the table lists every episode, in split order"
+    );
     // Every gold episode succeeds; the first is opened, its map drawn.
-    assert!(dom.contains(&format!("success: {}", ids.len())), "breakdown");
-    assert!(dom.contains("<svg class=\"map\""), "the first episode's map is drawn");
+    assert!(
+        dom.contains(&format!("success: {}", ids.len())),
+        "breakdown"
+    );
+    assert!(
+        dom.contains("<svg class=\"map\""),
+        "the first episode's map is drawn"
+    );
 
     let shot = dir.join("report.png");
-    let (_, stderr) = browse(&page, &dir.join("profile"), &[&format!("--screenshot={}", shot.display())]);
-    assert!(console_lines(&stderr).is_empty(), "console: {:#?}", console_lines(&stderr));
-    let img = image::open(&shot).expect("chromium wrote a PNG screenshot").to_rgb8();
+    let (_, stderr) = browse(
+        &page,
+        &dir.join("profile"),
+        &[&format!("--screenshot={}", shot.display())],
+    );
+    assert!(
+        console_lines(&stderr).is_empty(),
+        "console: {:#?}",
+        console_lines(&stderr)
+    );
+    let img = image::open(&shot)
+        .expect("chromium wrote a PNG screenshot")
+        .to_rgb8();
     assert_eq!(img.dimensions(), (1400, 1000));
     // The gold route's green (#2e9d4c) is on screen: the map rendered, not only text.
     let green = img.pixels().filter(|p| p.0 == [0x2e, 0x9d, 0x4c]).count();
@@ -139,14 +190,32 @@ fn decision_records_render_in_chromium() {
     let path_only = serde_json::json!({"id": other.id, "path": [ds.graph.panoid(other.route[0])]});
     let file = dir.join("mine.jsonl");
     std::fs::write(&file, format!("{line}\n{path_only}\n")).unwrap();
-    let out = bin().args(["report", "--trajectories"]).arg(&file).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = bin()
+        .args(["report", "--trajectories"])
+        .arg(&file)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let page = dir.join("mine.report.html");
     let (dom, stderr) = browse(&page, &dir.join("profile"), &["--dump-dom"]);
-    assert!(console_lines(&stderr).is_empty(), "console: {:#?}", console_lines(&stderr));
+    assert!(
+        console_lines(&stderr).is_empty(),
+        "console: {:#?}",
+        console_lines(&stderr)
+    );
     assert_eq!(table_ids(&dom), [inst.id.clone(), other.id.clone()]);
     // Text from the file is shown as text, never as markup.
-    assert!(dom.contains("There is a 3-way &lt;intersection&gt;."), "observation");
-    assert!(dom.contains("61.0%") && dom.contains("&lt;/script&gt;"), "candidates");
+    assert!(
+        dom.contains("There is a 3-way &lt;intersection&gt;."),
+        "observation"
+    );
+    assert!(
+        dom.contains("61.0%") && dom.contains("&lt;/script&gt;"),
+        "candidates"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
