@@ -1,6 +1,7 @@
 //! One decision step for a batch of live episodes: the prompt text each episode appends, the
 //! batched forward(s) over the episodes' KV caches, and the action each rule reads from the
-//! logits (see [`super::choice`]).
+//! logits (see [`super::choice`]), recorded per episode for the run report (the observation
+//! line shown and the five most likely next tokens of the decision's first forward).
 //!
 //! The prompt records the action the navigator took (after its validation), as the
 //! reference's prompt does: the cache of each episode ends at the step number ("N."), and the
@@ -261,9 +262,18 @@ impl NavAgent<'_> {
         else {
             return Vec::new();
         };
-        let total: f64 = logits.iter().map(|&x| ((x - max) as f64).exp()).sum();
+        // Non-finite logits (a broken model) are left out rather than turning every
+        // probability into NaN, which JSON cannot hold.
+        let total: f64 = logits
+            .iter()
+            .filter(|x| x.is_finite())
+            .map(|&x| (x as f64 - max as f64).exp())
+            .sum();
         let mut best: Vec<(u32, f32)> = Vec::with_capacity(k + 1);
         for (id, &x) in logits.iter().enumerate() {
+            if !x.is_finite() {
+                continue;
+            }
             if best.len() < k || x > best[best.len() - 1].1 {
                 let at = best.partition_point(|&(_, b)| b >= x);
                 best.insert(at, (id as u32, x));
@@ -276,7 +286,7 @@ impl NavAgent<'_> {
                 let text = tok
                     .decode(&[id])
                     .unwrap_or_else(|_| format!("<token {id}>"));
-                (text, (((x - max) as f64).exp() / total) as f32)
+                (text, ((x as f64 - max as f64).exp() / total) as f32)
             })
             .collect()
     }

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use navagent_gpu::nav::report::{self, ReportOptions};
-use navagent_gpu::nav::{Dataset, DatasetName, Scenario};
+use navagent_gpu::nav::{Dataset, DatasetName, NavError, Scenario};
 
 use super::eval::load_dataset;
 
@@ -49,7 +49,23 @@ pub fn report(args: &ReportArgs) -> anyhow::Result<()> {
         .out
         .clone()
         .unwrap_or_else(|| report_path_beside(&args.trajectories));
-    write_report(&dataset, &args.trajectories, landmarks, &out)
+    let written = write_report(&dataset, &args.trajectories, landmarks, &out);
+    match written {
+        Err(e) if args.data_dir.is_none() && names_unknown_instance(&e) => Err(e.context(
+            "the embedded sample holds only the first instances of each split (30 Map2seq, 10 \
+             Touchdown); give --data-dir for the file's whole split",
+        )),
+        other => other,
+    }
+}
+
+fn names_unknown_instance(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        matches!(
+            c.downcast_ref::<NavError>(),
+            Some(NavError::UnknownInstance { .. })
+        )
+    })
 }
 
 /// Where `run` puts the report of `trajectories`: `report.html` beside the default
