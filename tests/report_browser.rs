@@ -183,7 +183,7 @@ fn decision_records_render_in_chromium() {
     // An agent that stopped at once, its one decision recorded, then a path-only line.
     let line = serde_json::json!({
         "id": inst.id, "actions": ["stop"], "stopped": true,
-        "decisions": [{"step": 0, "observation": ["There is a 3-way <intersection>."],
+        "decisions": [{"step": 0, "observation": ["There is a 3-way <intersection>. <!--<script>"],
                        "chosen": "stop", "top": [[" stop", 0.61], [" </script>", 0.2]]}],
     });
     let other = &ds.instances[1];
@@ -210,7 +210,7 @@ fn decision_records_render_in_chromium() {
     assert_eq!(table_ids(&dom), [inst.id.clone(), other.id.clone()]);
     // Text from the file is shown as text, never as markup.
     assert!(
-        dom.contains("There is a 3-way &lt;intersection&gt;."),
+        dom.contains("There is a 3-way &lt;intersection&gt;. &lt;!--&lt;script&gt;"),
         "observation"
     );
     assert!(

@@ -124,8 +124,9 @@ pub fn render_html(
     options: &ReportOptions,
 ) -> String {
     let data = data::report_data(dataset, episodes, options);
-    // Inside <script>, only "</" could end the element early; JSON allows "<\/".
-    let json = data.to_string().replace("</", "<\\/");
+    // Inside <script>, "</script" would end the element and "<!--" can change how it is
+    // parsed; JSON has '<' only inside strings, where "\u003c" is the same character.
+    let json = data.to_string().replace('<', "\\u003c");
     let title = html_escape(&options.title);
     format!(
         "<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n\
