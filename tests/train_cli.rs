@@ -59,6 +59,39 @@ fn adapter(out: &Path) -> Vec<u8> {
     std::fs::read(out.join("lora/adapter_model.safetensors")).unwrap()
 }
 
+/// Start a run in `out` and SIGKILL it once log.csv has `rows` rows (before it ends).
+fn kill_after_rows(out: &Path, rows: usize) {
+    let mut child = train(out, false)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    loop {
+        let done_rows = std::fs::read_to_string(out.join("log.csv"))
+            .map(|t| t.lines().count().saturating_sub(1))
+            .unwrap_or(0);
+        if done_rows >= rows {
+            break;
+        }
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run ended before it was killed"
+        );
+        assert!(
+            t0.elapsed() < Duration::from_secs(600),
+            "no progress in log.csv"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    child.kill().unwrap(); // SIGKILL on Unix
+    child.wait().unwrap();
+    assert!(
+        !out.join("lora").exists(),
+        "killed before the end: no final adapter yet"
+    );
+}
+
 #[test]
 fn a_killed_training_run_resumes_to_the_uninterrupted_result() {
     if !Path::new(DATA).join("map2seq_seen").exists() {
@@ -78,35 +111,7 @@ fn a_killed_training_run_resumes_to_the_uninterrupted_result() {
     let want_rows = loss_rows(&whole);
     assert_eq!(want_rows.len(), 8, "4 examples, batch 1, 2 epochs");
 
-    let mut child = train(&killed, false)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let t0 = Instant::now();
-    loop {
-        let rows = std::fs::read_to_string(killed.join("log.csv"))
-            .map(|t| t.lines().count().saturating_sub(1))
-            .unwrap_or(0);
-        if rows >= 3 {
-            break;
-        }
-        assert!(
-            child.try_wait().unwrap().is_none(),
-            "the run ended before it was killed"
-        );
-        assert!(
-            t0.elapsed() < Duration::from_secs(600),
-            "no progress in log.csv"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    child.kill().unwrap(); // SIGKILL on Unix
-    child.wait().unwrap();
-    assert!(
-        !killed.join("lora").exists(),
-        "killed before the end: no final adapter yet"
-    );
+    kill_after_rows(&killed, 3);
 
     let resumed = train(&killed, true).output().unwrap();
     assert!(
@@ -119,6 +124,58 @@ fn a_killed_training_run_resumes_to_the_uninterrupted_result() {
         adapter(&killed),
         adapter(&whole),
         "the resumed adapter differs"
+    );
+    std::fs::remove_dir_all(&base).ok();
+}
+
+/// Killed while a checkpoint replaced the previous one (the old folder moved aside, the new
+/// one not yet in place): `--resume` takes the previous checkpoint and still ends where an
+/// uninterrupted run ends.
+#[test]
+fn a_run_killed_between_the_checkpoint_renames_resumes_from_the_previous_one() {
+    if !Path::new(DATA).join("map2seq_seen").exists() {
+        eprintln!("skipping: {DATA} is not present");
+        return;
+    }
+    let base = std::env::temp_dir().join(format!("train-swap-{}", std::process::id()));
+    let (whole, killed): (PathBuf, PathBuf) = (base.join("whole"), base.join("killed"));
+    let done = train(&whole, false).output().unwrap();
+    assert!(
+        done.status.success(),
+        "{}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+    kill_after_rows(&killed, 3);
+    // The moment inside the swap: no checkpoint/, the previous one as checkpoint.old and a
+    // half-written checkpoint.partial.
+    let (checkpoint, old) = (killed.join("checkpoint"), killed.join("checkpoint.old"));
+    if checkpoint.join("state.json").is_file() {
+        std::fs::remove_dir_all(&old).ok();
+        std::fs::rename(&checkpoint, &old).unwrap();
+    }
+    assert!(old.join("state.json").is_file(), "a checkpoint was written");
+    std::fs::create_dir_all(killed.join("checkpoint.partial")).unwrap();
+    std::fs::write(killed.join("checkpoint.partial/state.json"), "{\"step\": 9").unwrap();
+
+    let resumed = train(&killed, true).output().unwrap();
+    assert!(
+        resumed.status.success(),
+        "{}",
+        String::from_utf8_lossy(&resumed.stderr)
+    );
+    assert_eq!(
+        loss_rows(&killed),
+        loss_rows(&whole),
+        "the resumed log differs"
+    );
+    assert_eq!(
+        adapter(&killed),
+        adapter(&whole),
+        "the resumed adapter differs"
+    );
+    assert!(
+        !killed.join("checkpoint.old").exists(),
+        "the previous checkpoint is cleaned up"
     );
     std::fs::remove_dir_all(&base).ok();
 }

@@ -255,7 +255,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         .with_context(|| format!("creating the output folder {}", args.out.display()))?;
     let state = args.out.join("checkpoint").join("state.json");
     anyhow::ensure!(
-        !args.resume || state.exists(),
+        !args.resume || navagent_gpu::train::checkpoint::resumable(&args.out.join("checkpoint")).is_some(),
         "--resume: {} does not exist (no checkpoint was written in --out {}); run without --resume to start",
         state.display(),
         args.out.display()

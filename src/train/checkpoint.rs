@@ -69,13 +69,33 @@ fn save(t: &Trainer, dir: &Path) -> ModelResult<()> {
     let state_path = tmp.join(STATE);
     std::fs::write(&state_path, serde_json::to_string_pretty(&state).unwrap())
         .map_err(io_err(&state_path))?;
-    if dir.exists() {
-        std::fs::remove_dir_all(dir).map_err(io_err(dir))?;
+    // Swap without a moment with no complete checkpoint on disk: the old one is moved aside
+    // (and found by `resumable` if the process dies here), the new one moved in, then the old
+    // one deleted.
+    let old = dir.with_extension("old");
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(io_err(&old))?;
     }
-    std::fs::rename(&tmp, dir).map_err(io_err(dir))
+    if dir.exists() {
+        std::fs::rename(dir, &old).map_err(io_err(dir))?;
+    }
+    std::fs::rename(&tmp, dir).map_err(io_err(dir))?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(io_err(&old))?;
+    }
+    Ok(())
+}
+
+/// The complete checkpoint to resume from for the checkpoint folder `dir`: `dir` itself, or,
+/// when a run was killed while replacing it, the previous one moved aside beside it.
+pub fn resumable(dir: &Path) -> Option<std::path::PathBuf> {
+    [dir.to_path_buf(), dir.with_extension("old")]
+        .into_iter()
+        .find(|d| d.join(STATE).is_file())
 }
 
 fn load(t: &mut Trainer, dir: &Path) -> ModelResult<()> {
+    let dir = &resumable(dir).unwrap_or_else(|| dir.to_path_buf());
     let state_path = dir.join(STATE);
     let text = std::fs::read_to_string(&state_path).map_err(io_err(&state_path))?;
     let bad = |message: String| ModelError::Format {
