@@ -329,7 +329,7 @@ fn shape_errors_are_reported_before_recording() {
 }
 
 #[test]
-fn texture_copy_of_a_weight_gives_the_buffer_result_and_refuses_writes() {
+fn texture_copy_of_a_weight_gives_the_buffer_result() {
     let gpu = gpu_with(Variant::Register);
     if !gpu.registry.texture_weights() {
         return;
@@ -360,8 +360,6 @@ fn texture_copy_of_a_weight_gives_the_buffer_result_and_refuses_writes() {
         through_texture,
         "texture and buffer reads differ"
     );
-    let err = textured.write_f32(&gpu, 0, &[1.0]).unwrap_err();
-    assert!(err.to_string().contains("read-only"), "{err}");
 }
 
 /// The QKV projection with RoPE and the cache writes as its epilogue, and the projection

@@ -259,17 +259,17 @@ fn texel_tensor_copies_match_host_copies() {
     // (src vec4, dst vec4, count): mid-row to mid-row across two row ends, whole aligned rows,
     // and a wide source row into the narrow texture.
     for (s, d, n) in [(4000usize, 100usize, 9000usize), (8192, 12288, 8192)] {
-        TexelTensor::record_copy(&mut rec, &big, s, &dst_big, d, n).unwrap();
+        rec.copy_texels(&big, s, &dst_big, d, n).unwrap();
         want_big[4 * d..4 * (d + n)].copy_from_slice(&big_data[4 * s..4 * (s + n)]);
     }
-    TexelTensor::record_copy(&mut rec, &big, 4090, &small, 3, 150).unwrap();
+    rec.copy_texels(&big, 4090, &small, 3, 150).unwrap();
     want_small[12..612].copy_from_slice(&big_data[4 * 4090..4 * 4240]);
     rec.submit();
     assert_eq!(dst_big.read_f32(&gpu).unwrap(), want_big);
     assert_eq!(small.read_f32(&gpu).unwrap(), want_small);
     // Out of range: an error naming both tensors, nothing recorded.
     let mut rec = Recorder::new(&gpu);
-    let err = TexelTensor::record_copy(&mut rec, &big, 0, &small, 100, 150).unwrap_err();
+    let err = rec.copy_texels(&big, 0, &small, 100, 150).unwrap_err();
     assert!(err.to_string().contains("do not fit"), "{err}");
     // Uploads that cannot be held say why.
     let err = TexelTensor::from_f32(&gpu, &[2, 4], &[0.0; 7]).unwrap_err();

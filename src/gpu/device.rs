@@ -313,3 +313,43 @@ impl Gpu {
             })
     }
 }
+
+/// The words of `buffer` (COPY_SRC usage), through a staging buffer: submits and waits.
+/// `what` names it in a readback error.
+pub(crate) fn read_buffer_words(
+    gpu: &Gpu,
+    buffer: &wgpu::Buffer,
+    what: &str,
+) -> GpuResult<Vec<u32>> {
+    let bytes = buffer.size();
+    let staging = gpu.allocate(&format!("reading back {what}"), bytes, || {
+        gpu.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size: bytes,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        })
+    })?;
+    let mut encoder = gpu.device.create_command_encoder(&Default::default());
+    encoder.copy_buffer_to_buffer(buffer, 0, &staging, 0, bytes);
+    gpu.queue.submit([encoder.finish()]);
+    let (tx, rx) = std::sync::mpsc::channel();
+    staging.map_async(wgpu::MapMode::Read, .., move |r| {
+        let _ = tx.send(r);
+    });
+    gpu.wait_idle()?;
+    let failed = |message: String| GpuError::Readback {
+        what: what.to_string(),
+        message,
+    };
+    rx.recv()
+        .map_err(|e| failed(e.to_string()))?
+        .map_err(|e| failed(e.to_string()))?;
+    let view = staging
+        .get_mapped_range(..)
+        .map_err(|e| failed(e.to_string()))?;
+    let words: Vec<u32> = bytemuck::cast_slice(&view).to_vec();
+    drop(view);
+    staging.unmap();
+    Ok(words)
+}

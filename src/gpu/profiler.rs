@@ -9,10 +9,9 @@
 //! `set_profiling` refuses with an error that says so. lavapipe compiles a pipeline's machine
 //! code at its first dispatch, inside that dispatch's time: reset the totals after a warm-up
 //! (`kernel_times(true)`), as the llm bench does.
-use super::device::Gpu;
+use super::device::{read_buffer_words, Gpu};
 use super::error::GpuResult;
 use super::kernel_times::KernelTime;
-use super::tensor::read_buffer_words;
 
 /// A query set holds at most this many timestamps (wgpu's QUERY_SET_MAX_QUERIES).
 const QUERIES_PER_SET: u32 = wgpu::QUERY_SET_MAX_QUERIES;

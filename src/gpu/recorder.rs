@@ -10,6 +10,7 @@ use super::error::{shape_error, GpuResult};
 use super::pipelines::{Access, KernelSpec};
 use super::profiler::DispatchTimer;
 use super::tensor::Tensor;
+use super::texel_tensor::TexelTensor;
 
 /// What one binding of a dispatch refers to.
 pub enum Binding<'a> {
@@ -139,20 +140,6 @@ impl<'g> Recorder<'g> {
             tensors.len(),
             spec.bindings.len()
         );
-        for (t, access) in tensors.iter().zip(spec.bindings) {
-            if let (Binding::Tensor(t), Access::ReadWrite) = (t, access) {
-                if t.weight_texture().is_some() {
-                    return Err(shape_error(
-                        spec.family,
-                        format!(
-                            "{} would write {t:?}, a weight with a texture copy (into_weight), \
-                             which must stay read-only",
-                            spec.entry
-                        ),
-                    ));
-                }
-            }
-        }
         let max = self.gpu.limits.max_compute_workgroups_per_dimension;
         if workgroups.iter().any(|&w| w > max) {
             return Err(shape_error(
@@ -230,7 +217,39 @@ impl<'g> Recorder<'g> {
             self.pass = None;
         }
         self.dispatches += 1;
+        self.after_writes(spec, tensors);
         Ok(())
+    }
+
+    /// Keep the device-specific copies of the tensors a dispatch wrote equal to their buffers:
+    /// a weight's texture is copied again; a texel copy stays current only when the same
+    /// dispatch wrote it too (bound as a write texture), else it is marked stale.
+    fn after_writes(&mut self, spec: &KernelSpec, bindings: &[Binding]) {
+        let written_textures: Vec<&wgpu::TextureView> = bindings
+            .iter()
+            .zip(spec.bindings)
+            .filter_map(|(b, access)| match (b, access) {
+                (Binding::Texture(view), Access::TextureWrite) => Some(*view),
+                _ => None,
+            })
+            .collect();
+        for (b, access) in bindings.iter().zip(spec.bindings) {
+            let (Binding::Tensor(t), Access::ReadWrite) = (b, access) else {
+                continue;
+            };
+            let texels_too = t
+                .texel_mirror()
+                .is_some_and(|m| written_textures.iter().any(|v| std::ptr::eq(*v, m.view())));
+            t.note_buffer_write(texels_too);
+            self.refresh_weight_texture(t);
+        }
+    }
+
+    fn refresh_weight_texture(&mut self, t: &Tensor) {
+        if let Some(texture) = t.weight_texture_copy() {
+            let gpu = self.gpu;
+            texture.record_refresh(gpu, self.encoder(), &t.buffer);
+        }
     }
 
     /// Copy `src` into `dst` at byte offsets (e.g. appending rows to a KV cache).
@@ -242,10 +261,6 @@ impl<'g> Recorder<'g> {
         dst_offset: u64,
         bytes: u64,
     ) {
-        assert!(
-            dst.weight_texture().is_none(),
-            "copy into {dst:?}, a read-only weight with a texture copy"
-        );
         self.encoder().copy_buffer_to_buffer(
             &src.buffer,
             src_offset,
@@ -253,6 +268,35 @@ impl<'g> Recorder<'g> {
             dst_offset,
             bytes,
         );
+        // The copies beside the buffers follow: texels copied along where both sides have
+        // current ones and the range is whole vec4s, else the destination's marked stale.
+        const VEC4: u64 = 16;
+        let whole = [src_offset, dst_offset, bytes]
+            .iter()
+            .all(|v| v.is_multiple_of(VEC4));
+        let texels_too = match (src.texels(), dst.texels()) {
+            (Some(s), Some(d)) if whole => {
+                let at = |offset: u64| (offset / VEC4) as usize;
+                self.copy_texels(s, at(src_offset), d, at(dst_offset), at(bytes))
+                    .is_ok()
+            }
+            _ => false,
+        };
+        dst.note_buffer_write(texels_too);
+        self.refresh_weight_texture(dst);
+    }
+
+    /// Copy `count` vec4s from vec4 `src_at` of `src` to vec4 `dst_at` of `dst` (rows of a KV
+    /// cache, say), as rectangles that follow each texture's rows.
+    pub fn copy_texels(
+        &mut self,
+        src: &TexelTensor,
+        src_at: usize,
+        dst: &TexelTensor,
+        dst_at: usize,
+        count: usize,
+    ) -> GpuResult<()> {
+        TexelTensor::record_copy(self.encoder(), src, src_at, dst, dst_at, count)
     }
 
     /// A texture copy of `t` (see gpu::weight_texture), recorded before the dispatches that
@@ -267,6 +311,7 @@ impl<'g> Recorder<'g> {
             bytes,
             "activation texture",
         )
+        .map(|(_texture, view)| view)
     }
 
     /// Submit what is recorded so far and go on recording into a fresh encoder: the device

@@ -1,9 +1,10 @@
 //! Device tensors: a storage buffer with a shape and a dtype. Upload, download, poisoning.
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 use wgpu::util::DeviceExt;
 
-use super::device::Gpu;
+use super::device::{read_buffer_words, Gpu};
 use super::error::{GpuError, GpuResult};
 use super::texel_tensor::TexelTensor;
 use super::weight_texture::WeightTexture;
@@ -126,10 +127,26 @@ pub struct Tensor {
     dtype: DType,
     /// A read-only copy for kernels that read weights as a texture (see [`Tensor::into_weight`]).
     texture: Option<Arc<WeightTexture>>,
-    /// The same values in a texel tensor, written by the kernel that wrote the buffer, for
-    /// kernels that read activations cheaper from a texture (see
-    /// `KernelRegistry::texel_activations`).
-    texels: Option<Arc<TexelTensor>>,
+    /// The same values in a texel tensor, for kernels that read activations cheaper from a
+    /// texture (see `KernelRegistry::texel_activations`), kept equal to the buffer by the
+    /// recorder: a write that does not also write it marks it stale.
+    texels: Option<Arc<TexelMirror>>,
+}
+
+/// A texel tensor mirroring a tensor's buffer, and whether it still holds the buffer's values
+/// at this point of the recording (recording order is execution order).
+struct TexelMirror {
+    texels: TexelTensor,
+    current: AtomicBool,
+}
+
+impl TexelMirror {
+    fn new(texels: TexelTensor) -> Arc<Self> {
+        Arc::new(Self {
+            texels,
+            current: AtomicBool::new(true),
+        })
+    }
 }
 
 impl std::fmt::Debug for Tensor {
@@ -344,9 +361,10 @@ impl Tensor {
         Self::from_words(gpu, "quantized upload", shape, dtype, &words)
     }
 
-    /// Declare this tensor a weight: nothing writes it from now on. Where the registry wants
-    /// texture-read weights (CPU adapters) it also gets a texture copy that qmatmul reads
-    /// instead of the buffer, which costs the weight's size a second time in device memory.
+    /// Declare this tensor a weight. Where the registry wants texture-read weights (CPU
+    /// adapters) it also gets a texture copy that qmatmul reads instead of the buffer, which
+    /// costs the weight's size a second time in device memory; every write of the buffer
+    /// (a kernel, a recorded copy, `write_f32`) refreshes the copy, so in-place updates work.
     pub fn into_weight(mut self, gpu: &Gpu) -> Tensor {
         if gpu.registry.texture_weights() && self.texture.is_none() {
             let bytes = self.dtype.storage_bytes(self.numel());
@@ -361,7 +379,7 @@ impl Tensor {
     pub fn empty_activation(gpu: &Gpu, shape: &[usize]) -> GpuResult<Tensor> {
         let mut t = Self::empty(gpu, shape, DType::F32)?;
         if gpu.registry.texel_activations() {
-            t.texels = TexelTensor::zeros(gpu, shape).map(Arc::new);
+            t.texels = TexelTensor::zeros(gpu, shape).map(TexelMirror::new);
         }
         Ok(t)
     }
@@ -370,20 +388,31 @@ impl Tensor {
     pub fn activation_from_f32(gpu: &Gpu, shape: &[usize], data: &[f32]) -> GpuResult<Tensor> {
         let mut t = Self::from_f32(gpu, shape, data)?;
         if gpu.registry.texel_activations() && TexelTensor::fits(gpu, shape) {
-            t.texels = Some(Arc::new(TexelTensor::from_f32(gpu, shape, data)?));
+            t.texels = Some(TexelMirror::new(TexelTensor::from_f32(gpu, shape, data)?));
         }
         Ok(t)
     }
 
-    /// The same tensor without its texel copy (for a writer that fills only the buffer).
-    pub fn without_texels(mut self) -> Tensor {
-        self.texels = None;
-        self
+    /// The texel copy of an activation while it holds the same values as the buffer (None
+    /// once something wrote only the buffer).
+    pub fn texels(&self) -> Option<&TexelTensor> {
+        self.texels
+            .as_deref()
+            .filter(|m| m.current.load(Ordering::Relaxed))
+            .map(|m| &m.texels)
     }
 
-    /// The texel copy of an activation, holding the same values as the buffer.
-    pub fn texels(&self) -> Option<&TexelTensor> {
-        self.texels.as_deref()
+    /// The texel copy whatever it holds: what a kernel writing this tensor may also write.
+    pub(crate) fn texel_mirror(&self) -> Option<&TexelTensor> {
+        self.texels.as_deref().map(|m| &m.texels)
+    }
+
+    /// Something just wrote this tensor's buffer (recorded or queued): its texel copy holds the
+    /// same values from now on only when `texels_too` (the writer wrote it as well).
+    pub(crate) fn note_buffer_write(&self, texels_too: bool) {
+        if let Some(m) = &self.texels {
+            m.current.store(texels_too, Ordering::Relaxed);
+        }
     }
 
     /// The texture copy made by [`Tensor::into_weight`], if any.
@@ -391,14 +420,14 @@ impl Tensor {
         self.texture.as_ref().map(|t| &t.view)
     }
 
+    /// The weight texture to refresh after a write of the buffer, if any.
+    pub(crate) fn weight_texture_copy(&self) -> Option<&WeightTexture> {
+        self.texture.as_deref()
+    }
+
     /// Overwrite the first elements from the host (the queue orders it before later work).
+    /// A weight's texture copy is refreshed; a texel copy is marked stale.
     pub fn write_f32(&self, gpu: &Gpu, offset_elems: usize, data: &[f32]) -> GpuResult<()> {
-        if self.texture.is_some() {
-            return Err(super::error::shape_error(
-                "write_f32",
-                format!("{self:?} is a weight with a texture copy (into_weight): it is read-only"),
-            ));
-        }
         if self.dtype != DType::F32 || offset_elems + data.len() > self.numel() {
             return Err(super::error::shape_error(
                 "write_f32",
@@ -413,6 +442,12 @@ impl Tensor {
             (offset_elems * 4) as u64,
             bytemuck::cast_slice(data),
         );
+        self.note_buffer_write(false);
+        if let Some(texture) = &self.texture {
+            let mut encoder = gpu.device.create_command_encoder(&Default::default());
+            texture.record_refresh(gpu, &mut encoder, &self.buffer);
+            gpu.queue.submit([encoder.finish()]);
+        }
         Ok(())
     }
 
@@ -545,44 +580,4 @@ pub fn dequantize_words(dtype: DType, words: &[u32], n: usize, row_len: usize) -
     }
     out.truncate(n);
     out
-}
-
-/// The words of `buffer` (COPY_SRC usage), through a staging buffer: submits and waits.
-/// `what` names it in a readback error.
-pub(crate) fn read_buffer_words(
-    gpu: &Gpu,
-    buffer: &wgpu::Buffer,
-    what: &str,
-) -> GpuResult<Vec<u32>> {
-    let bytes = buffer.size();
-    let staging = gpu.allocate(&format!("reading back {what}"), bytes, || {
-        gpu.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("readback"),
-            size: bytes,
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        })
-    })?;
-    let mut encoder = gpu.device.create_command_encoder(&Default::default());
-    encoder.copy_buffer_to_buffer(buffer, 0, &staging, 0, bytes);
-    gpu.queue.submit([encoder.finish()]);
-    let (tx, rx) = std::sync::mpsc::channel();
-    staging.map_async(wgpu::MapMode::Read, .., move |r| {
-        let _ = tx.send(r);
-    });
-    gpu.wait_idle()?;
-    let failed = |message: String| GpuError::Readback {
-        what: what.to_string(),
-        message,
-    };
-    rx.recv()
-        .map_err(|e| failed(e.to_string()))?
-        .map_err(|e| failed(e.to_string()))?;
-    let view = staging
-        .get_mapped_range(..)
-        .map_err(|e| failed(e.to_string()))?;
-    let words: Vec<u32> = bytemuck::cast_slice(&view).to_vec();
-    drop(view);
-    staging.unmap();
-    Ok(words)
 }

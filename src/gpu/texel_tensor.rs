@@ -6,10 +6,9 @@
 //! Layout: the elements in row-major order, as a buffer would hold them, vec4 `i` at texel
 //! `(i & (WIDTH - 1), i >> WIDTH_SHIFT)` (the `wload` layout of gpu::weight_texture), so a
 //! kernel swaps `kv4[i]` for `kv_load(i)`. wgpu zero-fills a new texture.
+use super::device::{read_buffer_words, Gpu};
 use super::error::{guard, shape_error, GpuResult};
 use super::weight_texture::{texture_2d, WIDTH_SHIFT};
-use super::{Gpu, Recorder, Tensor};
-use crate::gpu::DType;
 
 const WIDTH: u32 = 1 << WIDTH_SHIFT;
 /// A texture-to-buffer copy needs rows of a multiple of 256 bytes: 16 texels.
@@ -114,8 +113,8 @@ impl TexelTensor {
 
     /// Record a copy of `count` vec4s from vec4 `src_at` of `src` to vec4 `dst_at` of `dst`
     /// (rows of a KV cache, say), as rectangles that follow each texture's rows.
-    pub fn record_copy(
-        rec: &mut Recorder,
+    pub(crate) fn record_copy(
+        encoder: &mut wgpu::CommandEncoder,
         src: &TexelTensor,
         src_at: usize,
         dst: &TexelTensor,
@@ -127,7 +126,6 @@ impl TexelTensor {
             format!("{count} vec4s from {src_at} of {src:?} to {dst_at} of {dst:?} do not fit")
         })?;
         let (ws, wd) = (src.width as usize, dst.width as usize);
-        let encoder = rec.encoder();
         let (mut s, mut d, mut left) = (src_at, dst_at, count);
         while left > 0 {
             // Whole rows at once where both sides are row-aligned and alike, else the longest
@@ -157,12 +155,20 @@ impl TexelTensor {
     /// The elements, read back through a buffer (tests and debugging).
     pub fn read_f32(&self, gpu: &Gpu) -> GpuResult<Vec<f32>> {
         let rows = self.texture.height();
-        let staging = Tensor::empty(gpu, &[rows as usize * self.width as usize * 4], DType::F32)?;
-        let mut rec = Recorder::new(gpu);
-        rec.encoder().copy_texture_to_buffer(
+        let bytes = rows as u64 * self.width as u64 * 16;
+        let staging = gpu.allocate("texel tensor readback", bytes, || {
+            gpu.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("texel readback"),
+                size: bytes,
+                usage: wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC,
+                mapped_at_creation: false,
+            })
+        })?;
+        let mut encoder = gpu.device.create_command_encoder(&Default::default());
+        encoder.copy_texture_to_buffer(
             texel_origin(&self.texture, 0, self.width as usize),
             wgpu::TexelCopyBufferInfo {
-                buffer: &staging.buffer,
+                buffer: &staging,
                 layout: wgpu::TexelCopyBufferLayout {
                     offset: 0,
                     bytes_per_row: Some(self.width * 16),
@@ -175,8 +181,9 @@ impl TexelTensor {
                 depth_or_array_layers: 1,
             },
         );
-        rec.submit();
-        let mut all = staging.read_f32(gpu)?;
+        gpu.queue.submit([encoder.finish()]);
+        let words = read_buffer_words(gpu, &staging, &format!("{self:?}"))?;
+        let mut all: Vec<f32> = bytemuck::cast_slice(&words).to_vec();
         all.truncate(self.numel());
         Ok(all)
     }

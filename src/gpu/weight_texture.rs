@@ -48,9 +48,11 @@ pub fn wgsl_buffer_fn(binding: u32, name: &str, func: &str) -> String {
     )
 }
 
-/// A weight's texture copy; the view keeps the texture alive.
+/// A weight's texture copy.
 pub struct WeightTexture {
+    texture: wgpu::Texture,
     pub(crate) view: wgpu::TextureView,
+    bytes: u64,
 }
 
 impl WeightTexture {
@@ -58,9 +60,24 @@ impl WeightTexture {
     /// texels or the adapter's texture limit cannot hold it (the caller keeps reading the buffer).
     pub(crate) fn copy_of(gpu: &Gpu, buffer: &wgpu::Buffer, bytes: u64) -> Option<Arc<Self>> {
         let mut encoder = gpu.device.create_command_encoder(&Default::default());
-        let view = record_texture_copy(gpu, &mut encoder, buffer, bytes, "weight texture")?;
+        let (texture, view) =
+            record_texture_copy(gpu, &mut encoder, buffer, bytes, "weight texture")?;
         gpu.queue.submit([encoder.finish()]);
-        Some(Arc::new(Self { view }))
+        Some(Arc::new(Self {
+            texture,
+            view,
+            bytes,
+        }))
+    }
+
+    /// Record a copy of the buffer (written since) into this texture again.
+    pub(crate) fn record_refresh(
+        &self,
+        _gpu: &Gpu,
+        encoder: &mut wgpu::CommandEncoder,
+        buffer: &wgpu::Buffer,
+    ) {
+        record_copy_into(encoder, buffer, &self.texture, self.bytes / TEXEL_BYTES);
     }
 }
 
@@ -73,7 +90,7 @@ pub(crate) fn record_texture_copy(
     buffer: &wgpu::Buffer,
     bytes: u64,
     label: &str,
-) -> Option<wgpu::TextureView> {
+) -> Option<(wgpu::Texture, wgpu::TextureView)> {
     let max_dim = gpu.limits.max_texture_dimension_2d;
     let texels = bytes / TEXEL_BYTES;
     if bytes == 0 || !bytes.is_multiple_of(TEXEL_BYTES) || max_dim < WIDTH {
@@ -96,6 +113,20 @@ pub(crate) fn record_texture_copy(
     )
     // Out of memory: the weight stays readable from its buffer.
     .ok()?;
+    record_copy_into(encoder, buffer, &texture, texels);
+    let view = texture.create_view(&Default::default());
+    Some((texture, view))
+}
+
+/// The buffer's first `texels` vec4s into `texture`, in the `wload` layout.
+fn record_copy_into(
+    encoder: &mut wgpu::CommandEncoder,
+    buffer: &wgpu::Buffer,
+    texture: &wgpu::Texture,
+    texels: u64,
+) {
+    let full_rows = texels / WIDTH as u64;
+    let rest = (texels % WIDTH as u64) as u32;
     let mut copy = |first_row: u32, width: u32, rows: u32| {
         encoder.copy_buffer_to_texture(
             wgpu::TexelCopyBufferInfo {
@@ -107,7 +138,7 @@ pub(crate) fn record_texture_copy(
                 },
             },
             wgpu::TexelCopyTextureInfo {
-                texture: &texture,
+                texture,
                 mip_level: 0,
                 origin: wgpu::Origin3d {
                     x: 0,
@@ -129,7 +160,6 @@ pub(crate) fn record_texture_copy(
     if rest > 0 {
         copy(full_rows as u32, rest, 1);
     }
-    Some(texture.create_view(&Default::default()))
 }
 
 /// A plain 2D texture (one mip level, one sample) of `size` texels; a failed allocation is

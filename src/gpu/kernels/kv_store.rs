@@ -115,7 +115,7 @@ impl KvStore {
                         format!("texel copies move whole vec4s: {count} elements from {src_at} to {dst_at}")
                     },
                 )?;
-                TexelTensor::record_copy(rec, s, src_at / 4, d, dst_at / 4, count / 4)
+                rec.copy_texels(s, src_at / 4, d, dst_at / 4, count / 4)
             }
             _ => Err(shape_error(
                 KERNEL,

@@ -7,7 +7,7 @@ use std::time::Instant;
 use super::sampling::{log_softmax, Sampler, Sampling};
 
 use crate::gpu::kernels::qmatmul::{qmatmul, QMatmulOptions};
-use crate::gpu::{Recorder, Tensor, TexelTensor};
+use crate::gpu::{Recorder, Tensor};
 use crate::model::error::{ModelError, ModelResult};
 
 impl Llama {
@@ -72,23 +72,8 @@ impl Llama {
                         (h * 4) as u64,
                     );
                 }
-                // Keep the texel copy in step (the LM head reads x from it) or drop it.
-                match (x.texels(), xl.texels()) {
-                    (Some(src), Some(dst)) if h.is_multiple_of(4) => {
-                        for (i, &(_, r)) in picked.iter().enumerate() {
-                            TexelTensor::record_copy(
-                                &mut rec,
-                                src,
-                                r * h / 4,
-                                dst,
-                                i * h / 4,
-                                h / 4,
-                            )?;
-                        }
-                        xl
-                    }
-                    _ => xl.without_texels(),
-                }
+                // The recorder copies the texel rows along (the LM head reads x from them).
+                xl
             }
         };
         let logits = qmatmul(
