@@ -156,116 +156,12 @@ impl Dataset {
         data_file: &str,
         text: &str,
     ) -> NavResult<Self> {
-        let mut instances = Vec::new();
-        let mut by_id = HashMap::new();
-        for (i, raw) in text.lines().enumerate() {
-            let line = i + 1;
-            if raw.trim().is_empty() {
-                continue;
-            }
-            let bad = |why: String| {
-                NavError::Malformed {
-                file: data_file.to_string(),
-                line,
-                why,
-                expected: "one JSON object a line with id/route_id, route_panoids, navigation_text, start_heading",
-            }
-            };
-            let v: serde_json::Value =
-                serde_json::from_str(raw).map_err(|e| bad(format!("invalid JSON: {e}")))?;
-            let id_key = match name {
-                DatasetName::Touchdown => "route_id",
-                DatasetName::Map2seq => "id",
-            };
-            let id = v
-                .get(id_key)
-                .and_then(json_id)
-                .ok_or_else(|| bad(format!("no {id_key:?} field")))?;
-            let panoids = v
-                .get("route_panoids")
-                .and_then(|r| r.as_array())
-                .ok_or_else(|| bad("no \"route_panoids\" array".into()))?;
-            let mut route = Vec::with_capacity(panoids.len());
-            for p in panoids {
-                let p = p
-                    .as_str()
-                    .ok_or_else(|| bad("a route panorama is not a string".into()))?;
-                let idx = graph.index_of(p).ok_or_else(|| NavError::UnknownPanorama {
-                    file: data_file.to_string(),
-                    line,
-                    panoid: p.to_string(),
-                    context: "in route_panoids, not in the graph's nodes.txt",
-                })?;
-                route.push(idx);
-            }
-            if route.is_empty() {
-                return Err(NavError::EmptyRoute {
-                    file: data_file.to_string(),
-                    line,
-                    id,
-                });
-            }
-            // A gold route is a walk: metrics and the teacher step along its links.
-            if let Some(i) = route
-                .windows(2)
-                .position(|w| graph.heading_to(w[0], w[1]).is_none())
-            {
-                return Err(bad(format!(
-                    "instance {id}: route_panoids[{}] {:?} is not linked from route_panoids[{i}] \
-                     {:?}; no edge of the graph's links.txt joins them",
-                    i + 1,
-                    graph.panoid(route[i + 1]),
-                    graph.panoid(route[i])
-                )));
-            }
-            let file_start_heading_deg = v
-                .get("start_heading")
-                .and_then(json_f64)
-                .ok_or_else(|| bad("no numeric \"start_heading\"".into()))?;
-            let file_start_heading_deg = in_range(file_start_heading_deg, MAX_ANGLE_DEG)
-                .ok_or_else(|| {
-                    bad(format!(
-                        "start_heading {file_start_heading_deg} is not an angle between \
-                         -{MAX_ANGLE_DEG} and {MAX_ANGLE_DEG} degrees"
-                    ))
-                })?;
-            let start_heading_deg = match name {
-                DatasetName::Touchdown => closest_heading(
-                    file_start_heading_deg,
-                    graph.out_edges(route[0]).iter().map(|e| e.heading_deg),
-                )
-                .unwrap_or(file_start_heading_deg),
-                DatasetName::Map2seq => file_start_heading_deg,
-            };
-            let navigation_text = v
-                .get("navigation_text")
-                .and_then(|t| t.as_str())
-                .unwrap_or_default()
-                .to_string();
-            if by_id.insert(id.clone(), instances.len()).is_some() {
-                return Err(NavError::DuplicateInstance {
-                    file: data_file.to_string(),
-                    line,
-                    id,
-                });
-            }
-            instances.push(Instance {
-                id,
-                route,
-                navigation_text,
-                start_heading_deg,
-                file_start_heading_deg,
-                line,
-            });
-        }
-        if instances.is_empty() {
-            // Scoring nothing would print TC 0.00 and exit 0 as if a run had failed every episode.
-            return Err(NavError::Empty {
-                file: data_file.to_string(),
-                what: "instances",
-                fix: "the split file holds no JSON line; is it the right file, fully downloaded?",
-            });
-        }
+        let instances = parse_instances(name, &graph, data_file, text)?;
+        let by_id = instances
+            .iter()
+            .enumerate()
+            .map(|(i, inst)| (inst.id.clone(), i))
+            .collect();
         Ok(Self {
             name,
             scenario,
@@ -309,4 +205,124 @@ fn json_f64(v: &serde_json::Value) -> Option<f64> {
         serde_json::Value::String(s) => s.trim().parse().ok(),
         _ => None,
     }
+}
+
+/// The instances of a split file's text (JSON Lines) over `graph`; `data_file` labels errors.
+pub fn parse_instances(
+    name: DatasetName,
+    graph: &StreetGraph,
+    data_file: &str,
+    text: &str,
+) -> NavResult<Vec<Instance>> {
+    let mut instances = Vec::new();
+    let mut by_id = HashMap::new();
+    for (i, raw) in text.lines().enumerate() {
+        let line = i + 1;
+        if raw.trim().is_empty() {
+            continue;
+        }
+        let bad = |why: String| {
+            NavError::Malformed {
+            file: data_file.to_string(),
+            line,
+            why,
+            expected: "one JSON object a line with id/route_id, route_panoids, navigation_text, start_heading",
+        }
+        };
+        let v: serde_json::Value =
+            serde_json::from_str(raw).map_err(|e| bad(format!("invalid JSON: {e}")))?;
+        let id_key = match name {
+            DatasetName::Touchdown => "route_id",
+            DatasetName::Map2seq => "id",
+        };
+        let id = v
+            .get(id_key)
+            .and_then(json_id)
+            .ok_or_else(|| bad(format!("no {id_key:?} field")))?;
+        let panoids = v
+            .get("route_panoids")
+            .and_then(|r| r.as_array())
+            .ok_or_else(|| bad("no \"route_panoids\" array".into()))?;
+        let mut route = Vec::with_capacity(panoids.len());
+        for p in panoids {
+            let p = p
+                .as_str()
+                .ok_or_else(|| bad("a route panorama is not a string".into()))?;
+            let idx = graph.index_of(p).ok_or_else(|| NavError::UnknownPanorama {
+                file: data_file.to_string(),
+                line,
+                panoid: p.to_string(),
+                context: "in route_panoids, not in the graph's nodes.txt",
+            })?;
+            route.push(idx);
+        }
+        if route.is_empty() {
+            return Err(NavError::EmptyRoute {
+                file: data_file.to_string(),
+                line,
+                id,
+            });
+        }
+        // A gold route is a walk: metrics and the teacher step along its links.
+        if let Some(i) = route
+            .windows(2)
+            .position(|w| graph.heading_to(w[0], w[1]).is_none())
+        {
+            return Err(bad(format!(
+                "instance {id}: route_panoids[{}] {:?} is not linked from route_panoids[{i}] \
+                 {:?}; no edge of the graph's links.txt joins them",
+                i + 1,
+                graph.panoid(route[i + 1]),
+                graph.panoid(route[i])
+            )));
+        }
+        let file_start_heading_deg = v
+            .get("start_heading")
+            .and_then(json_f64)
+            .ok_or_else(|| bad("no numeric \"start_heading\"".into()))?;
+        let file_start_heading_deg =
+            in_range(file_start_heading_deg, MAX_ANGLE_DEG).ok_or_else(|| {
+                bad(format!(
+                    "start_heading {file_start_heading_deg} is not an angle between \
+                     -{MAX_ANGLE_DEG} and {MAX_ANGLE_DEG} degrees"
+                ))
+            })?;
+        let start_heading_deg = match name {
+            DatasetName::Touchdown => closest_heading(
+                file_start_heading_deg,
+                graph.out_edges(route[0]).iter().map(|e| e.heading_deg),
+            )
+            .unwrap_or(file_start_heading_deg),
+            DatasetName::Map2seq => file_start_heading_deg,
+        };
+        let navigation_text = v
+            .get("navigation_text")
+            .and_then(|t| t.as_str())
+            .unwrap_or_default()
+            .to_string();
+        if by_id.insert(id.clone(), instances.len()).is_some() {
+            return Err(NavError::DuplicateInstance {
+                file: data_file.to_string(),
+                line,
+                id,
+            });
+        }
+        instances.push(Instance {
+            id,
+            route,
+            navigation_text,
+            start_heading_deg,
+            file_start_heading_deg,
+            line,
+        });
+    }
+    if instances.is_empty() {
+        // Scoring nothing would print TC 0.00 and exit 0 as if a run had failed every episode.
+        return Err(NavError::Empty {
+            file: data_file.to_string(),
+            what: "instances",
+            fix: "the split file holds no JSON line; is it the right file, fully downloaded?",
+        });
+    }
+    Ok(instances)
 }

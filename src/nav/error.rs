@@ -68,6 +68,8 @@ pub enum NavError {
     #[error("agent failed: {0}")]
     // No #[source]: the message already carries the cause, which anyhow would print twice.
     Agent(Box<dyn std::error::Error + Send + Sync>),
+    #[error("synthetic episodes: {why} ({fix})")]
+    Synthetic { why: String, fix: &'static str },
     #[error("cannot write {path}: {why}")]
     Output { path: PathBuf, why: String },
 }

@@ -18,6 +18,7 @@ pub mod progress;
 pub mod sample;
 pub mod scheduler;
 pub mod shard;
+pub mod synthetic;
 pub mod teacher;
 pub mod topology_map;
 
