@@ -37,6 +37,8 @@ enum Command {
     Merge(cli::merge::MergeArgs),
     /// LoRA-train the decision LLM on teacher-forced gold episodes (leak-free instances only).
     Train(cli::train::TrainArgs),
+    /// Write synthetic episodes (seen-area routes, instructions made from them) to inspect.
+    Synth(cli::synth::SynthArgs),
 }
 
 fn main() {
@@ -57,6 +59,7 @@ fn main() {
         Command::Landmarks(args) => cli::landmarks::landmarks(&args),
         Command::Merge(args) => cli::merge::merge(&args),
         Command::Train(args) => cli::train::train(&args),
+        Command::Synth(args) => cli::synth::synth(&args),
     };
     if let Err(err) = result {
         eprintln!("error: {}", cli::error_text(&err));

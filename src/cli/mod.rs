@@ -10,6 +10,7 @@ pub mod merge;
 pub mod navagent;
 pub mod recognize;
 pub mod run;
+pub mod synth;
 pub mod train;
 
 /// The error and its causes on one line, `a: b: c`, like anyhow's `{:#}`, but a cause whose

@@ -108,6 +108,8 @@ pub struct TrainArgs {
     #[arg(long)]
     pub quiet: bool,
     #[command(flatten)]
+    pub synthetic: super::synth::SyntheticArgs,
+    #[command(flatten)]
     pub adapter: super::info::AdapterArgs,
 }
 
@@ -291,12 +293,17 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     } else {
         0
     };
-    for inst in set.kept.iter().take(args.limit.unwrap_or(usize::MAX)) {
+    let synthetic = args.synthetic.load(&set.graph, set.name)?;
+    let real = set.kept.iter().take(args.limit.unwrap_or(usize::MAX));
+    let made = synthetic.iter().flat_map(|s| &s.instances);
+    let mut real_examples = 0;
+    for (inst, is_real) in real.map(|i| (i, true)).chain(made.map(|i| (i, false))) {
         let sequence = teacher.sequence(&set.graph, inst, set.name, map_tokens)?;
         if sequence.tokens.len() > args.max_context {
             too_long += 1;
             continue;
         }
+        real_examples += usize::from(is_real);
         let maps = if args.train_map {
             gold_step_maps(&set.graph, inst, set.name)
         } else {
@@ -310,12 +317,18 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         });
     }
     let tokens: usize = examples.iter().map(|e| e.sequence.tokens.len()).sum();
-    eprintln!(
-        "training on {} sequences ({tokens} tokens, {} action tokens); {too_long} longer than --max-context {} left out",
+    let mut data_summary = vec![set.summary()];
+    data_summary.extend(synthetic.as_ref().map(|s| s.summary()));
+    data_summary.push(format!(
+        "training on {} sequences: {real_examples} real, {} synthetic ({tokens} tokens, {} action tokens); {too_long} longer than --max-context {} left out",
         examples.len(),
+        examples.len() - real_examples,
         examples.iter().map(|e| e.sequence.targets.len()).sum::<usize>(),
         args.max_context
-    );
+    ));
+    eprintln!("{}", data_summary[1..].join("\n"));
+    std::fs::write(args.out.join("data.txt"), data_summary.join("\n") + "\n")
+        .with_context(|| format!("writing {}", args.out.join("data.txt").display()))?;
     anyhow::ensure!(!examples.is_empty(), "no training sequences are left");
     let sequences: Vec<_> = examples.iter().map(|e| &e.sequence).collect();
     let weights = action_weights(

@@ -145,10 +145,28 @@ pub fn cache_path(dir: &Path, graph: &StreetGraph, seed: u64, count: usize) -> P
 
 /// Synthetic episodes read from, or first written to, their cache file.
 pub struct SyntheticSet {
+    pub seed: u64,
     pub instances: Vec<Instance>,
     pub file: PathBuf,
     /// True when the file was already there and was read instead of generated.
     pub reused: bool,
+}
+
+impl SyntheticSet {
+    /// One line for the training log: how many, which seed, and the file.
+    pub fn summary(&self) -> String {
+        format!(
+            "{} synthetic episodes (seed {}) {} {}",
+            self.instances.len(),
+            self.seed,
+            if self.reused {
+                "read from"
+            } else {
+                "written to"
+            },
+            self.file.display()
+        )
+    }
 }
 
 /// The `count` episodes of `seed` on `graph`: read from `dir`'s cache file when it is there,
@@ -180,6 +198,7 @@ pub fn cached(graph: &StreetGraph, dir: &Path, seed: u64, count: usize) -> NavRe
             });
         }
         return Ok(SyntheticSet {
+            seed,
             instances,
             file,
             reused: true,
@@ -191,6 +210,7 @@ pub fn cached(graph: &StreetGraph, dir: &Path, seed: u64, count: usize) -> NavRe
         .collect();
     write_atomically(&file, &to_json_lines(graph, &instances))?;
     Ok(SyntheticSet {
+        seed,
         instances,
         file,
         reused: false,
