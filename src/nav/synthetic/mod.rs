@@ -69,7 +69,7 @@ pub fn generate(
             }
             Err(NavError::Synthetic {
                 why: format!(
-                    "no route of {} panoramas with {} turns found in {MAX_ATTEMPTS} walks \
+                    "no route of {} panoramas with {} turn(s) found in {MAX_ATTEMPTS} walks \
                      (episode {index})",
                     target.panoramas, target.turns
                 ),
