@@ -21,7 +21,7 @@ pub use facts::RouteFacts;
 pub use stats::RouteStats;
 pub use walk::RouteShape;
 
-/// Walk attempts per episode before giving up (the public graph needs about 5 on average).
+/// Walk attempts per episode before giving up (a graph with no room for such routes).
 const MAX_ATTEMPTS: usize = 100_000;
 
 /// The id of synthetic episode `index` of `seed` (never a number, so never a Map2seq id).

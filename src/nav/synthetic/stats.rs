@@ -48,6 +48,10 @@ pub struct RouteStats {
     pub intersections: Summary,
     /// Fraction of routes with `k` turns, `k` = 0, 1, … (the last entry: that many or more).
     pub turn_histogram: Vec<f64>,
+    /// Which intersection the first turn is at (routes with a turn).
+    pub first_turn_intersection: Summary,
+    /// Panoramas moved after the last turn (routes with a turn).
+    pub steps_after_last_turn: Summary,
     /// Fraction of routes whose last panorama is an intersection.
     pub ends_at_intersection: f64,
     /// Fraction of turns that take more than one rotation.
@@ -77,6 +81,17 @@ impl RouteStats {
             panoramas: Summary::of(facts.iter().map(|f| f.panoramas)),
             turns: Summary::of(facts.iter().map(|f| f.turns.len())),
             intersections: Summary::of(facts.iter().map(|f| f.intersection_indexes.len())),
+            first_turn_intersection: Summary::of(
+                facts
+                    .iter()
+                    .filter(|f| !f.turns.is_empty())
+                    .map(|f| f.legs()[0].intersections),
+            ),
+            steps_after_last_turn: Summary::of(
+                facts
+                    .iter()
+                    .filter_map(|f| Some(f.panoramas - 1 - f.turns.last()?.route_index)),
+            ),
             turn_histogram,
             ends_at_intersection: facts
                 .iter()
@@ -99,6 +114,7 @@ impl std::fmt::Display for RouteStats {
         write!(
             f,
             "{} routes: panoramas {}, turns {}, intersections {}, turn histogram 0..{}+ [{}], \
+             first turn at intersection {}, steps after the last turn {}, \
              ends at an intersection {:.3}, multi-rotation turns {:.3}, with turn_around {:.3}",
             self.routes,
             self.panoramas,
@@ -106,6 +122,8 @@ impl std::fmt::Display for RouteStats {
             self.intersections,
             TURN_HISTOGRAM_BINS - 1,
             hist.join(", "),
+            self.first_turn_intersection,
+            self.steps_after_last_turn,
             self.ends_at_intersection,
             self.multi_rotation_turns,
             self.with_turn_around
