@@ -1,7 +1,8 @@
 //! The navigation environment, with no GPU code: the Touchdown street graph, VELMA-layout
 //! datasets, the navigator and episode rules of the reference implementation, the gold
 //! teacher, metrics (TC, SPD, KPA, nDTW, SED), NavAgent's topology map, the agent trait and
-//! the batched episode scheduler, plus writers and a path plot.
+//! the batched episode scheduler, plus writers, a path plot and synthetic training episodes
+//! on the seen-area graph.
 pub mod action;
 pub mod agent;
 pub mod dataset;
