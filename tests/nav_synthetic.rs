@@ -281,6 +281,7 @@ fn a_seed_gives_the_same_file_and_the_file_is_reused() {
     std::fs::write(&again.file, &bytes_a[..bytes_a.len() / 2]).unwrap();
     let err = cached(&graph, &a, 11, 50).err().unwrap().to_string();
     assert!(err.contains(&again.file.display().to_string()), "{err}");
+    assert!(err.contains("delete the file"), "{err}");
     for d in [a, b] {
         std::fs::remove_dir_all(d).ok();
     }

@@ -175,27 +175,19 @@ pub fn cached(graph: &StreetGraph, dir: &Path, seed: u64, count: usize) -> NavRe
     let file = cache_path(dir, graph, seed, count);
     if file.is_file() {
         let text = std::fs::read_to_string(&file).map_err(io_err(&file))?;
-        let instances = parse_instances(
-            DatasetName::Map2seq,
-            graph,
-            &file.display().to_string(),
-            &text,
-        )?;
+        let broken = |why: String| NavError::Synthetic {
+            why,
+            fix: "delete the file; it is made again",
+        };
+        let name = file.display().to_string();
+        let instances = parse_instances(DatasetName::Map2seq, graph, &name, &text)
+            .map_err(|e| broken(format!("the cached file cannot be read: {e}")))?;
         let expected = (0..count).map(|i| synthetic_id(seed, i));
-        if instances.len() != count
-            || !instances
-                .iter()
-                .map(|i| &i.id)
-                .eq(expected.collect::<Vec<_>>().iter())
-        {
-            return Err(NavError::Synthetic {
-                why: format!(
-                    "{} holds {} episodes, not the {count} of seed {seed} its name says",
-                    file.display(),
-                    instances.len()
-                ),
-                fix: "delete the file; it is made again",
-            });
+        if !instances.iter().map(|i| i.id.clone()).eq(expected) {
+            return Err(broken(format!(
+                "{name} holds {} episodes, not the {count} of seed {seed} its name says",
+                instances.len()
+            )));
         }
         return Ok(SyntheticSet {
             seed,
