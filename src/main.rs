@@ -39,6 +39,8 @@ enum Command {
     Report(cli::report::ReportArgs),
     /// LoRA-train the decision LLM on teacher-forced gold episodes (leak-free instances only).
     Train(cli::train::TrainArgs),
+    /// Write synthetic episodes (seen-area routes, instructions made from them) to inspect.
+    Synth(cli::synth::SynthArgs),
 }
 
 fn main() {
@@ -60,6 +62,7 @@ fn main() {
         Command::Merge(args) => cli::merge::merge(&args),
         Command::Report(args) => cli::report::report(&args),
         Command::Train(args) => cli::train::train(&args),
+        Command::Synth(args) => cli::synth::synth(&args),
     };
     if let Err(err) = result {
         eprintln!("error: {}", cli::error_text(&err));

@@ -11,6 +11,7 @@ pub mod navagent;
 pub mod recognize;
 pub mod report;
 pub mod run;
+pub mod synth;
 pub mod train;
 
 /// The error and its causes on one line, `a: b: c`, like anyhow's `{:#}`, but a cause whose
