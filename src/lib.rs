@@ -1,8 +1,24 @@
 //! navagent-gpu: the NavAgent vision-and-language navigation agent on any GPU through wgpu.
 //!
-//! Layers, from the bottom: [`gpu`] (device, tensors, pipelines, kernel launchers),
-//! [`model`] (loaders and networks built from the kernels), [`nav`] (graph, environment,
-//! metrics, topology map, agent trait, scheduler; no GPU code). Arrows only point down;
+//! Layers, from the bottom (arrows only point down; no circles inside a layer):
+//! - [`gpu`]: the only code that talks to wgpu. Inside it, from the bottom: `config` (how a
+//!   device is opened, read once), `registry`, `pipelines`, `kernel_times`, `error`,
+//!   `core_keeper`; `device` (the device, its limits, allocation and readback);
+//!   `weight_texture` and `texel_tensor` (device-specific layouts); `tensor`, whose storage
+//!   owns those layouts; `recorder` (which keeps them equal to the buffers on every write) and
+//!   `profiler`; then `kernels`, one launcher file per WGSL kernel family.
+//! - [`model`]: loaders (GGUF, safetensors, .pth) and networks built only from `gpu::kernels`
+//!   (LLaMA with LoRA and its training passes, MiniLM, EfficientNet, the recognizer, the
+//!   topology-map encoder).
+//! - [`nav`]: no GPU code. The street graph, datasets, navigator, gold teacher, metrics,
+//!   topology map, the agent trait and the batched scheduler, writers, the HTML report and
+//!   synthetic episodes.
+//! - [`agent`]: NavAgent, joining `model` and `nav` through the agent trait.
+//! - [`train`]: beside `agent`: leak-free data, adapters in PEFT's format, checkpoints and the
+//!   training loop (it lays sequences out with the agent's own prompt).
+//! - [`bench`](mod@bench): kernel and training microbenchmarks over `gpu` and `model`.
+//! - The command line (`src/cli`, in the binary) on top of everything.
+//!
 //! [`rng`] is a leaf every layer may use.
 pub mod agent;
 pub mod bench;

@@ -1,4 +1,5 @@
-//! The only layer that talks to wgpu: device, tensors, pipelines, kernel launchers.
+//! The only layer that talks to wgpu: device, tensors, pipelines, kernel launchers (the
+//! order inside it is in the crate's documentation).
 pub mod config;
 pub mod core_keeper;
 pub mod device;
