@@ -532,7 +532,7 @@ fn fused_qkv_rope_and_scatter_match_f64_reference() {
 /// partial tile packed after the full ones, and block j of a tile's rows side by side.
 #[test]
 fn quant_block_slots_are_a_permutation_with_tiles_block_major() {
-    use navagent_gpu::gpu::tensor::{quant_block_slot, QUANT_ROW_TILE};
+    use navagent_gpu::gpu::dtype::{quant_block_slot, QUANT_ROW_TILE};
     for (rows, nb) in [(1, 1), (64, 2), (130, 3), (200, 18)] {
         let mut seen = vec![false; rows * nb];
         for r in 0..rows {

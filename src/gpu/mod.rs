@@ -3,6 +3,7 @@
 pub mod config;
 pub mod core_keeper;
 pub mod device;
+pub mod dtype;
 pub mod error;
 pub mod kernel_times;
 pub mod kernels;
@@ -16,11 +17,12 @@ pub mod weight_texture;
 
 pub use config::{AdapterChoice, DeviceConfig, Switch};
 pub use device::{list_adapters, quiet_headless_vulkan_layers, AdapterSummary, Gpu};
+pub use dtype::DType;
 pub use error::{GpuError, GpuResult};
 pub use kernel_times::KernelTime;
 pub use pipelines::{Access, Defines, KernelSpec};
 pub use profiler::format_kernel_times;
 pub use recorder::{grid_1d, Binding, Recorder};
 pub use registry::{AdapterProfile, KernelPaths, KernelRegistry, Variant};
-pub use tensor::{DType, Tensor};
+pub use tensor::Tensor;
 pub use texel_tensor::TexelTensor;

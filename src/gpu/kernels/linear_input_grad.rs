@@ -13,8 +13,8 @@ use super::matmul_backward_split::{
     TARGET_WORKGROUPS, VARIANT_FAMILY,
 };
 use super::u32_of;
+use crate::gpu::dtype::QUANT_BLOCK;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::tensor::QUANT_BLOCK;
 use crate::gpu::weight_texture::wgsl_texture_fn;
 use crate::gpu::{Access, Binding, DType, Defines, KernelSpec, Recorder, Tensor, Variant};
 

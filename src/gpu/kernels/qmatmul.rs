@@ -14,8 +14,8 @@ pub use super::qkv_rope::qkv_rope_scatter;
 use super::qmatmul_wgsl::block_vec4s;
 pub(super) use super::qmatmul_wgsl::QmatmulShader;
 use super::{u32_of, Activation};
+use crate::gpu::dtype::QUANT_BLOCK;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::tensor::QUANT_BLOCK;
 use crate::gpu::{Binding, DType, Defines, KernelSpec, Recorder, Tensor, TexelTensor};
 
 const SOURCE: &str = include_str!("../../../shaders/qmatmul.wgsl");

@@ -5,7 +5,7 @@
 //! fills a [`QmatmulShader`] from its operands and the device's kernel paths.
 use super::kv_store::wgsl_cache_writers;
 use super::ACTIVATIONS_WGSL;
-use crate::gpu::tensor::QUANT_ROW_TILE;
+use crate::gpu::dtype::QUANT_ROW_TILE;
 use crate::gpu::texel_tensor::{wgsl_load, wgsl_store};
 use crate::gpu::weight_texture::{
     wgsl_buffer_fn, wgsl_buffer_load, wgsl_texture_fn, wgsl_texture_load,
@@ -125,7 +125,7 @@ fn unrolled(
         }
     }
     if dtype.is_quantized() {
-        // The quant plane's row tiles (gpu::tensor::quant_block_slot): an invocation's
+        // The quant plane's row tiles (gpu::dtype::quant_block_slot): an invocation's
         // columns, clamped or not, lie in one tile, whose width sets the stride of j.
         setup += &format!(
             "let tile_width = min({QUANT_ROW_TILE}u, p.n - (min(c0, p.n - 1u) & ~{}u));\n    ",

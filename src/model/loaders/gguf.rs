@@ -8,7 +8,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use crate::gpu::tensor::QUANT_BLOCK;
+use crate::gpu::dtype::QUANT_BLOCK;
 use crate::gpu::DType;
 use crate::model::error::{io_err, ModelError, ModelResult};
 
