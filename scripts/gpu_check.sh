@@ -22,7 +22,8 @@ PACK=gpu_check
 # Test files that need no fetched weights: kernels, gradients, optimizer, tiny-model training.
 TESTS="gpu_device kernels_attention kernels_conv kernels_elementwise kernels_embedding kernels_gcn
 kernels_lora kernels_matmul kernels_norm kernels_pool kernels_rope kernels_softmax grad_attention
-grad_gcn grad_matmul grad_pointwise optimizer_adamw train_lora_grad train_run llama_tiny topo_encoder"
+grad_gcn grad_matmul grad_pointwise optimizer_adamw train_lora_grad train_run llama_tiny topo_encoder
+device_config tensor_layouts"
 # What travels to the GPU machine is at most 64 MiB; keep the pack well inside it.
 MAX_PACK_BYTES=$((48 * 1024 * 1024))
 

@@ -5,10 +5,11 @@ use anyhow::Context;
 use navagent_gpu::nav::metrics::AggregateMetrics;
 use navagent_gpu::nav::{output, predictions, sample, Dataset, DatasetName, Scenario};
 
-#[derive(clap::Args)]
-pub struct EvalArgs {
+/// Which split of which dataset: every command that reads one takes these.
+#[derive(clap::Args, Clone, Debug)]
+pub struct SplitArgs {
     /// VELMA-layout datasets folder (`<dataset>_<scenario>/graph`, `/data`); the embedded
-    /// sample when left out.
+    /// sample (Map2seq/Touchdown unseen dev) when left out.
     #[arg(long, env = "NAVAGENT_DATA_DIR")]
     pub data_dir: Option<PathBuf>,
     /// touchdown or map2seq.
@@ -19,6 +20,24 @@ pub struct EvalArgs {
     pub scenario: Scenario,
     #[arg(long, default_value = "dev")]
     pub split: String,
+}
+
+impl SplitArgs {
+    /// The split, from `--data-dir` or the embedded sample.
+    pub fn load(&self) -> anyhow::Result<Dataset> {
+        load_dataset(
+            self.data_dir.as_deref(),
+            self.dataset,
+            self.scenario,
+            &self.split,
+        )
+    }
+}
+
+#[derive(clap::Args)]
+pub struct EvalArgs {
+    #[command(flatten)]
+    pub source: SplitArgs,
     /// JSON Lines of {"id", "actions": [...]} (replayed from the start; Map2seq without the
     /// automatic first forward) or {"id", "path": [panoid, ...]}.
     #[arg(long)]
@@ -51,12 +70,7 @@ pub fn load_dataset(
 }
 
 pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
-    let dataset = load_dataset(
-        args.data_dir.as_deref(),
-        args.dataset,
-        args.scenario,
-        &args.split,
-    )?;
+    let dataset = args.source.load()?;
     let options = predictions::ParseOptions {
         lenient: args.lenient,
     };

@@ -12,21 +12,11 @@ use navagent_gpu::gpu::Gpu;
 use navagent_gpu::model::llama::{Llama, LoadOptions};
 use navagent_gpu::nav::dataset::{dataset_dir, json_id};
 use navagent_gpu::nav::shard::Shard;
-use navagent_gpu::nav::{DatasetName, Scenario};
-
-use super::eval::load_dataset;
 
 #[derive(clap::Args)]
 pub struct LandmarksArgs {
-    /// VELMA-layout datasets folder; the embedded sample when left out.
-    #[arg(long, env = "NAVAGENT_DATA_DIR")]
-    pub data_dir: Option<PathBuf>,
-    #[arg(long, default_value = "map2seq")]
-    pub dataset: DatasetName,
-    #[arg(long, default_value = "unseen")]
-    pub scenario: Scenario,
-    #[arg(long, default_value = "dev")]
-    pub split: String,
+    #[command(flatten)]
+    pub source: super::eval::SplitArgs,
     /// Only the first N instances.
     #[arg(long)]
     pub limit: Option<usize>,
@@ -80,19 +70,14 @@ pub fn landmarks(args: &LandmarksArgs) -> anyhow::Result<()> {
     if args.prompt_set.is_some_and(|k| k >= 10) {
         anyhow::bail!("--prompt-set is 0 to 9");
     }
-    let mut dataset = load_dataset(
-        args.data_dir.as_deref(),
-        args.dataset,
-        args.scenario,
-        &args.split,
-    )?;
+    let mut dataset = args.source.load()?;
     if let Some(n) = args.limit {
         dataset.truncate(n);
     }
-    let split_file = match &args.data_dir {
-        Some(d) => dataset_dir(d, args.dataset, args.scenario)
+    let split_file = match &args.source.data_dir {
+        Some(d) => dataset_dir(d, args.source.dataset, args.source.scenario)
             .join("data")
-            .join(format!("{}.json", args.split)),
+            .join(format!("{}.json", args.source.split)),
         None => Path::new(env!("CARGO_MANIFEST_DIR")).join(&dataset.data_file),
     };
     let ids = instructions_ids(&split_file);

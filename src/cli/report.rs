@@ -5,21 +5,12 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use navagent_gpu::nav::report::{self, ReportOptions};
-use navagent_gpu::nav::{Dataset, DatasetName, NavError, Scenario};
-
-use super::eval::load_dataset;
+use navagent_gpu::nav::{Dataset, DatasetName, NavError};
 
 #[derive(clap::Args)]
 pub struct ReportArgs {
-    /// VELMA-layout datasets folder; the embedded sample when left out.
-    #[arg(long, env = "NAVAGENT_DATA_DIR")]
-    pub data_dir: Option<PathBuf>,
-    #[arg(long, default_value = "map2seq")]
-    pub dataset: DatasetName,
-    #[arg(long, default_value = "unseen")]
-    pub scenario: Scenario,
-    #[arg(long, default_value = "dev")]
-    pub split: String,
+    #[command(flatten)]
+    pub source: super::eval::SplitArgs,
     /// JSON Lines of {"id", "actions": [...]} or {"id", "path": [...]}, as `run`, `merge` and
     /// `eval` read them; the decision records `run` adds are shown when present.
     #[arg(long)]
@@ -34,15 +25,10 @@ pub struct ReportArgs {
 }
 
 pub fn report(args: &ReportArgs) -> anyhow::Result<()> {
-    let dataset = load_dataset(
-        args.data_dir.as_deref(),
-        args.dataset,
-        args.scenario,
-        &args.split,
-    )?;
+    let dataset = args.source.load()?;
     let landmarks = landmark_phrases(
-        args.data_dir.as_deref(),
-        args.dataset,
+        args.source.data_dir.as_deref(),
+        args.source.dataset,
         args.landmarks.as_deref(),
     )?;
     let out = args
@@ -51,7 +37,7 @@ pub fn report(args: &ReportArgs) -> anyhow::Result<()> {
         .unwrap_or_else(|| report_path_beside(&args.trajectories));
     let written = write_report(&dataset, &args.trajectories, landmarks, &out);
     match written {
-        Err(e) if args.data_dir.is_none() && names_unknown_instance(&e) => Err(e.context(
+        Err(e) if args.source.data_dir.is_none() && names_unknown_instance(&e) => Err(e.context(
             "the embedded sample holds only the first instances of each split (30 Map2seq, 10 \
              Touchdown); give --data-dir for the file's whole split",
         )),

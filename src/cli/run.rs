@@ -4,11 +4,9 @@ use std::path::PathBuf;
 use anyhow::Context;
 use navagent_gpu::nav::shard::{self, covered_positions, describe_coverage, RunMeta, Shard};
 use navagent_gpu::nav::{
-    output, plot, run_selected, Agent, AggregateMetrics, Dataset, DatasetName, GoldAgent,
-    RandomAgent, Scenario, SchedulerConfig,
+    output, plot, run_selected, Agent, AggregateMetrics, Dataset, GoldAgent, RandomAgent,
+    SchedulerConfig,
 };
-
-use super::eval::load_dataset;
 
 #[derive(Clone, Copy, Debug, clap::ValueEnum, PartialEq, Eq)]
 pub enum AgentKind {
@@ -22,16 +20,8 @@ pub enum AgentKind {
 
 #[derive(clap::Args)]
 pub struct RunArgs {
-    /// VELMA-layout datasets folder; the embedded sample (Map2seq/Touchdown unseen dev) when
-    /// left out.
-    #[arg(long, env = "NAVAGENT_DATA_DIR")]
-    pub data_dir: Option<PathBuf>,
-    #[arg(long, default_value = "map2seq")]
-    pub dataset: DatasetName,
-    #[arg(long, default_value = "unseen")]
-    pub scenario: Scenario,
-    #[arg(long, default_value = "dev")]
-    pub split: String,
+    #[command(flatten)]
+    pub source: super::eval::SplitArgs,
     #[arg(long, value_enum, default_value = "navagent")]
     pub agent: AgentKind,
     #[command(flatten)]
@@ -78,13 +68,8 @@ const EMBEDDED_DEFAULT_EPISODES: usize = 8;
 const DEFAULT_OUT_DIR: &str = "navagent-run";
 
 pub fn run(args: &RunArgs) -> anyhow::Result<()> {
-    let mut dataset = load_dataset(
-        args.data_dir.as_deref(),
-        args.dataset,
-        args.scenario,
-        &args.split,
-    )?;
-    let embedded_default = args.data_dir.is_none() && args.agent == AgentKind::Navagent;
+    let mut dataset = args.source.load()?;
+    let embedded_default = args.source.data_dir.is_none() && args.agent == AgentKind::Navagent;
     // The embedded default is a newcomer's first run: one batch of episodes, a few minutes on
     // a 2-core machine through lavapipe (`--limit 30` runs the whole sample).
     let limit = args
@@ -94,7 +79,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     // as their number, so a resumed run makes the same choices as one run in one go.
     let covered = covered_positions(dataset.instances.len(), limit, args.shard);
     // What made the file, recorded beside it (FILE.meta.json) for --resume and `merge`.
-    let mut meta = RunMeta::for_split(&dataset, args.data_dir.as_deref());
+    let mut meta = RunMeta::for_split(&dataset, args.source.data_dir.as_deref());
     meta.limit = limit;
     meta.shard = args.shard;
     meta.config = run_config(args);
@@ -281,8 +266,8 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         println!("trajectories: {}", out.display());
         // Read back from the file just written, so a resumed run's report holds every episode.
         let landmarks = super::report::landmark_phrases(
-            args.data_dir.as_deref(),
-            args.dataset,
+            args.source.data_dir.as_deref(),
+            args.source.dataset,
             args.navagent.landmarks.as_deref(),
         )?;
         super::report::write_report(
