@@ -41,15 +41,18 @@ impl Llama {
         Ok(())
     }
 
-    /// Everything of a step up to the output of layer `layers - 1`: the inputs embedded, the
-    /// cache rows written, each layer recorded. None when no sequence has new tokens.
+    /// Everything of a step up to the output of layer `layers - 1`, recorded into the
+    /// caller's `rec` (which it flushes every LAYERS_PER_SUBMIT layers, so the device starts
+    /// early; the caller records what follows and submits): the inputs embedded, the cache
+    /// rows written, each layer recorded. None when no sequence has new tokens.
     pub(super) fn record_layers(
         &self,
+        rec: &mut Recorder,
         cache: &mut LlamaCache,
         inputs: &[SeqInput],
         adapter: Option<&str>,
         layers: usize,
-    ) -> ModelResult<Option<RecordedLayers<'_>>> {
+    ) -> ModelResult<Option<RecordedLayers>> {
         let c = &self.config;
         let gpu = &*self.gpu;
         let batch = cache.batch();
@@ -133,7 +136,6 @@ impl Llama {
         // The interleaved layout (GGUF) rotates pairs an invocation of the QKV projection holds
         // together, so RoPE and the cache writes become that dispatch's epilogue.
         let fuse_rope = !half_split && fused_rope_fits(gpu);
-        let mut rec = Recorder::new(gpu);
         // Per layer: QKV (RMSNorm fused) → RoPE + KV-cache scatter (fused into the QKV
         // projection for the interleaved layout) → attention → O + residual → gate/up/SwiGLU
         // (RMSNorm fused) → down + residual: five or six dispatches and attention's, without LoRA.
@@ -150,7 +152,7 @@ impl Llama {
             };
             let q = if fuse_rope && qkv_lora.is_none() {
                 qmatmul(
-                    &mut rec,
+                    rec,
                     &x,
                     &layer.w_qkv,
                     QMatmulOptions {
@@ -161,7 +163,7 @@ impl Llama {
                 )?
             } else {
                 let qkv = normed_linear(
-                    &mut rec,
+                    rec,
                     &x,
                     &layer.attn_norm,
                     c.rms_eps,
@@ -170,7 +172,7 @@ impl Llama {
                     false,
                 )?;
                 qkv_rope_scatter(
-                    &mut rec,
+                    rec,
                     &qkv,
                     rope.seq,
                     rope.row_seq,
@@ -182,7 +184,7 @@ impl Llama {
                 )?
             };
             let att = attention_packed(
-                &mut rec,
+                rec,
                 &q,
                 cache.k[l].as_kv(),
                 cache.v[l].as_kv(),
@@ -196,14 +198,14 @@ impl Llama {
             )?;
             let att = att.reshape(&[total, c.q_dim()])?;
             x = linear(
-                &mut rec,
+                rec,
                 &att,
                 &layer.wo,
                 ll.and_then(|a| a.o.as_ref()),
                 Some(&x),
             )?;
             let g = normed_linear(
-                &mut rec,
+                rec,
                 &x,
                 &layer.ffn_norm,
                 c.rms_eps,
@@ -212,7 +214,7 @@ impl Llama {
                 true,
             )?;
             x = linear(
-                &mut rec,
+                rec,
                 &g,
                 &layer.w_down,
                 ll.and_then(|a| a.down.as_ref()),
@@ -223,12 +225,7 @@ impl Llama {
             }
         }
         cache.lens = new_lens;
-        Ok(Some(RecordedLayers {
-            rec,
-            x,
-            n_rows,
-            starts,
-        }))
+        Ok(Some(RecordedLayers { x, n_rows, starts }))
     }
 }
 

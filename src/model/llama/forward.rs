@@ -21,10 +21,11 @@ impl Llama {
             )));
         }
         let mut cache = self.new_cache(1, input.tokens.len().max(1))?;
-        let Some(step) = self.record_layers(&mut cache, &[input], None, layers)? else {
+        let mut rec = Recorder::new(&self.gpu);
+        let Some(step) = self.record_layers(&mut rec, &mut cache, &[input], None, layers)? else {
             return Ok(Vec::new());
         };
-        step.rec.submit();
+        rec.submit();
         Ok(step.x.read_f32(&self.gpu)?)
     }
 
@@ -41,12 +42,9 @@ impl Llama {
         let c = &self.config;
         let gpu = &*self.gpu;
         let batch = cache.batch();
-        let Some(RecordedLayers {
-            mut rec,
-            x,
-            n_rows,
-            starts,
-        }) = self.record_layers(cache, inputs, adapter, c.n_layers)?
+        let mut rec = Recorder::new(gpu);
+        let Some(RecordedLayers { x, n_rows, starts }) =
+            self.record_layers(&mut rec, cache, inputs, adapter, c.n_layers)?
         else {
             return Ok(vec![Vec::new(); batch]);
         };

@@ -176,10 +176,9 @@ impl<'a> SeqInput<'a> {
     }
 }
 
-/// A step recorded up to some layer: its recorder (not yet submitted), the hidden states, and
-/// where each sequence's new rows start.
-struct RecordedLayers<'g> {
-    rec: Recorder<'g>,
+/// A step recorded up to some layer (into the caller's recorder, not yet submitted): the
+/// hidden states, and where each sequence's new rows start.
+struct RecordedLayers {
     x: Tensor,
     n_rows: Vec<usize>,
     starts: Vec<usize>,
