@@ -198,7 +198,7 @@ impl<'a> Cursor<'a> {
             None => Err(ModelError::Truncated {
                 path: self.path.to_path_buf(),
                 what: what.to_string(),
-                needed: self.pos as u64 + n as u64,
+                needed: (self.pos as u64).saturating_add(n as u64),
                 len: self.bytes.len() as u64,
             }),
         }
@@ -222,7 +222,8 @@ impl<'a> Cursor<'a> {
             return Err(ModelError::Truncated {
                 path: self.path.to_path_buf(),
                 what: format!("{what} (length {n})"),
-                needed: self.pos as u64 + n,
+                // Saturating: n comes straight from the file and may be near 2^64.
+                needed: (self.pos as u64).saturating_add(n),
                 len: self.bytes.len() as u64,
             });
         }
