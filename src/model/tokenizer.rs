@@ -75,8 +75,10 @@ impl TextTokenizer {
         let merges: Vec<(String, String)> = merges
             .iter()
             .map(|m| {
-                let (a, b) = m.split_once(' ').ok_or_else(|| {
-                    ModelError::Tokenizer(format!("merge {m:?} is not two tokens"))
+                let (a, b) = m.split_once(' ').ok_or_else(|| ModelError::Metadata {
+                    path: f.path.clone(),
+                    key: "tokenizer.ggml.merges".into(),
+                    message: format!("merge {m:?} is not two tokens separated by a space"),
                 })?;
                 Ok((a.to_string(), b.to_string()))
             })
@@ -84,7 +86,11 @@ impl TextTokenizer {
         let bpe = BPE::builder()
             .vocab_and_merges(vocab, merges)
             .build()
-            .map_err(tok_err)?;
+            .map_err(|e| ModelError::Metadata {
+                path: f.path.clone(),
+                key: "tokenizer.ggml.merges".into(),
+                message: format!("{e} (a merge names a token that tokenizer.ggml.tokens lacks)"),
+            })?;
         let mut inner = Tokenizer::new(bpe);
         // llama.cpp's "smollm"/"gpt2" pre-tokenizers: digits one by one (smollm), then GPT-2's regex.
         let pre = f.get_str("tokenizer.ggml.pre").unwrap_or("gpt2");
