@@ -1,7 +1,12 @@
 //! Reading an image file (PNG or JPEG, guessed from its bytes) with errors that name it. The
 //! JPEG decoder fills a missing tail with grey without a word, so a JPEG must also end with
-//! its end-of-image marker: a photo cut in half is refused, not classified.
+//! its end-of-image marker: a photo cut in half is refused, not classified. The header's size
+//! is checked against the file's before any pixel is allocated: a corrupt kilobyte must not
+//! make the decoder reserve half a gigabyte.
+use std::io::Cursor;
 use std::path::Path;
+
+use image::ImageDecoder;
 
 use crate::model::error::{ModelError, ModelResult};
 
@@ -20,6 +25,13 @@ pub fn check_jpeg_complete(bytes: &[u8]) -> Result<(), String> {
     Ok(())
 }
 
+/// The most decoded bytes (as decoded, or as RGB8, whichever is more) a file may stand for,
+/// per byte of file. Photos and Street View panoramas decode to 10-50x their JPEG or PNG
+/// size; deflate cannot compress beyond about 1032:1 and a Huffman JPEG spends at least a
+/// bit per 8x8 block and component, so a file that claims more is corrupt (or a flat colour
+/// no camera takes).
+pub const MAX_DECODED_BYTES_PER_FILE_BYTE: u64 = 1024;
+
 /// Decode `path`; `format` names what it should be in errors ("image", "equirectangular
 /// panorama").
 pub fn read_image(path: &Path, format: &'static str) -> ModelResult<image::DynamicImage> {
@@ -30,6 +42,26 @@ pub fn read_image(path: &Path, format: &'static str) -> ModelResult<image::Dynam
     };
     let bytes = std::fs::read(path).map_err(|e| fail(format!("cannot open: {e}")))?;
     check_jpeg_complete(&bytes).map_err(fail)?;
-    image::load_from_memory(&bytes)
-        .map_err(|e| fail(format!("cannot decode (truncated or not an image?): {e}")))
+    let cannot =
+        |e: image::ImageError| fail(format!("cannot decode (truncated or not an image?): {e}"));
+    let decoder = image::ImageReader::new(Cursor::new(&bytes))
+        .with_guessed_format()
+        .map_err(|e| fail(format!("cannot read: {e}")))?
+        .into_decoder()
+        .map_err(cannot)?;
+    let (w, h) = decoder.dimensions();
+    let decoded = decoder.total_bytes().max(w as u64 * h as u64 * 3);
+    // image's own default cap (512 MiB) stays for large files.
+    let allowed = MAX_DECODED_BYTES_PER_FILE_BYTE
+        .saturating_mul(bytes.len() as u64)
+        .min(512 << 20);
+    if decoded > allowed {
+        return Err(fail(format!(
+            "its header says {w}x{h} pixels ({decoded} bytes decoded) but the file holds only {} \
+             bytes, more than {MAX_DECODED_BYTES_PER_FILE_BYTE}x; the header is corrupt \
+             (download the file again)",
+            bytes.len()
+        )));
+    }
+    image::DynamicImage::from_decoder(decoder).map_err(cannot)
 }
