@@ -140,6 +140,8 @@ fn cpu_forward(wts: &FoldedWeights, img: &[f32]) -> Vec<f32> {
 }
 
 fn main() {
+    // First, before any thread: the Vulkan loader reads the variable it sets.
+    navagent_gpu::gpu::quiet_headless_vulkan_layers();
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("weights/cache/efficientnet/efficientnet-lite0-57934424.pth");
     let ckpt = TorchCheckpoint::open(&path)

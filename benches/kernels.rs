@@ -3,6 +3,8 @@ use navagent_gpu::bench::{self, BenchOptions};
 use navagent_gpu::gpu::{AdapterChoice, Gpu};
 
 fn main() {
+    // First, before any thread: the Vulkan loader reads the variable it sets.
+    navagent_gpu::gpu::quiet_headless_vulkan_layers();
     bench::serve_baseline_request();
     // cargo passes `--bench`; everything else names kernels.
     let filter: Vec<String> = std::env::args()

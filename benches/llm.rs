@@ -14,6 +14,8 @@ const PROMPT_TOKENS: usize = 344;
 const DECODE_STEPS: usize = 32;
 
 fn main() {
+    // First, before any thread: the Vulkan loader reads the variable it sets.
+    navagent_gpu::gpu::quiet_headless_vulkan_layers();
     let (gpu, model) = load_bench_smollm2();
     let adapter = format!("{} ({:?})", gpu.info.name, gpu.info.backend);
     let tok = model.tokenizer.as_ref().unwrap();

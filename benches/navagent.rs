@@ -11,6 +11,8 @@ use navagent_gpu::nav::sample::map2seq_sample;
 use navagent_gpu::nav::{run_episodes, Agent, SchedulerConfig};
 
 fn main() {
+    // First, before any thread: the Vulkan loader reads the variable it sets.
+    navagent_gpu::gpu::quiet_headless_vulkan_layers();
     let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("weights/cache/SmolLM2-135M-Instruct-Q4_1.gguf");
     assert!(

@@ -75,6 +75,8 @@ fn time_it(mut f: impl FnMut()) -> f64 {
 }
 
 fn main() {
+    // First, before any thread: the Vulkan loader reads the variable it sets.
+    navagent_gpu::gpu::quiet_headless_vulkan_layers();
     let dir = model_dir();
     let gpu = Gpu::new(&AdapterChoice::from_env()).unwrap_or_else(|e| panic!("{e}"));
     let adapter = format!("{} ({:?})", gpu.info.name, gpu.info.backend);

@@ -16,6 +16,8 @@ fn env_usize(name: &str) -> Option<usize> {
 }
 
 fn main() {
+    // First, before any thread: the Vulkan loader reads the variable it sets.
+    navagent_gpu::gpu::quiet_headless_vulkan_layers();
     let json = std::env::args().any(|a| a == "--json");
     let (gpu, llm) = load_bench_smollm2();
     let mut opts = TrainBenchOptions {

@@ -15,6 +15,8 @@ fn arg<T: std::str::FromStr>(i: usize, default: T) -> T {
 }
 
 fn main() {
+    // First, before any thread: the Vulkan loader reads the variable it sets.
+    navagent_gpu::gpu::quiet_headless_vulkan_layers();
     let Some(want) = std::env::args().nth(1) else {
         eprintln!("usage: profile_case CASE [ITERATIONS] [SUBMISSIONS]; cases:");
         for case in all_cases() {

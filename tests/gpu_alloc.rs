@@ -5,6 +5,8 @@
 //! (lavapipe) device memory is host memory, so the limit makes the driver's allocation fail.
 #![cfg(target_os = "linux")]
 
+mod common;
+
 use std::process::Command;
 
 use navagent_gpu::gpu::{AdapterChoice, DType, Gpu, GpuError, Tensor};

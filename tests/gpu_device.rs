@@ -337,3 +337,38 @@ fn profiling_times_each_dispatch_under_its_kernel_and_grid() {
         1e-7,
     );
 }
+
+/// This binary rerun on a machine without a display or runtime directory (a batch node, CI):
+/// a test that opens a device prints no "XDG_RUNTIME_DIR is invalid" line (issue 18, item 5).
+/// tests/common quiets the probe before `main`, as the CLI does first in its own.
+#[test]
+fn a_test_that_opens_a_device_prints_no_display_probe_line() {
+    const CHILD: &str = "NAVAGENT_HEADLESS_CHILD";
+    if std::env::var_os(CHILD).is_some() {
+        return;
+    }
+    let out = std::process::Command::new(std::env::current_exe().unwrap())
+        .args([
+            "--exact",
+            "device_uses_the_adapters_real_limits",
+            "--nocapture",
+            "--test-threads=1",
+        ])
+        .env(CHILD, "1")
+        .env_remove("XDG_RUNTIME_DIR")
+        .env_remove("WAYLAND_DISPLAY")
+        .env_remove("DISPLAY")
+        .env_remove("NODEVICE_SELECT")
+        .output()
+        .expect("the test binary reruns");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && stdout.contains("1 passed"),
+        "the device test failed headless:\n{stdout}\n{stderr}"
+    );
+    assert!(
+        !stderr.contains("XDG_RUNTIME_DIR") && !stdout.contains("XDG_RUNTIME_DIR"),
+        "a display probe printed:\n{stderr}"
+    );
+}

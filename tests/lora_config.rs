@@ -1,6 +1,8 @@
 //! A PEFT adapter folder whose config cannot adapt anything is refused naming the file and the
 //! key, with and without --merge-lora (issue 18, item 5: `r: 0` divided by zero in alpha / r,
 //! and merged it printed nothing and exited 0).
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use navagent_gpu::gpu::{AdapterChoice, Gpu};

@@ -3,6 +3,7 @@
 #![allow(dead_code)]
 
 pub mod grad;
+mod quiet_vulkan;
 pub mod training;
 
 use std::sync::{Arc, OnceLock};
