@@ -20,6 +20,9 @@ use navagent_gpu::nav::Dataset;
 
 use super::{fields, seeds, Case, Seed, SeedFile, Target};
 
+/// A format's field locator (fields.rs).
+type Locate = fn(&[u8]) -> Vec<super::mutate::Field>;
+
 pub const NAMES: &[&str] = &[
     "gguf",
     "safetensors",
@@ -33,7 +36,7 @@ pub const NAMES: &[&str] = &[
     "images",
 ];
 
-fn file(name: &str, bytes: Vec<u8>, locate: fn(&[u8]) -> Vec<super::mutate::Field>) -> SeedFile {
+fn file(name: &str, bytes: Vec<u8>, locate: Locate) -> SeedFile {
     let fields = locate(&bytes);
     SeedFile {
         name: name.to_string(),
@@ -153,7 +156,7 @@ fn safetensors() -> Target {
     }
 }
 
-fn pth(name: &'static str, key: &str, locate: fn(&[u8]) -> Vec<super::mutate::Field>) -> Target {
+fn pth(name: &'static str, key: &str, locate: Locate) -> Target {
     Target {
         name,
         seeds: vec![seed(
@@ -303,12 +306,11 @@ fn images() -> Target {
     let seeds = seeds::image_files()
         .into_iter()
         .map(|b| {
-            let (name, locate): (&str, fn(&[u8]) -> Vec<super::mutate::Field>) =
-                if b.starts_with(&[0xFF, 0xD8]) {
-                    ("pano.jpg", fields::jpeg)
-                } else {
-                    ("pano.png", fields::png)
-                };
+            let (name, locate): (&str, Locate) = if b.starts_with(&[0xFF, 0xD8]) {
+                ("pano.jpg", fields::jpeg)
+            } else {
+                ("pano.png", fields::png)
+            };
             let mut f = file(name, b, locate);
             if name.ends_with(".png") {
                 f.fixup = Some(fields::png_fix_crcs);
