@@ -92,22 +92,31 @@ fn kill_after_rows(out: &Path, rows: usize) {
     );
 }
 
-#[test]
-fn a_killed_training_run_resumes_to_the_uninterrupted_result() {
+/// A scratch folder `base` with an uninterrupted run in `base/whole` and the path for the
+/// interrupted one, `base/killed`; None (the test skips) without the public splits.
+fn uninterrupted_run(name: &str) -> Option<(PathBuf, PathBuf, PathBuf)> {
     if !Path::new(DATA).join("map2seq_seen").exists() {
         // The public splits live beside the repository (../shared/data); without them there
         // is nothing to train on, and train_run.rs's leakage test reports the same.
         eprintln!("skipping: {DATA} is not present");
-        return;
+        return None;
     }
-    let base = std::env::temp_dir().join(format!("train-kill-{}", std::process::id()));
-    let (whole, killed): (PathBuf, PathBuf) = (base.join("whole"), base.join("killed"));
+    let base = std::env::temp_dir().join(format!("{name}-{}", std::process::id()));
+    let (whole, killed) = (base.join("whole"), base.join("killed"));
     let done = train(&whole, false).output().unwrap();
     assert!(
         done.status.success(),
         "{}",
         String::from_utf8_lossy(&done.stderr)
     );
+    Some((base, whole, killed))
+}
+
+#[test]
+fn a_killed_training_run_resumes_to_the_uninterrupted_result() {
+    let Some((base, whole, killed)) = uninterrupted_run("train-kill") else {
+        return;
+    };
     let want_rows = loss_rows(&whole);
     assert_eq!(want_rows.len(), 8, "4 examples, batch 1, 2 epochs");
 
@@ -133,18 +142,9 @@ fn a_killed_training_run_resumes_to_the_uninterrupted_result() {
 /// uninterrupted run ends.
 #[test]
 fn a_run_killed_between_the_checkpoint_renames_resumes_from_the_previous_one() {
-    if !Path::new(DATA).join("map2seq_seen").exists() {
-        eprintln!("skipping: {DATA} is not present");
+    let Some((base, whole, killed)) = uninterrupted_run("train-swap") else {
         return;
-    }
-    let base = std::env::temp_dir().join(format!("train-swap-{}", std::process::id()));
-    let (whole, killed): (PathBuf, PathBuf) = (base.join("whole"), base.join("killed"));
-    let done = train(&whole, false).output().unwrap();
-    assert!(
-        done.status.success(),
-        "{}",
-        String::from_utf8_lossy(&done.stderr)
-    );
+    };
     kill_after_rows(&killed, 3);
     // The moment inside the swap: no checkpoint/, the previous one as checkpoint.old and a
     // half-written checkpoint.partial.
