@@ -3,28 +3,14 @@
 //! job, its submit step against a stand-in `sbatch`; the Kubernetes YAML parsed and checked for
 //! the Indexed Job, the shared volume and the merge Job, and its shell commands run here; the
 //! Dockerfile's build steps compared with the README's. Docker itself is not needed.
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
+
+use common::cli::{ok, scratch};
+use std::path::Path;
+use std::process::Command;
 
 const ROOT: &str = env!("CARGO_MANIFEST_DIR");
 const BIN: &str = env!("CARGO_BIN_EXE_navagent-gpu");
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("navagent-deploy-{name}-{}", std::process::id()));
-    std::fs::remove_dir_all(&dir).ok();
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-fn ok(o: Output) -> String {
-    assert!(
-        o.status.success(),
-        "stdout:\n{}\nstderr:\n{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    );
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
 
 fn read(p: &Path) -> String {
     std::fs::read_to_string(p).unwrap()
@@ -33,7 +19,7 @@ fn read(p: &Path) -> String {
 /// The unsharded gold run over the first 12 sample instances.
 fn whole_run(dir: &Path) -> String {
     let whole = dir.join("whole.jsonl");
-    ok(Command::new(BIN)
+    ok(&Command::new(BIN)
         .args([
             "run", "--agent", "gold", "--limit", "12", "--quiet", "--out",
         ])
@@ -58,11 +44,11 @@ fn sbatch_script() -> Command {
 
 #[test]
 fn slurm_array_tasks_and_the_merge_job_reproduce_the_unsharded_run() {
-    let dir = scratch("slurm");
+    let dir = scratch("deploy-slurm");
     let out = dir.join("sweep");
     // Slurm numbers tasks from --array's first id; the script takes SLURM_ARRAY_TASK_MIN off.
     for (task, min) in [(5, 5), (6, 5), (7, 5)] {
-        ok(sbatch_script()
+        ok(&sbatch_script()
             .env("SLURM_ARRAY_TASK_ID", task.to_string())
             .env("SLURM_ARRAY_TASK_MIN", min.to_string())
             .env("SLURM_ARRAY_TASK_COUNT", "3")
@@ -75,7 +61,7 @@ fn slurm_array_tasks_and_the_merge_job_reproduce_the_unsharded_run() {
     for k in 0..3 {
         assert!(out.join(format!("shard-{k}-of-3.jsonl")).exists());
     }
-    let printed = ok(sbatch_script()
+    let printed = ok(&sbatch_script()
         .env("MODE", "merge")
         .env("SHARDS", "3")
         .env("NAVAGENT", BIN)
@@ -90,7 +76,7 @@ fn slurm_array_tasks_and_the_merge_job_reproduce_the_unsharded_run() {
 
 #[test]
 fn slurm_submit_step_submits_the_array_and_a_dependent_merge() {
-    let dir = scratch("submit");
+    let dir = scratch("deploy-submit");
     // A stand-in sbatch: logs its arguments and answers a job id (`--parsable`).
     let fake = dir.join("bin");
     std::fs::create_dir_all(&fake).unwrap();
@@ -103,7 +89,7 @@ fn slurm_submit_step_submits_the_array_and_a_dependent_merge() {
         ),
     )
     .unwrap();
-    ok(Command::new("chmod")
+    ok(&Command::new("chmod")
         .arg("+x")
         .arg(fake.join("sbatch"))
         .output()
@@ -113,7 +99,7 @@ fn slurm_submit_step_submits_the_array_and_a_dependent_merge() {
         fake.display(),
         std::env::var("PATH").unwrap_or_default()
     );
-    let printed = ok(sbatch_script()
+    let printed = ok(&sbatch_script()
         .env("PATH", path)
         .env("SHARDS", "8")
         .env("OUT_DIR", dir.join("sweep"))
@@ -245,7 +231,7 @@ fn k8s_yaml_has_an_indexed_job_a_shared_volume_and_a_merge_job_whose_commands_wo
 
     // Both commands, run here as the pods would (the volume a scratch folder, the binary on
     // PATH, the gold agent instead of the real split).
-    let dir = scratch("k8s");
+    let dir = scratch("deploy-k8s");
     let runs = dir.join("runs");
     let bin_dir = Path::new(BIN).parent().unwrap();
     let path = format!(
@@ -269,9 +255,9 @@ fn k8s_yaml_has_an_indexed_job_a_shared_volume_and_a_merge_job_whose_commands_wo
         c.output().unwrap()
     };
     for k in 0..n {
-        ok(sh(&shard_cmd, Some(k)));
+        ok(&sh(&shard_cmd, Some(k)));
     }
-    let printed = ok(sh(&merge_cmd, None));
+    let printed = ok(&sh(&merge_cmd, None));
     assert!(printed.contains("12 predictions"), "{printed}");
     let merged = runs.join(env(shard, "RUN_NAME")).join("trajectories.jsonl");
     assert_eq!(read(&merged), whole_run(&dir));

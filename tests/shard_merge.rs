@@ -3,6 +3,9 @@
 //! partition composes with --limit, --resume and any batch size; merge refuses duplicate or
 //! missing ids, missing shards and parts of other runs, naming them, and writes nothing then.
 //! No model or adapter is needed.
+mod common;
+
+use common::cli::{err, ok, scratch};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -10,32 +13,6 @@ fn bin() -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_navagent-gpu"));
     c.env_remove("NAVAGENT_DATA_DIR");
     c
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("navagent-shard-{name}-{}", std::process::id()));
-    std::fs::remove_dir_all(&dir).ok();
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-fn ok(o: Output) -> String {
-    assert!(
-        o.status.success(),
-        "stdout:\n{}\nstderr:\n{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    );
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-fn err(o: Output) -> String {
-    assert!(
-        !o.status.success(),
-        "{}",
-        String::from_utf8_lossy(&o.stdout)
-    );
-    String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
 fn run(args: &[&str], out: &Path) -> Output {
@@ -82,7 +59,7 @@ fn shards_merge_to_the_whole(dir: &Path, agent: &[&str], limit: &[&str]) {
     let base: Vec<&str> = [agent, limit].concat();
     let whole = dir.join(format!("{tag}-whole.jsonl"));
     let whole_metrics = dir.join(format!("{tag}-whole-metrics.json"));
-    ok(run(
+    ok(&run(
         &[
             &base[..],
             &["--metrics-out", whole_metrics.to_str().unwrap()],
@@ -97,7 +74,7 @@ fn shards_merge_to_the_whole(dir: &Path, agent: &[&str], limit: &[&str]) {
     for (k, part) in parts.iter().enumerate() {
         let shard = format!("{k}/3");
         let batch = ["1", "64", "5"][k];
-        ok(run(
+        ok(&run(
             &[&base[..], &["--shard", &shard, "--batch-size", batch]].concat(),
             part,
         ));
@@ -112,7 +89,7 @@ fn shards_merge_to_the_whole(dir: &Path, agent: &[&str], limit: &[&str]) {
     }
     let merged = dir.join(format!("{tag}-merged.jsonl"));
     let merged_metrics = dir.join(format!("{tag}-merged-metrics.json"));
-    let printed = ok(merge(
+    let printed = ok(&merge(
         &[&parts[2], &parts[0], &parts[1]],
         &merged,
         &["--metrics-out", merged_metrics.to_str().unwrap()],
@@ -128,7 +105,7 @@ fn shards_merge_to_the_whole(dir: &Path, agent: &[&str], limit: &[&str]) {
         json(&whole_metrics),
         "{tag}: metrics differ"
     );
-    let eval = ok(bin()
+    let eval = ok(&bin()
         .args(["eval", "--predictions"])
         .arg(&whole)
         .output()
@@ -146,7 +123,7 @@ fn shards_merge_to_the_whole(dir: &Path, agent: &[&str], limit: &[&str]) {
 
 #[test]
 fn gold_and_random_in_three_shards_merge_to_the_unsharded_run() {
-    let dir = scratch("merge");
+    let dir = scratch("shard-merge");
     shards_merge_to_the_whole(&dir, &["--agent", "gold"], &[]);
     shards_merge_to_the_whole(&dir, &["--agent", "random", "--seed", "7"], &[]);
     shards_merge_to_the_whole(
@@ -159,23 +136,23 @@ fn gold_and_random_in_three_shards_merge_to_the_unsharded_run() {
 
 #[test]
 fn a_shard_resumes_with_a_larger_limit_to_the_same_file() {
-    let dir = scratch("resume");
+    let dir = scratch("shard-resume");
     let direct = dir.join("direct.jsonl");
-    ok(run(
+    ok(&run(
         &[
             "--agent", "random", "--seed", "2", "--limit", "20", "--shard", "1/3",
         ],
         &direct,
     ));
     let resumed = dir.join("resumed.jsonl");
-    ok(run(
+    ok(&run(
         &[
             "--agent", "random", "--seed", "2", "--limit", "10", "--shard", "1/3",
         ],
         &resumed,
     ));
     assert_eq!(ids(&resumed).len(), 3);
-    let text = ok(run(
+    let text = ok(&run(
         &[
             "--agent", "random", "--seed", "2", "--limit", "20", "--shard", "1/3", "--resume",
         ],
@@ -184,14 +161,14 @@ fn a_shard_resumes_with_a_larger_limit_to_the_same_file() {
     assert!(text.contains("3 episodes done, 4 to run"), "{text}");
     assert_eq!(read(&resumed), read(&direct));
     // Another shard, or another seed, is refused with both named.
-    let e = err(run(
+    let e = err(&run(
         &[
             "--agent", "random", "--seed", "2", "--shard", "2/3", "--resume",
         ],
         &resumed,
     ));
     assert!(e.contains("--shard 2/3 vs --shard 1/3"), "{e}");
-    let e = err(run(
+    let e = err(&run(
         &[
             "--agent", "random", "--seed", "3", "--shard", "1/3", "--resume",
         ],
@@ -212,8 +189,8 @@ fn a_shard_resumes_with_a_larger_limit_to_the_same_file() {
 #[test]
 fn a_malformed_shard_is_refused_with_the_form_to_use() {
     for bad in ["3/3", "1", "a/b", "0/0", "-1/2"] {
-        let dir = scratch("bad");
-        let e = err(run(
+        let dir = scratch("shard-bad");
+        let e = err(&run(
             &["--agent", "gold", &format!("--shard={bad}")],
             &dir.join("x.jsonl"),
         ));
@@ -227,7 +204,7 @@ fn gold_shards(dir: &Path, extra: &[&str]) -> Vec<PathBuf> {
         .map(|k| {
             let p = dir.join(format!("gold-{k}.jsonl"));
             let shard = format!("{k}/3");
-            ok(run(
+            ok(&run(
                 &[&["--agent", "gold", "--shard", &shard], extra].concat(),
                 &p,
             ));
@@ -238,7 +215,7 @@ fn gold_shards(dir: &Path, extra: &[&str]) -> Vec<PathBuf> {
 
 /// `merge` fails with a message holding every `needle`, and writes neither file.
 fn refused(parts: &[&Path], out: &Path, needles: &[&str]) {
-    let e = err(merge(parts, out, &[]));
+    let e = err(&merge(parts, out, &[]));
     for n in needles {
         assert!(e.contains(n), "expected {n:?} in: {e}");
     }
@@ -249,7 +226,7 @@ fn refused(parts: &[&Path], out: &Path, needles: &[&str]) {
 
 #[test]
 fn merge_refuses_duplicates_missing_ids_missing_shards_and_mixed_runs() {
-    let dir = scratch("refuse");
+    let dir = scratch("shard-refuse");
     let p = gold_shards(&dir, &[]);
     let out = dir.join("merged.jsonl");
     let s = |p: &PathBuf| p.to_str().unwrap().to_string();
@@ -300,7 +277,7 @@ fn merge_refuses_duplicates_missing_ids_missing_shards_and_mixed_runs() {
 
     // Mixed splits: a Touchdown shard among Map2seq ones.
     let td = dir.join("td-2.jsonl");
-    ok(run(
+    ok(&run(
         &[
             "--agent",
             "gold",
@@ -319,20 +296,20 @@ fn merge_refuses_duplicates_missing_ids_missing_shards_and_mixed_runs() {
 
     // Mixed configurations: another agent, another --limit, another shard count.
     let rnd = dir.join("random-1.jsonl");
-    ok(run(&["--agent", "random", "--shard", "1/3"], &rnd));
+    ok(&run(&["--agent", "random", "--shard", "1/3"], &rnd));
     refused(
         &[&p[0], &rnd, &p[2]],
         &out,
         &["does not belong", "agent configuration"],
     );
     let lim = dir.join("limit-1.jsonl");
-    ok(run(
+    ok(&run(
         &["--agent", "gold", "--shard", "1/3", "--limit", "12"],
         &lim,
     ));
     refused(&[&p[0], &lim, &p[2]], &out, &["does not belong", "--limit"]);
     let four = dir.join("four-1.jsonl");
-    ok(run(&["--agent", "gold", "--shard", "1/4"], &four));
+    ok(&run(&["--agent", "gold", "--shard", "1/4"], &four));
     refused(&[&p[0], &four, &p[2]], &out, &["does not belong", "1/4"]);
 
     // A part without its record, an unsharded part, and --out among the parts.
@@ -344,13 +321,13 @@ fn merge_refuses_duplicates_missing_ids_missing_shards_and_mixed_runs() {
         &["bare.jsonl.meta.json", "--resume"],
     );
     let whole = dir.join("whole.jsonl");
-    ok(run(&["--agent", "gold"], &whole));
+    ok(&run(&["--agent", "gold"], &whole));
     refused(&[&p[0], &whole, &p[2]], &out, &["without --shard"]);
-    let e = err(merge(&[&p[0], &p[1], &p[2]], &p[1], &[]));
+    let e = err(&merge(&[&p[0], &p[1], &p[2]], &p[1], &[]));
     assert!(e.contains("also one of the parts"), "{e}");
 
     // And the intact parts still merge.
-    ok(merge(&[&p[0], &p[1], &p[2]], &out, &[]));
+    ok(&merge(&[&p[0], &p[1], &p[2]], &out, &[]));
     assert_eq!(read(&out), read(&whole));
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -367,7 +344,7 @@ fn the_weights_digest_is_sha256() {
         "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
     );
     // Lengths around the 55/56/64-byte padding edges, against sha256sum where it exists.
-    let dir = scratch("sha");
+    let dir = scratch("shard-sha");
     for n in [55usize, 56, 63, 64, 65, 1000] {
         let bytes: Vec<u8> = (0..n).map(|i| (i * 7 + 3) as u8).collect();
         let f = dir.join(format!("b{n}"));

@@ -2,6 +2,7 @@
 //! and the comparison every test uses (relative Frobenius error, NaN never passes).
 #![allow(dead_code)]
 
+pub mod cli;
 pub mod grad;
 mod quiet_vulkan;
 pub mod training;
