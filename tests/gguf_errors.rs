@@ -1,101 +1,21 @@
 //! Loader errors, not panics: truncated files, unknown dtypes and architectures, missing
 //! tensors (named) and shapes that disagree with the config, for GGUF and the HF layout.
 mod common;
+#[path = "fuzz/gguf_writer.rs"]
+mod gguf_writer;
 
 use std::path::{Path, PathBuf};
 
 use common::gpu_with;
+use gguf_writer::GgufWriter;
 use navagent_gpu::gpu::Variant;
 use navagent_gpu::model::error::ModelError;
 use navagent_gpu::model::llama::{Llama, LlamaConfig, LoadOptions};
 use navagent_gpu::model::loaders::gguf::GgufFile;
 
-/// A minimal GGUF v3 writer: string/u32/f32/string-array metadata and tensors.
-struct Gguf {
-    kv: Vec<u8>,
-    n_kv: u64,
-    infos: Vec<u8>,
-    data: Vec<u8>,
-    n_tensors: u64,
-}
-
-fn gstr(out: &mut Vec<u8>, s: &str) {
-    out.extend((s.len() as u64).to_le_bytes());
-    out.extend(s.as_bytes());
-}
-
-impl Gguf {
-    fn new() -> Self {
-        Gguf {
-            kv: Vec::new(),
-            n_kv: 0,
-            infos: Vec::new(),
-            data: Vec::new(),
-            n_tensors: 0,
-        }
-    }
-    fn string(mut self, k: &str, v: &str) -> Self {
-        gstr(&mut self.kv, k);
-        self.kv.extend(8u32.to_le_bytes());
-        gstr(&mut self.kv, v);
-        self.n_kv += 1;
-        self
-    }
-    fn u32(mut self, k: &str, v: u32) -> Self {
-        gstr(&mut self.kv, k);
-        self.kv.extend(4u32.to_le_bytes());
-        self.kv.extend(v.to_le_bytes());
-        self.n_kv += 1;
-        self
-    }
-    fn f32(mut self, k: &str, v: f32) -> Self {
-        gstr(&mut self.kv, k);
-        self.kv.extend(6u32.to_le_bytes());
-        self.kv.extend(v.to_le_bytes());
-        self.n_kv += 1;
-        self
-    }
-    fn strings(mut self, k: &str, v: &[&str]) -> Self {
-        gstr(&mut self.kv, k);
-        self.kv.extend(9u32.to_le_bytes());
-        self.kv.extend(8u32.to_le_bytes());
-        self.kv.extend((v.len() as u64).to_le_bytes());
-        for s in v {
-            gstr(&mut self.kv, s);
-        }
-        self.n_kv += 1;
-        self
-    }
-    /// An F32 (type 0) or other-typed tensor with `bytes` of data; dims innermost first.
-    fn tensor(mut self, name: &str, dims: &[u64], ty: u32, bytes: usize) -> Self {
-        gstr(&mut self.infos, name);
-        self.infos.extend((dims.len() as u32).to_le_bytes());
-        for d in dims {
-            self.infos.extend(d.to_le_bytes());
-        }
-        self.infos.extend(ty.to_le_bytes());
-        self.infos.extend((self.data.len() as u64).to_le_bytes());
-        self.data
-            .extend(std::iter::repeat_n(0u8, bytes.div_ceil(32) * 32));
-        self.n_tensors += 1;
-        self
-    }
-    fn bytes(&self) -> Vec<u8> {
-        let mut out = b"GGUF".to_vec();
-        out.extend(3u32.to_le_bytes());
-        out.extend(self.n_tensors.to_le_bytes());
-        out.extend(self.n_kv.to_le_bytes());
-        out.extend(&self.kv);
-        out.extend(&self.infos);
-        out.resize(out.len().div_ceil(32) * 32, 0);
-        out.extend(&self.data);
-        out
-    }
-}
-
-fn llama_meta(arch: &str) -> Gguf {
-    Gguf::new()
-        .string("general.architecture", arch)
+fn llama_meta(arch: &str) -> GgufWriter {
+    let mut g = GgufWriter::new();
+    g.string("general.architecture", arch)
         .u32("llama.block_count", 1)
         .u32("llama.embedding_length", 64)
         .u32("llama.feed_forward_length", 128)
@@ -104,7 +24,8 @@ fn llama_meta(arch: &str) -> Gguf {
         .f32("llama.attention.layer_norm_rms_epsilon", 1e-5)
         .string("tokenizer.ggml.model", "gpt2")
         .strings("tokenizer.ggml.tokens", &["a", "b", "c", "d"])
-        .strings("tokenizer.ggml.merges", &[])
+        .strings("tokenizer.ggml.merges", &[] as &[&str]);
+    g
 }
 
 fn write(name: &str, bytes: &[u8]) -> PathBuf {
@@ -115,13 +36,14 @@ fn write(name: &str, bytes: &[u8]) -> PathBuf {
     p
 }
 
-fn parse(name: &str, g: &Gguf) -> Result<GgufFile, ModelError> {
+fn parse(name: &str, g: &GgufWriter) -> Result<GgufFile, ModelError> {
     GgufFile::open(write(name, &g.bytes()))
 }
 
 #[test]
 fn truncated_files_are_errors() {
-    let g = llama_meta("llama").tensor("output_norm.weight", &[64], 0, 256);
+    let mut g = llama_meta("llama");
+    g.tensor("output_norm.weight", &[64], 0, 256);
     let full = g.bytes();
     assert!(GgufFile::open(write("full.gguf", &full)).is_ok());
     for cut in [3, 10, 40, full.len() - 300, full.len() - 1] {
@@ -177,7 +99,8 @@ fn missing_tensor_and_wrong_shape_in_gguf() {
     assert!(matches!(err, ModelError::MissingTensor { .. }), "{err}");
     assert!(err.to_string().contains("token_embd.weight"), "{err}");
     // vocab 4 × hidden 64 expected; a [4, 32] table disagrees with the config.
-    let g = llama_meta("llama").tensor("token_embd.weight", &[32, 4], 0, 4 * 32 * 4);
+    let mut g = llama_meta("llama");
+    g.tensor("token_embd.weight", &[32, 4], 0, 4 * 32 * 4);
     let err = Llama::load(
         gpu,
         &write("shape.gguf", &g.bytes()),

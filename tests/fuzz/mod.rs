@@ -8,6 +8,7 @@
 
 pub mod alloc;
 pub mod fields;
+pub mod gguf_writer;
 pub mod mutate;
 pub mod seeds;
 pub mod targets;

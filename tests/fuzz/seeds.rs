@@ -1,8 +1,10 @@
-//! Seed files: slices of the real data (data/sample, itself cut from /work/shared/data by
+//! Seed files: slices of the real data (data/sample, itself cut from ../shared/data by
 //! scripts/make_sample.py), the committed fixtures (tiny LLaMA, its PEFT adapter, the tiny
 //! .pth files written by Python's pickle and zipfile), and small files built here in the real
 //! files' layouts (a GGUF with SmolLM2's metadata keys, safetensors, PNG and JPEG).
 use std::path::Path;
+
+use super::gguf_writer::GgufWriter;
 
 use navagent_gpu::nav::sample::{map2seq_sample, touchdown_sample};
 use navagent_gpu::nav::{gold_action, Dataset, Episode};
@@ -18,97 +20,12 @@ fn text(relative: &str) -> String {
 
 // ------------------------------------------------------------------ GGUF
 
-struct GgufWriter {
-    kv: Vec<u8>,
-    n_kv: u64,
-    infos: Vec<u8>,
-    data: Vec<u8>,
-    n_tensors: u64,
-}
-
-fn gstr(out: &mut Vec<u8>, s: &str) {
-    out.extend((s.len() as u64).to_le_bytes());
-    out.extend(s.as_bytes());
-}
-
-impl GgufWriter {
-    fn key(&mut self, k: &str, ty: u32) {
-        gstr(&mut self.kv, k);
-        self.kv.extend(ty.to_le_bytes());
-        self.n_kv += 1;
-    }
-    fn string(&mut self, k: &str, v: &str) {
-        self.key(k, 8);
-        gstr(&mut self.kv, v);
-    }
-    fn u32(&mut self, k: &str, v: u32) {
-        self.key(k, 4);
-        self.kv.extend(v.to_le_bytes());
-    }
-    fn f32(&mut self, k: &str, v: f32) {
-        self.key(k, 6);
-        self.kv.extend(v.to_le_bytes());
-    }
-    fn bool(&mut self, k: &str, v: bool) {
-        self.key(k, 7);
-        self.kv.push(v as u8);
-    }
-    fn strings(&mut self, k: &str, v: &[String]) {
-        self.key(k, 9);
-        self.kv.extend(8u32.to_le_bytes());
-        self.kv.extend((v.len() as u64).to_le_bytes());
-        for s in v {
-            gstr(&mut self.kv, s);
-        }
-    }
-    fn i32s(&mut self, k: &str, v: &[i32]) {
-        self.key(k, 9);
-        self.kv.extend(5u32.to_le_bytes());
-        self.kv.extend((v.len() as u64).to_le_bytes());
-        for x in v {
-            self.kv.extend(x.to_le_bytes());
-        }
-    }
-    fn tensor(&mut self, name: &str, dims: &[u64], ty: u32, bytes: usize) {
-        gstr(&mut self.infos, name);
-        self.infos.extend((dims.len() as u32).to_le_bytes());
-        for d in dims {
-            self.infos.extend(d.to_le_bytes());
-        }
-        self.infos.extend(ty.to_le_bytes());
-        self.infos.extend((self.data.len() as u64).to_le_bytes());
-        let start = self.data.len();
-        // Values that dequantize to finite numbers (f16/bf16 of small magnitudes).
-        self.data
-            .extend((0..bytes).map(|i| if i % 2 == 1 { 0x3c } else { (i * 7) as u8 }));
-        self.data.resize(start + bytes.div_ceil(32) * 32, 0);
-        self.n_tensors += 1;
-    }
-    fn finish(self) -> Vec<u8> {
-        let mut b = b"GGUF".to_vec();
-        b.extend(3u32.to_le_bytes());
-        b.extend(self.n_tensors.to_le_bytes());
-        b.extend(self.n_kv.to_le_bytes());
-        b.extend(self.kv);
-        b.extend(self.infos);
-        b.resize(b.len().div_ceil(32) * 32, 0);
-        b.extend(self.data);
-        b
-    }
-}
-
 /// A GGUF with SmolLM2-135M-Instruct's metadata keys, types and order (general.*, llama.*,
 /// a gpt2/smollm byte-level BPE tokenizer with control tokens, merges and the ChatML
 /// template), a 40-token vocabulary and a 2-layer, 32-wide model whose tensors use every
 /// ggml type the reader knows.
 pub fn tiny_gguf() -> Vec<u8> {
-    let mut w = GgufWriter {
-        kv: Vec::new(),
-        n_kv: 0,
-        infos: Vec::new(),
-        data: Vec::new(),
-        n_tensors: 0,
-    };
+    let mut w = GgufWriter::new();
     let mut tokens: Vec<String> = ["<|endoftext|>", "<|im_start|>", "<|im_end|>"]
         .map(String::from)
         .to_vec();
@@ -172,7 +89,7 @@ pub fn tiny_gguf() -> Vec<u8> {
         w.tensor(&format!("blk.{l}.ffn_up.weight"), &[32, 64], 3, 64 * 20);
         w.tensor(&format!("blk.{l}.attn_norm.weight"), &[32], 30, 32 * 2);
     }
-    w.finish()
+    w.bytes()
 }
 
 // ------------------------------------------------------------------ safetensors
