@@ -225,30 +225,23 @@ impl<'g> Recorder<'g> {
     /// a weight's texture is copied again; a texel copy stays current only when the same
     /// dispatch wrote it too (bound as a write texture), else it is marked stale.
     fn after_writes(&mut self, spec: &KernelSpec, bindings: &[Binding]) {
-        let written_textures: Vec<&wgpu::TextureView> = bindings
-            .iter()
-            .zip(spec.bindings)
-            .filter_map(|(b, access)| match (b, access) {
-                (Binding::Texture(view), Access::TextureWrite) => Some(*view),
-                _ => None,
+        let wrote_texture = |view: &wgpu::TextureView| {
+            bindings.iter().zip(spec.bindings).any(|(b, access)| {
+                matches!((b, access), (Binding::Texture(v), Access::TextureWrite) if std::ptr::eq(*v, view))
             })
-            .collect();
+        };
         for (b, access) in bindings.iter().zip(spec.bindings) {
             let (Binding::Tensor(t), Access::ReadWrite) = (b, access) else {
                 continue;
             };
-            let texels_too = t
-                .texel_mirror()
-                .is_some_and(|m| written_textures.iter().any(|v| std::ptr::eq(*v, m.view())));
-            t.note_buffer_write(texels_too);
+            t.note_buffer_write(t.texel_mirror().is_some_and(|m| wrote_texture(m.view())));
             self.refresh_weight_texture(t);
         }
     }
 
     fn refresh_weight_texture(&mut self, t: &Tensor) {
         if let Some(texture) = t.weight_texture_copy() {
-            let gpu = self.gpu;
-            texture.record_refresh(gpu, self.encoder(), &t.buffer);
+            texture.record_refresh(self.encoder(), &t.buffer);
         }
     }
 

@@ -337,7 +337,7 @@ impl Tensor {
         self.note_buffer_write(false);
         if let Some(texture) = &self.texture {
             let mut encoder = gpu.device.create_command_encoder(&Default::default());
-            texture.record_refresh(gpu, &mut encoder, &self.buffer);
+            texture.record_refresh(&mut encoder, &self.buffer);
             gpu.queue.submit([encoder.finish()]);
         }
         Ok(())

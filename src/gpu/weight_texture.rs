@@ -71,12 +71,7 @@ impl WeightTexture {
     }
 
     /// Record a copy of the buffer (written since) into this texture again.
-    pub(crate) fn record_refresh(
-        &self,
-        _gpu: &Gpu,
-        encoder: &mut wgpu::CommandEncoder,
-        buffer: &wgpu::Buffer,
-    ) {
+    pub(crate) fn record_refresh(&self, encoder: &mut wgpu::CommandEncoder, buffer: &wgpu::Buffer) {
         record_copy_into(encoder, buffer, &self.texture, self.bytes / TEXEL_BYTES);
     }
 }
