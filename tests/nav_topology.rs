@@ -81,10 +81,4 @@ fn features_hold_kind_offsets_bearing_and_visit_history() {
     assert_eq!((c[7], c[8]), (0.0, -1.0));
     // D: ahead and to the right (east): positive sine.
     assert!(row(3)[5] > 0.5 && row(3)[3] > 0.0);
-    // GCN normalisation: B has degree 3 (+1 self loop), A degree 1 (+1).
-    let norm = map.gcn_normalized_dense();
-    let n = map.len();
-    assert!((norm[0] - 0.5).abs() < 1e-6);
-    assert!((norm[1] - 1.0 / (2.0f32 * 4.0).sqrt()).abs() < 1e-6);
-    assert!((norm[n + 1] - 0.25).abs() < 1e-6);
 }

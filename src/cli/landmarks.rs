@@ -5,8 +5,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use navagent_gpu::agent::landmarks::{
-    prompt_template, ExtractorConfig, LandmarkExtractor, LandmarkFile, LandmarkRecord,
-    PromptChoice, DEFAULT_MAX_TOKENS,
+    prompt_template, read_landmarks, Extracted, ExtractorConfig, LandmarkExtractor, LandmarkFile,
+    LandmarkRecord, ListScores, PromptChoice, DEFAULT_MAX_TOKENS,
 };
 use navagent_gpu::gpu::Gpu;
 use navagent_gpu::model::llama::{Llama, LoadOptions};
@@ -48,6 +48,11 @@ pub struct LandmarksArgs {
     pub cache_dir: PathBuf,
     #[arg(long)]
     pub no_cache: bool,
+    /// A VELMA landmark file to score the written phrases against (e.g. GPT-3's
+    /// landmarks/map2seq/5shot_unfiltered.json of the data folder): prints micro-averaged
+    /// precision, recall and F1 over the instructions it holds.
+    #[arg(long, value_name = "FILE")]
+    pub reference: Option<PathBuf>,
     #[arg(long)]
     pub quiet: bool,
     #[command(flatten)]
@@ -81,6 +86,15 @@ pub fn landmarks(args: &LandmarksArgs) -> anyhow::Result<()> {
         None => Path::new(env!("CARGO_MANIFEST_DIR")).join(&dataset.data_file),
     };
     let ids = instructions_ids(&split_file);
+    // Read before the model loads, so a bad reference file costs nothing.
+    let reference = match &args.reference {
+        Some(path) => Some((
+            path,
+            read_landmarks(path)
+                .with_context(|| format!("reading the --reference file {}", path.display()))?,
+        )),
+        None => None,
+    };
 
     let model = match &args.model {
         Some(p) => p.clone(),
@@ -162,6 +176,48 @@ pub fn landmarks(args: &LandmarksArgs) -> anyhow::Result<()> {
         dropped,
         stats.secs,
         args.out.display()
+    );
+    match reference {
+        Some((path, phrases)) => print_scores(&out, path, &phrases),
+        None => Ok(()),
+    }
+}
+
+/// The scores of the extracted lists against a reference file's, over the instructions both
+/// hold. None in common is an error (a reference of another dataset, most likely), raised
+/// after the output file is written.
+fn print_scores(
+    out: &[Extracted],
+    path: &Path,
+    reference: &HashMap<String, Vec<String>>,
+) -> anyhow::Result<()> {
+    let mut scores = ListScores::default();
+    let mut scored = 0;
+    for e in out {
+        if let Some(r) = reference.get(&e.id) {
+            scores.add(&e.landmarks, r);
+            scored += 1;
+        }
+    }
+    if scored == 0 && !out.is_empty() {
+        anyhow::bail!(
+            "none of the {} instructions is in the --reference file {}: is it the landmark \
+             file of this dataset?",
+            out.len(),
+            path.display()
+        );
+    }
+    println!(
+        "against {}: P {:.3} R {:.3} F1 {:.3} over {scored} instructions ({} true positives, {} \
+         predicted, {} reference phrases; {} instructions not in the reference)",
+        path.display(),
+        scores.precision(),
+        scores.recall(),
+        scores.f1(),
+        scores.true_positive,
+        scores.predicted,
+        scores.reference,
+        out.len() - scored
     );
     Ok(())
 }

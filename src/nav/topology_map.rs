@@ -69,9 +69,6 @@ impl TopologyMap {
     pub fn nodes(&self) -> &[PanoIdx] {
         &self.nodes
     }
-    pub fn slot_of(&self, pano: PanoIdx) -> Option<usize> {
-        self.slot.get(&pano).map(|&s| s as usize)
-    }
     pub fn current_slot(&self) -> Option<usize> {
         self.current.map(|(s, _)| s as usize)
     }
@@ -199,20 +196,6 @@ impl TopologyMap {
         }
         let val = vec![1.0; col.len()];
         Csr { row_ptr, col, val }
-    }
-
-    /// D^-1/2 (A_S + I) D^-1/2, dense row-major, for the encoder's second GCN layer.
-    pub fn gcn_normalized_dense(&self) -> Vec<f32> {
-        let n = self.len();
-        let deg: Vec<f32> = self.built.iter().map(|r| (r.len() + 1) as f32).collect();
-        let mut a = vec![0f32; n * n];
-        for i in 0..n {
-            a[i * n + i] = 1.0 / deg[i];
-            for &j in &self.built[i] {
-                a[i * n + j as usize] = 1.0 / (deg[i] * deg[j as usize]).sqrt();
-            }
-        }
-        a
     }
 
     /// ‖A_S − A_C‖², the squared Frobenius norm of the difference.

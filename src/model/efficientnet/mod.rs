@@ -17,7 +17,7 @@
 mod preprocess;
 mod weights;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 
 pub use preprocess::{load_image, preprocess, INPUT_SIZE};
@@ -206,15 +206,6 @@ impl EfficientNetLite0 {
         })?;
         let flat = probs.read_f32(&self.gpu)?;
         Ok(flat.chunks(NUM_CLASSES).map(|c| c.to_vec()).collect())
-    }
-
-    /// Classify image files (each decoded, cropped and resized as the model expects).
-    pub fn classify_files(&self, paths: &[PathBuf]) -> ModelResult<Vec<Vec<f32>>> {
-        let images = paths
-            .iter()
-            .map(|p| load_image(p))
-            .collect::<Result<Vec<_>, _>>()?;
-        Ok(self.classify(&images)?)
     }
 }
 
