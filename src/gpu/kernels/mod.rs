@@ -10,6 +10,7 @@ pub mod attention_backward;
 mod attention_wgsl;
 pub mod columns;
 pub mod conv;
+pub mod dropout;
 pub mod elementwise;
 pub mod embedding;
 pub mod gcn;

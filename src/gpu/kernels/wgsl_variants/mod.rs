@@ -344,6 +344,7 @@ fn given_families() -> Vec<(&'static str, &'static str, Vec<DefineList>)> {
         family!("panorama.wgsl", vec![vec![]]),
         family!("optimizer.wgsl", vec![vec![]]),
         family!("gcn_backward.wgsl", vec![vec![]]),
+        family!("dropout.wgsl", vec![vec![]]),
     ]
 }
 
