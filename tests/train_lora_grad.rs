@@ -1,7 +1,8 @@
 //! Whole-model gradient check: the loss of a LoRA-adapted tiny LLaMA and its gradient with
 //! respect to every adapter parameter (and to the input embeddings, where the map's prefix
 //! enters) against float64 central differences made by
-//! scripts/reference/lora_grad_reference.py (numpy), on the tiny fixture's f16 weights.
+//! scripts/reference/lora_grad_reference.py (numpy), on the tiny fixture's f16 weights; one
+//! case with LoRA dropout, its masks re-derived by numpy from the same seed.
 mod common;
 
 use std::collections::BTreeMap;
@@ -26,14 +27,21 @@ fn check_case(m: &Llama, case: &serde_json::Value, label: &str) {
     let gpu = &m.gpu;
     let rank = case["rank"].as_u64().unwrap() as usize;
     let alpha = case["alpha"].as_f64().unwrap() as f32;
+    // LoRA dropout, with the seed numpy drew the same masks from.
+    let dropout = case["dropout"].as_f64().unwrap_or(0.0) as f32;
+    let dropout_seed: u64 = case["dropout_seed"]
+        .as_str()
+        .map_or(0, |s| s.parse().unwrap());
     let mut lora = LoraSet {
         rank,
         alpha,
+        dropout,
         pairs: BTreeMap::new(),
     };
     let mut grads = LoraSet {
         rank,
         alpha,
+        dropout,
         pairs: BTreeMap::new(),
     };
     let mut want = Vec::new();
@@ -76,6 +84,7 @@ fn check_case(m: &Llama, case: &serde_json::Value, label: &str) {
                 tokens: &targets,
                 weights: &weights,
             },
+            dropout_seed,
         )
         .unwrap();
     let want_loss = case["loss"].as_f64().unwrap();

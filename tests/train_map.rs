@@ -17,6 +17,7 @@ fn options(lr: f32) -> TrainOptions {
         adapter: AdapterSpec {
             rank: 4,
             alpha: 8.0,
+            dropout: 0.0,
             targets: vec![Projection::Q, Projection::V],
             layers: 1..2,
         },

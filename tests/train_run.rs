@@ -28,6 +28,7 @@ fn options() -> TrainOptions {
         adapter: AdapterSpec {
             rank: 4,
             alpha: 8.0,
+            dropout: 0.0,
             targets: vec![Projection::Q, Projection::V, Projection::Down],
             layers: 1..2,
         },
@@ -116,6 +117,54 @@ fn loss_falls_repeats_for_a_seed_and_resumes_bit_identically() {
     assert!(err.contains("other options"), "{err}");
 }
 
+/// LoRA dropout: the masks change the gradients (not the first loss, where B = 0 hides the
+/// adapters) and are drawn per step from the seed, so a resumed run still repeats bit for bit.
+#[test]
+fn lora_dropout_changes_the_curve_and_resumes_bit_identically() {
+    let m = tiny_llama(Variant::Register);
+    let (_, ex) = sample_episodes(&m, 4, 0);
+    let with_dropout = || {
+        let mut o = options();
+        o.adapter.dropout = 0.3;
+        o
+    };
+    let steps = |t: &mut Trainer, n: usize| -> Vec<f64> {
+        (0..n).map(|_| t.train_step(&ex).unwrap().loss).collect()
+    };
+    let (plain, _) = run(&m, &ex, 6, None);
+    let mut whole = Trainer::new(&m, with_dropout(), ex.len(), None).unwrap();
+    let dropped = steps(&mut whole, 6);
+    assert_eq!(
+        dropped[0], plain[0],
+        "step 1 sees B = 0: {dropped:?} {plain:?}"
+    );
+    for (i, (a, b)) in dropped.iter().zip(&plain).enumerate().skip(1) {
+        assert!(a != b, "step {}: dropout changed nothing ({a})", i + 1);
+    }
+    assert!(
+        dropped[5] < dropped[0],
+        "the loss did not fall: {dropped:?}"
+    );
+
+    let dir = tempdir("resume-dropout");
+    let mut first = Trainer::new(&m, with_dropout(), ex.len(), None).unwrap();
+    assert_eq!(steps(&mut first, 3), dropped[..3]);
+    first.save_checkpoint(&dir.join("checkpoint")).unwrap();
+    drop(first);
+    let mut second = Trainer::new(&m, with_dropout(), ex.len(), None).unwrap();
+    second.resume(&dir.join("checkpoint")).unwrap();
+    assert_eq!(
+        steps(&mut second, 3),
+        dropped[3..],
+        "resumed loss curve differs"
+    );
+    assert_eq!(
+        adapter_bits(&second),
+        adapter_bits(&whole),
+        "resumed adapter differs"
+    );
+}
+
 #[test]
 fn step_zero_is_the_base_model_and_bad_specs_are_refused() {
     let m = tiny_llama(Variant::Workgroup);
@@ -192,6 +241,13 @@ fn step_zero_is_the_base_model_and_bad_specs_are_refused() {
                 ..options().adapter
             },
             "target",
+        ),
+        (
+            AdapterSpec {
+                dropout: 1.0,
+                ..options().adapter
+            },
+            "LoRA dropout 1 must be in [0, 1)",
         ),
     ] {
         let opts = TrainOptions {

@@ -51,7 +51,8 @@ def rope(x, pos, theta, interleaved):
 
 def forward(W, cfg, emb, lora=None):
     """emb [T, hidden] input embeddings of a whole sequence from position 0; logits [T, vocab].
-    W: dict of float64 arrays, Linear weights [out, in]. lora: {(layer, module): (A, B, scale)}."""
+    W: dict of float64 arrays, Linear weights [out, in]. lora: {(layer, module): (A, B, scale)}
+    or (A, B, scale, dropout factors of the adapter's input)."""
     T = emb.shape[0]
     H, KV, D = cfg["heads"], cfg["kv_heads"], cfg["head_dim"]
     pos = np.arange(T)
@@ -60,8 +61,10 @@ def forward(W, cfg, emb, lora=None):
     def lin(h, l, m):
         y = h @ W[(l, m)].T
         if lora and (l, m) in lora:
-            A, B, s = lora[(l, m)]
-            y = y + s * (h @ A.T) @ B.T
+            A, B, s = lora[(l, m)][:3]
+            # An optional 4th element: the adapter's dropout factors [T, in] (0 or 1/(1-p)).
+            hd = h * lora[(l, m)][3] if len(lora[(l, m)]) > 3 else h
+            y = y + s * (hd @ A.T) @ B.T
         return y
 
     for l in range(cfg["layers"]):

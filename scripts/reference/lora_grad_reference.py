@@ -10,6 +10,11 @@
           L = sum_i w_i * (logsumexp(logits[row_i]) - logits[row_i, target_i])
       and dL/dA, dL/dB of every adapter by central differences (h = 1e-6) of that loss; when the
       whole stack trains, also dL/d(input embeddings) ("grad_input", [T, hidden]).
+      A case with "dropout" p and "dropout_seed" drops each adapter's input with the engine's
+      mask (SplitMix64 and lowbias32, written here from their published definitions): adapter
+      (layer l, module index j in MODULES) uses key mix32(mix32(lo) ^ hi) of
+      z = splitmix64_next(seed ^ (l << 32 | j)), and element i of its [T, in] input survives
+      when mix32(key ^ i) >= floor(p * 2^32), scaled by float32(1 / (1 - p)).
 
 Made with numpy 2.4.6, Python 3.11.
 """
@@ -83,7 +88,36 @@ def central_difference(L, M):
     return g
 
 
-def case(W, cfg, rng, name, layers, targets_modules, r, alpha, T, n_rows):
+M64 = (1 << 64) - 1
+
+
+def splitmix64_next(state):
+    z = (state + 0x9E3779B97F4A7C15) & M64
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & M64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & M64
+    return z ^ (z >> 31)
+
+
+def mix32(v):
+    h = np.asarray(v, dtype=np.uint64) & 0xFFFFFFFF
+    h ^= h >> 16
+    h = (h * 0x7FEB352D) & 0xFFFFFFFF
+    h ^= h >> 15
+    h = (h * 0x846CA68B) & 0xFFFFFFFF
+    h ^= h >> 16
+    return h
+
+
+def dropout_factors(p, seed, layer, module, shape):
+    z = splitmix64_next(seed ^ ((layer << 32) | MODULES.index(module)))
+    key = int(mix32(int(mix32(z & 0xFFFFFFFF)) ^ (z >> 32)))
+    threshold = int(np.floor(float(np.float32(p)) * 2.0**32))
+    kept = mix32(np.uint64(key) ^ np.arange(int(np.prod(shape)), dtype=np.uint64)) >= threshold
+    scale = np.float32(1.0) / (np.float32(1.0) - np.float32(p))
+    return np.where(kept, float(scale), 0.0).reshape(shape)
+
+
+def case(W, cfg, rng, name, layers, targets_modules, r, alpha, T, n_rows, dropout=None):
     shapes = {m: W[(0, m)].shape for m in MODULES}
     lora = {}
     for l in layers:
@@ -92,6 +126,9 @@ def case(W, cfg, rng, name, layers, targets_modules, r, alpha, T, n_rows):
             A = rng.normal(0, 0.3, (r, i)).astype(np.float32).astype(np.float64)
             B = rng.normal(0, 0.3, (o, r)).astype(np.float32).astype(np.float64)
             lora[(l, m)] = (A, B, alpha / r)
+            if dropout:
+                p, seed = dropout
+                lora[(l, m)] += (dropout_factors(p, seed, l, m, (T, i)),)
     tokens = [int(t) for t in rng.integers(0, cfg["vocab"], T)]
     rows = sorted(int(x) for x in rng.choice(T, n_rows, replace=False))
     targets = [int(t) for t in rng.integers(0, cfg["vocab"], n_rows)]
@@ -101,7 +138,9 @@ def case(W, cfg, rng, name, layers, targets_modules, r, alpha, T, n_rows):
     out = {"kind": "lora_grad", "name": name, "rank": r, "alpha": alpha, "first_layer": min(layers),
            "tokens": tokens, "rows": rows, "targets": targets, "weights": weights.tolist(),
            "loss": L(), "adapters": []}
-    for (l, m), (A, B, s) in sorted(lora.items()):
+    if dropout:
+        out["dropout"], out["dropout_seed"] = float(np.float32(dropout[0])), str(dropout[1])
+    for (l, m), (A, B, *_) in sorted(lora.items()):
         grads = [central_difference(L, M) for M in (A, B)]
         out["adapters"].append({"layer": l, "module": m, "a": A.ravel().tolist(), "b": B.ravel().tolist(),
                                 "grad_a": grads[0].ravel().tolist(), "grad_b": grads[1].ravel().tolist()})
@@ -120,6 +159,10 @@ def main():
         case(W, cfg, rng, "all_modules_both_layers", [0, 1], MODULES, 4, 8.0, 11, 4),
         # The paper's q, v on the top layer only, the layer below frozen.
         case(W, cfg, rng, "qv_top_layer", [1], ["q_proj", "v_proj"], 2, 16.0, 9, 3),
+        # LoRA dropout on four projections of the whole stack (the input gradient crosses the
+        # masks too).
+        case(W, cfg, rng, "dropout_both_layers", [0, 1], ["q_proj", "v_proj", "o_proj", "down_proj"],
+             2, 8.0, 10, 3, dropout=(0.25, 2**40 + 5)),
     ]
     doc = {"made_by": "python3 scripts/reference/lora_grad_reference.py (numpy %s, float64, central "
                       "differences h = %g)" % (np.__version__, STEP), "cases": cases}

@@ -199,6 +199,7 @@ pub fn train_throughput(llm: &Llama, opts: &TrainBenchOptions) -> anyhow::Result
         adapter: AdapterSpec {
             rank: RANK,
             alpha: ALPHA,
+            dropout: 0.0,
             targets: TARGETS.to_vec(),
             layers,
         },

@@ -53,6 +53,10 @@ pub struct TrainArgs {
     pub rank: usize,
     #[arg(long, default_value_t = 16.0)]
     pub alpha: f32,
+    /// PEFT's lora_dropout: the probability of dropping each element of an adapter's input
+    /// in training (0.05 to 0.1 are usual against overfitting a small data set).
+    #[arg(long, default_value_t = 0.0)]
+    pub lora_dropout: f32,
     /// Projections that get adapters: q,v (paper and VELMA), any of q,k,v,o,gate,up,down, or all.
     #[arg(long, default_value = "q,v")]
     pub targets: String,
@@ -232,6 +236,7 @@ fn options(args: &TrainArgs, n_layers: usize) -> anyhow::Result<TrainOptions> {
         adapter: AdapterSpec {
             rank: args.rank,
             alpha: args.alpha,
+            dropout: args.lora_dropout,
             targets,
             layers: n_layers - args.train_layers..n_layers,
         },

@@ -23,6 +23,9 @@ use crate::rng::SplitMix64;
 pub struct AdapterSpec {
     pub rank: usize,
     pub alpha: f32,
+    /// PEFT's `lora_dropout`: each element of an adapter's input dropped with this
+    /// probability in training (0 = off).
+    pub dropout: f32,
     pub targets: Vec<Projection>,
     pub layers: Range<usize>,
 }
@@ -56,6 +59,12 @@ impl AdapterSpec {
         }
         if !(self.alpha.is_finite() && self.alpha > 0.0) {
             return Err(format!("alpha {} must be a positive number", self.alpha));
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return Err(format!(
+                "LoRA dropout {} must be in [0, 1) (PEFT's usual values are 0.05 to 0.1)",
+                self.dropout
+            ));
         }
         Ok(())
     }
@@ -109,6 +118,7 @@ pub fn init_lora(
     Ok(LoraSet {
         rank: spec.rank,
         alpha: spec.alpha,
+        dropout: spec.dropout,
         pairs,
     })
 }
@@ -129,6 +139,7 @@ pub fn zeros_like(gpu: &Gpu, set: &LoraSet) -> ModelResult<LoraSet> {
     Ok(LoraSet {
         rank: set.rank,
         alpha: set.alpha,
+        dropout: set.dropout,
         pairs,
     })
 }
@@ -182,7 +193,7 @@ pub fn save_peft(
         "base_model_name_or_path": base_model,
         "r": set.rank,
         "lora_alpha": set.alpha,
-        "lora_dropout": 0.0,
+        "lora_dropout": set.dropout,
         "bias": "none",
         "fan_in_fan_out": false,
         "target_modules": targets,

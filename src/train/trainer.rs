@@ -46,6 +46,7 @@ impl Default for TrainOptions {
             adapter: AdapterSpec {
                 rank: 8,
                 alpha: 16.0,
+                dropout: 0.0,
                 targets: vec![
                     crate::model::llama::training::Projection::Q,
                     crate::model::llama::training::Projection::V,
@@ -315,6 +316,7 @@ impl<'m> Trainer<'m> {
                     tokens: &seq.targets,
                     weights: &weights,
                 },
+                dropout_seed(self.opts.seed, self.step, i),
             )?;
             if let (Some(m), Some(pending)) = (&self.map, with_map) {
                 m.backward(gpu, pending, &out.d_input)?;
@@ -405,6 +407,15 @@ fn sanitize(id: &str) -> String {
     id.chars()
         .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
         .collect()
+}
+
+/// The seed of the adapters' dropout masks for example `example` at optimizer step `step`
+/// (0-based): a function of the run's seed and the position, so a resumed run redraws the
+/// masks of an uninterrupted one.
+fn dropout_seed(seed: u64, step: usize, example: usize) -> u64 {
+    let mut rng = SplitMix64::new(seed ^ 0xd5a6_1266_f0c9_392c);
+    let base = rng.next_u64();
+    SplitMix64::new(base ^ ((step as u64) << 24) ^ example as u64).next_u64()
 }
 
 /// FNV-1a of the token ids: a cached hidden-state file is only reused for the same sequence.

@@ -3,8 +3,10 @@
 use std::collections::BTreeMap;
 
 use super::super::{Llama, LlamaConfig};
+use crate::gpu::kernels::dropout::DropoutMask;
 use crate::gpu::Tensor;
 use crate::model::error::{ModelError, ModelResult};
+use crate::rng::SplitMix64;
 
 /// A projection an adapter can sit on, named as PEFT's `target_modules` name them.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
@@ -75,17 +77,32 @@ pub struct LoraPair {
     pub b: Tensor,
 }
 
-/// Adapters by (layer, projection), with PEFT's scale alpha / r. The same type holds their
-/// gradients (accumulated in place by [`Llama::lora_loss_and_grads`]).
+/// Adapters by (layer, projection), with PEFT's scale alpha / r and `lora_dropout` (the
+/// probability of dropping each element of an adapter's input in training; 0 = none). The same
+/// type holds their gradients (accumulated in place by [`Llama::lora_loss_and_grads`]).
 pub struct LoraSet {
     pub rank: usize,
     pub alpha: f32,
+    pub dropout: f32,
     pub pairs: BTreeMap<(usize, Projection), LoraPair>,
 }
 
 impl LoraSet {
     pub fn scale(&self) -> f32 {
         self.alpha / self.rank as f32
+    }
+    /// The dropout mask of adapter (layer, p) in the pass drawn from `seed`: each adapter its
+    /// own, as each PEFT LoRA module has its own dropout. None when dropout is off.
+    pub(super) fn dropout_mask(
+        &self,
+        seed: u64,
+        layer: usize,
+        p: Projection,
+    ) -> Option<DropoutMask> {
+        (self.dropout > 0.0).then(|| {
+            let stream = seed ^ ((layer as u64) << 32 | p as u64);
+            DropoutMask::new(self.dropout, SplitMix64::new(stream).next_u64())
+        })
     }
     pub(super) fn get(&self, layer: usize, p: Projection) -> Option<&LoraPair> {
         self.pairs.get(&(layer, p))

@@ -1,6 +1,7 @@
 //! Training through the LLaMA decoder, llm.c-style: each block is a forward that saves what
-//! its backward needs (normalised inputs, q/k after RoPE, v, the attention output and its
-//! log-sum-exp, the SwiGLU inputs, each adapter's x·Aᵀ) and a backward that reads them in
+//! its backward needs (the block's inputs, q/k after RoPE, v, the attention output and its
+//! log-sum-exp, the SwiGLU inputs, each adapter's input after its dropout and x·Aᵀ) and a
+//! backward that reads them in
 //! reverse. The base weights stay frozen in their file format (GGUF blocks, f16, f32): the
 //! input gradient goes through them with `linear_input_grad`, so no dequantized copy exists.
 //!
@@ -19,6 +20,7 @@ use super::{Llama, Prefix, SeqInput};
 use crate::gpu::kernels::attention::{attention_with_lse, AttentionOptions};
 use crate::gpu::kernels::attention_backward::attention_backward;
 use crate::gpu::kernels::columns::{gather_columns, scatter_columns, ColumnView};
+use crate::gpu::kernels::dropout::{dropout, DropoutMask};
 use crate::gpu::kernels::elementwise::{add, scale, swiglu, swiglu_backward};
 use crate::gpu::kernels::embedding::embedding;
 use crate::gpu::kernels::matmul::{matmul, MatmulOptions};
@@ -41,22 +43,29 @@ pub struct SequenceLoss {
     pub d_input: Tensor,
 }
 
+/// The adapters of one pass, their gradients and the seed of their dropout masks.
+#[derive(Clone, Copy)]
+struct Pass<'a> {
+    lora: &'a LoraSet,
+    grads: &'a LoraSet,
+    dropout_seed: u64,
+}
+
 /// What a block's backward reads, saved by its forward.
 struct BlockSaved {
     x: Tensor,
-    hn: Tensor,
     q: Tensor,
     k: Tensor,
     v: Tensor,
     att: Tensor,
     lse: Tensor,
     x1: Tensor,
-    hn2: Tensor,
     gate: Tensor,
     up: Tensor,
-    m: Tensor,
     /// scale·(input·Aᵀ) per adapted projection.
     lora_u: BTreeMap<Projection, Tensor>,
+    /// Each adapted projection's input after its dropout (the input itself without dropout).
+    lora_x: BTreeMap<Projection, Tensor>,
 }
 
 fn attention_opts() -> AttentionOptions {
@@ -84,7 +93,8 @@ fn lora_forward(
     Ok((delta, u))
 }
 
-/// Given dY of the adapter's output: dB += dYᵀ·u, du = s·dY·B, dA += duᵀ·x, d_x += du·A.
+/// Given dY of the adapter's output: dB += dYᵀ·u, du = s·dY·B, dA += duᵀ·x, d_x += du·A
+/// (through the same dropout mask as the forward, when there is one; x is the dropped input).
 #[allow(clippy::too_many_arguments)]
 fn lora_backward(
     rec: &mut Recorder,
@@ -95,6 +105,7 @@ fn lora_backward(
     s: f32,
     dy: &Tensor,
     d_x: &Tensor,
+    mask: Option<DropoutMask>,
 ) -> ModelResult<()> {
     let ta = ProductOptions {
         transpose_a: true,
@@ -105,7 +116,15 @@ fn lora_backward(
     let dub = matmul_product(rec, dy, &pair.b, nn, None)?;
     let du = scale(rec, &dub, s)?;
     matmul_product(rec, &du, x, ta, Some(&grad.a))?;
-    matmul_product(rec, &du, &pair.a, nn, Some(d_x))?;
+    match mask {
+        None => {
+            matmul_product(rec, &du, &pair.a, nn, Some(d_x))?;
+        }
+        Some(mask) => {
+            let d_dropped = matmul_product(rec, &du, &pair.a, nn, None)?;
+            dropout(rec, &d_dropped, mask, Some(d_x))?;
+        }
+    }
     Ok(())
 }
 
@@ -156,7 +175,8 @@ impl Llama {
 
     /// Loss of one sequence whose hidden states entering layer `first_layer` are `input`
     /// [T, hidden], with `lora` on the layers from there up; the adapters' gradients are
-    /// added into `grads` (same keys and shapes as `lora`).
+    /// added into `grads` (same keys and shapes as `lora`). With `lora.dropout` > 0 the
+    /// adapters' dropout masks are drawn from `dropout_seed` (one value per pass).
     pub fn lora_loss_and_grads(
         &self,
         input: &[f32],
@@ -164,6 +184,7 @@ impl Llama {
         lora: &LoraSet,
         grads: &LoraSet,
         targets: LossTargets,
+        dropout_seed: u64,
     ) -> ModelResult<SequenceLoss> {
         let c = &self.config;
         let h = c.hidden;
@@ -175,7 +196,7 @@ impl Llama {
         let mut x = Tensor::from_f32(gpu, &[t, h], input)?;
         let mut saved = Vec::new();
         for l in first_layer..c.n_layers {
-            let (next, s) = self.block_forward(&mut rec, l, &x, &positions, lora)?;
+            let (next, s) = self.block_forward(&mut rec, l, &x, &positions, lora, dropout_seed)?;
             saved.push(s);
             x = next;
         }
@@ -195,7 +216,12 @@ impl Llama {
             rec.copy(&d_xs, i as u64 * row, &dx, r as u64 * row, row);
         }
         for (l, s) in (first_layer..c.n_layers).zip(&saved).rev() {
-            dx = self.block_backward(&mut rec, l, s, &dx, &positions, lora, grads)?;
+            let pass = Pass {
+                lora,
+                grads,
+                dropout_seed,
+            };
+            dx = self.block_backward(&mut rec, l, s, &dx, &positions, pass)?;
             rec.flush();
         }
         rec.submit();
@@ -211,14 +237,16 @@ impl Llama {
         x: &Tensor,
         positions: &Tensor,
         lora: &LoraSet,
+        dropout_seed: u64,
     ) -> ModelResult<(Tensor, BlockSaved)> {
         let c = &self.config;
         let w = &self.layers[l];
         let t = x.dim(0);
         let (qd, kvd) = (c.q_dim(), c.kv_dim());
         let mut lora_u = BTreeMap::new();
+        let mut lora_x = BTreeMap::new();
         let s = lora.scale();
-        // part + its adapter's delta, remembering s·x·Aᵀ for the backward.
+        // part + its adapter's delta, remembering s·x·Aᵀ and the dropped x for the backward.
         let mut adapt = |rec: &mut Recorder,
                          p: Projection,
                          input: &Tensor,
@@ -227,8 +255,13 @@ impl Llama {
             match lora.get(l, p) {
                 None => Ok(part),
                 Some(pair) => {
-                    let (delta, u) = lora_forward(rec, input, pair, s)?;
+                    let dropped = match lora.dropout_mask(dropout_seed, l, p) {
+                        Some(mask) => dropout(rec, input, mask, None)?,
+                        None => input.clone(),
+                    };
+                    let (delta, u) = lora_forward(rec, &dropped, pair, s)?;
                     lora_u.insert(p, u);
+                    lora_x.insert(p, dropped);
                     Ok(add(rec, &part, &delta)?)
                 }
             }
@@ -276,18 +309,16 @@ impl Llama {
         let x2 = adapt(rec, Projection::Down, &m, x2)?;
         let saved = BlockSaved {
             x: x.clone(),
-            hn,
             q,
             k,
             v,
             att,
             lse,
             x1,
-            hn2,
             gate,
             up,
-            m,
             lora_u,
+            lora_x,
         };
         Ok((x2, saved))
     }
@@ -300,43 +331,47 @@ impl Llama {
         sv: &BlockSaved,
         dx2: &Tensor,
         positions: &Tensor,
-        lora: &LoraSet,
-        grads: &LoraSet,
+        pass: Pass,
     ) -> ModelResult<Tensor> {
+        let Pass {
+            lora,
+            grads,
+            dropout_seed,
+        } = pass;
         let c = &self.config;
         let w = &self.layers[l];
         let t = dx2.dim(0);
         let (qd, kvd, inter) = (c.q_dim(), c.kv_dim(), c.intermediate);
         let s = lora.scale();
         // Adds the adapter's share of d(input) into `d_input` and its gradients into `grads`.
-        let adapter_back = |rec: &mut Recorder,
-                            p: Projection,
-                            input: &Tensor,
-                            dy: &Tensor,
-                            d_input: &Tensor|
-         -> ModelResult<()> {
-            if let (Some(pair), Some(grad), Some(u)) =
-                (lora.get(l, p), grads.get(l, p), sv.lora_u.get(&p))
-            {
-                lora_backward(rec, input, u, pair, grad, s, dy, d_input)?;
-            }
-            Ok(())
-        };
+        let adapter_back =
+            |rec: &mut Recorder, p: Projection, dy: &Tensor, d_input: &Tensor| -> ModelResult<()> {
+                if let (Some(pair), Some(grad), Some(u), Some(x)) = (
+                    lora.get(l, p),
+                    grads.get(l, p),
+                    sv.lora_u.get(&p),
+                    sv.lora_x.get(&p),
+                ) {
+                    let mask = lora.dropout_mask(dropout_seed, l, p);
+                    lora_backward(rec, x, u, pair, grad, s, dy, d_input, mask)?;
+                }
+                Ok(())
+            };
         // MLP: x2 = x1 + down(swiglu(gate, up)).
         let d_m = linear_input_grad(rec, dx2, &w.w_down, None)?;
-        adapter_back(rec, Projection::Down, &sv.m, dx2, &d_m)?;
+        adapter_back(rec, Projection::Down, dx2, &d_m)?;
         let (d_gate, d_up) = swiglu_backward(rec, &sv.gate, &sv.up, &d_m)?;
         let d_gu = Tensor::empty(rec.gpu(), &[t, 2 * inter], DType::F32)?;
         scatter_columns(rec, &d_gate, &d_gu, interleaved(0, inter))?;
         scatter_columns(rec, &d_up, &d_gu, interleaved(1, inter))?;
         let d_hn2 = linear_input_grad(rec, &d_gu, &w.w_gate_up, None)?;
-        adapter_back(rec, Projection::Gate, &sv.hn2, &d_gate, &d_hn2)?;
-        adapter_back(rec, Projection::Up, &sv.hn2, &d_up, &d_hn2)?;
+        adapter_back(rec, Projection::Gate, &d_gate, &d_hn2)?;
+        adapter_back(rec, Projection::Up, &d_up, &d_hn2)?;
         let d_norm2 = rms_norm_backward(rec, &sv.x1, &w.ffn_norm, &d_hn2, c.rms_eps)?;
         let dx1 = add(rec, dx2, &d_norm2)?;
         // Attention: x1 = x + o(attention(rope(q), rope(k), v)).
         let d_att = linear_input_grad(rec, &dx1, &w.wo, None)?;
-        adapter_back(rec, Projection::O, &sv.att, &dx1, &d_att)?;
+        adapter_back(rec, Projection::O, &dx1, &d_att)?;
         let att4 = sv.att.reshape(&[1, t, c.n_heads, c.head_dim])?;
         let d_att4 = d_att.reshape(&[1, t, c.n_heads, c.head_dim])?;
         let (dq, dk, dv) = attention_backward(
@@ -373,9 +408,9 @@ impl Llama {
         scatter_columns(rec, &dk, &d_qkv, ColumnView::range(qd, kvd))?;
         scatter_columns(rec, &dv, &d_qkv, ColumnView::range(qd + kvd, kvd))?;
         let d_hn = linear_input_grad(rec, &d_qkv, &w.w_qkv, None)?;
-        adapter_back(rec, Projection::Q, &sv.hn, &dq, &d_hn)?;
-        adapter_back(rec, Projection::K, &sv.hn, &dk, &d_hn)?;
-        adapter_back(rec, Projection::V, &sv.hn, &dv, &d_hn)?;
+        adapter_back(rec, Projection::Q, &dq, &d_hn)?;
+        adapter_back(rec, Projection::K, &dk, &d_hn)?;
+        adapter_back(rec, Projection::V, &dv, &d_hn)?;
         let d_norm1 = rms_norm_backward(rec, &sv.x, &w.attn_norm, &d_hn, c.rms_eps)?;
         Ok(add(rec, &dx1, &d_norm1)?)
     }
