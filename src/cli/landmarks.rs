@@ -5,8 +5,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use navagent_gpu::agent::landmarks::{
-    prompt_template, read_landmarks, Extracted, ExtractorConfig, LandmarkExtractor, LandmarkFile,
-    LandmarkRecord, ListScores, PromptChoice, DEFAULT_MAX_TOKENS,
+    fnv1a64, prompt_template, read_landmarks, Extracted, ExtractorConfig, LandmarkExtractor,
+    LandmarkFile, LandmarkRecord, ListScores, PromptChoice, TrainedAdapter, DEFAULT_MAX_TOKENS,
+    TRAINED_PROMPT,
 };
 use navagent_gpu::gpu::Gpu;
 use navagent_gpu::model::llama::{Llama, LoadOptions};
@@ -28,6 +29,13 @@ pub struct LandmarksArgs {
     /// The extractor LLM (.gguf or Hugging Face folder); default: the same as `run`.
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// A landmark adapter (PEFT folder, `train --task landmarks`): the extractor then prompts
+    /// without worked examples. Default: weights/landmark-lora when it exists.
+    #[arg(long, conflicts_with = "few_shot")]
+    pub lora: Option<PathBuf>,
+    /// The base model with the few-shot prompts, even when a landmark adapter is shipped.
+    #[arg(long)]
+    pub few_shot: bool,
     /// The VELMA-format landmark file to write.
     #[arg(long)]
     pub out: PathBuf,
@@ -57,6 +65,29 @@ pub struct LandmarksArgs {
     pub quiet: bool,
     #[command(flatten)]
     pub adapter: super::info::AdapterArgs,
+}
+
+/// The shipped landmark adapter (`weights/README.md` says how it was trained).
+pub const DEFAULT_LANDMARK_LORA: &str = "weights/landmark-lora";
+/// Its name in the LLM's adapter set.
+const ADAPTER_NAME: &str = "landmarks";
+
+/// The adapter by name and a digest of its files (the extraction cache's key).
+fn trained_adapter(dir: &Path) -> anyhow::Result<TrainedAdapter> {
+    let mut bytes = Vec::new();
+    for name in ["adapter_config.json", "adapter_model.safetensors"] {
+        let path = dir.join(name);
+        bytes.extend(std::fs::read(&path).with_context(|| {
+            format!(
+                "reading the landmark adapter's {} (a PEFT folder from `train --task landmarks`)",
+                path.display()
+            )
+        })?);
+    }
+    Ok(TrainedAdapter {
+        name: ADAPTER_NAME.to_string(),
+        digest: fnv1a64(&bytes),
+    })
 }
 
 /// Map2seq `instructions_id` per `id`, from the split file when it can be read (the embedded
@@ -100,9 +131,30 @@ pub fn landmarks(args: &LandmarksArgs) -> anyhow::Result<()> {
         Some(p) => p.clone(),
         None => super::navagent::default_model()?,
     };
+    let lora = match (&args.lora, args.few_shot) {
+        (Some(dir), _) => Some(dir.clone()),
+        (None, false) => {
+            Some(Path::new(DEFAULT_LANDMARK_LORA).to_path_buf()).filter(|d| d.is_dir())
+        }
+        (None, true) => None,
+    };
+    let adapter = lora.as_deref().map(trained_adapter).transpose()?;
+    let load = LoadOptions {
+        adapters: lora
+            .iter()
+            .map(|d| (ADAPTER_NAME.to_string(), d.clone()))
+            .collect(),
+        ..Default::default()
+    };
     let gpu = Gpu::new(&args.adapter.config())?;
-    let llm = Llama::load(gpu, &model, &LoadOptions::default())
-        .with_context(|| format!("loading {}", model.display()))?;
+    let llm = Llama::load(gpu, &model, &load).with_context(|| match &lora {
+        Some(d) => format!(
+            "loading {} with the landmark adapter {}",
+            model.display(),
+            d.display()
+        ),
+        None => format!("loading {}", model.display()),
+    })?;
     let config = ExtractorConfig {
         max_tokens: args.max_tokens,
         batch: args.batch.max(1),
@@ -111,6 +163,7 @@ pub fn landmarks(args: &LandmarksArgs) -> anyhow::Result<()> {
             .map_or(PromptChoice::ByInstruction, PromptChoice::Fixed),
         cache_dir: (!args.no_cache).then(|| args.cache_dir.clone()),
         filter: !args.no_filter,
+        adapter,
     };
     let extractor = LandmarkExtractor::new(&llm, &model, config)?;
     let items: Vec<(String, String)> = dataset
@@ -158,7 +211,10 @@ pub fn landmarks(args: &LandmarksArgs) -> anyhow::Result<()> {
     // VELMA's file holds one template; with a set per instruction this is set 0's.
     let file = LandmarkFile {
         model: serde_json::json!(["navagent-gpu", model_name]),
-        prompt_template: prompt_template(args.prompt_set.unwrap_or(0)),
+        prompt_template: match lora {
+            Some(_) => prompt_template(TRAINED_PROMPT),
+            None => prompt_template(args.prompt_set.unwrap_or(0)),
+        },
         max_tokens: args.max_tokens,
         instances,
     };

@@ -13,6 +13,7 @@ pub mod report;
 pub mod run;
 pub mod synth;
 pub mod train;
+pub mod train_examples;
 
 /// The error and its causes on one line, `a: b: c`, like anyhow's `{:#}`, but a cause whose
 /// text its parent already ends with (an error that prints its source, such as an OS error

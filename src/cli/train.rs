@@ -1,5 +1,5 @@
 //! `navagent-gpu train`: LoRA fine-tuning of the decision LLM on teacher-forced gold episodes
-//! of the leak-free training instances.
+//! of the leak-free training instances, or of the landmark extractor (`--task landmarks`).
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -7,26 +7,34 @@ use std::time::Instant;
 use anyhow::Context;
 use std::sync::Arc;
 
-use navagent_gpu::agent::prompt::action_tokens;
-use navagent_gpu::agent::teacher_forcing::TeacherForcing;
 use navagent_gpu::agent::{NavAgent, NavAgentConfig};
 use navagent_gpu::gpu::Gpu;
 use navagent_gpu::model::llama::{Llama, LoadOptions};
-use navagent_gpu::model::topo_encoder::{TopoEncoder, TopoEncoderConfig};
+use navagent_gpu::model::topo_encoder::TopoEncoder;
 use navagent_gpu::nav::{
     run_episodes, AggregateMetrics, Dataset, DatasetName, Scenario, SchedulerConfig,
 };
 use navagent_gpu::train::loss_plot::plot_loss;
 use navagent_gpu::train::{
-    action_weights, gold_step_maps, leak_free_instances, parse_targets, save_peft, ActionWeighting,
-    AdapterSpec, Example, MapOptions, StepLog, TrainOptions, Trainer,
+    parse_targets, save_peft, ActionWeighting, AdapterSpec, MapOptions, StepLog, TrainOptions,
+    Trainer,
 };
+
+use super::train_examples::{landmark_examples, navigation_examples, TrainTask};
 
 const LOG_HEADER: &str =
     "step,epoch,loss,lr,grad_norm,tokens,tokens_per_s,elapsed_s,lm_loss,map_loss";
 
 #[derive(clap::Args)]
 pub struct TrainArgs {
+    /// What to train: navigation (NavAgent's decisions) or landmarks (the landmark
+    /// extractor's adapter, on --landmark-file).
+    #[arg(long, default_value = "navigation")]
+    pub task: TrainTask,
+    /// The VELMA landmark file --task landmarks learns from; default
+    /// DATA_DIR/landmarks/DATASET/5shot_unfiltered.json (GPT-3's lists).
+    #[arg(long)]
+    pub landmark_file: Option<PathBuf>,
     /// VELMA-layout datasets folder (e.g. ../shared/data).
     #[arg(long, env = "NAVAGENT_DATA_DIR")]
     pub data_dir: PathBuf,
@@ -279,72 +287,13 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         .check(&llm.config)
         .map_err(|e| anyhow::anyhow!("{e}"))?;
 
-    let splits: Vec<String> = args
-        .split
-        .split(',')
-        .map(|s| s.trim().to_string())
-        .collect();
-    let set = leak_free_instances(&args.data_dir, args.dataset, args.scenario, &splits)?;
-    eprintln!("{}", set.summary());
-    let tokenizer = llm
-        .tokenizer
-        .as_ref()
-        .context("the model has no tokenizer (a Hugging Face folder needs tokenizer.json)")?;
-    let teacher = TeacherForcing::new(tokenizer)?;
-    let mut examples = Vec::new();
-    let mut too_long = 0;
-    let map_tokens = if args.train_map {
-        TopoEncoderConfig::for_llm(llm.config.hidden).prefix_tokens
-    } else {
-        0
+    let (examples, data_summary) = match args.task {
+        TrainTask::Navigation => navigation_examples(args, &llm, &opts)?,
+        TrainTask::Landmarks => landmark_examples(args, &llm)?,
     };
-    let synthetic = args.synthetic.load(&set.graph, set.name)?;
-    let real = set.kept.iter().take(args.limit.unwrap_or(usize::MAX));
-    let made = synthetic.iter().flat_map(|s| &s.instances);
-    let mut real_examples = 0;
-    for (inst, is_real) in real.map(|i| (i, true)).chain(made.map(|i| (i, false))) {
-        let sequence = teacher.sequence(&set.graph, inst, set.name, map_tokens)?;
-        if sequence.tokens.len() > args.max_context {
-            too_long += 1;
-            continue;
-        }
-        real_examples += usize::from(is_real);
-        let maps = if args.train_map {
-            gold_step_maps(&set.graph, inst, set.name)
-        } else {
-            Vec::new()
-        };
-        examples.push(Example {
-            id: inst.id.clone(),
-            sequence,
-            maps,
-            target_weights: Vec::new(),
-        });
-    }
-    let tokens: usize = examples.iter().map(|e| e.sequence.tokens.len()).sum();
-    let mut data_summary = vec![set.summary()];
-    data_summary.extend(synthetic.as_ref().map(|s| s.summary()));
-    data_summary.push(format!(
-        "training on {} sequences: {real_examples} real, {} synthetic ({tokens} tokens, {} action tokens); {too_long} longer than --max-context {} left out",
-        examples.len(),
-        examples.len() - real_examples,
-        examples.iter().map(|e| e.sequence.targets.len()).sum::<usize>(),
-        args.max_context
-    ));
-    eprintln!("{}", data_summary[1..].join("\n"));
     std::fs::write(args.out.join("data.txt"), data_summary.join("\n") + "\n")
         .with_context(|| format!("writing {}", args.out.join("data.txt").display()))?;
     anyhow::ensure!(!examples.is_empty(), "no training sequences are left");
-    let sequences: Vec<_> = examples.iter().map(|e| &e.sequence).collect();
-    let weights = action_weights(
-        &sequences,
-        &action_tokens(tokenizer)?,
-        opts.action_weighting,
-    )
-    .map_err(anyhow::Error::msg)?;
-    for (e, w) in examples.iter_mut().zip(weights) {
-        e.target_weights = w;
-    }
 
     let hidden_dir = args.out.join("hidden");
     std::fs::create_dir_all(&hidden_dir)?;

@@ -42,10 +42,19 @@ impl TrainingSet {
 /// Ids of every split file in `<data_dir>/<dataset>_unseen/data/` (none when the folder is
 /// absent: a data dir with no unseen scenario has nothing to leak into).
 pub fn unseen_split_ids(data_dir: &Path, name: DatasetName) -> NavResult<HashSet<String>> {
+    Ok(unseen_instances(data_dir, name)?
+        .into_iter()
+        .map(|i| i.id)
+        .collect())
+}
+
+/// Every instance of every split file in `<data_dir>/<dataset>_unseen/data/`, split files in
+/// name order (none when the folder is absent).
+pub fn unseen_instances(data_dir: &Path, name: DatasetName) -> NavResult<Vec<Instance>> {
     let dir = dataset_dir(data_dir, name, Scenario::Unseen);
-    let mut ids = HashSet::new();
+    let mut out = Vec::new();
     if !dir.is_dir() {
-        return Ok(ids);
+        return Ok(out);
     }
     let data = dir.join("data");
     let entries = std::fs::read_dir(&data).map_err(|source| NavError::Io {
@@ -63,10 +72,9 @@ pub fn unseen_split_ids(data_dir: &Path, name: DatasetName) -> NavResult<HashSet
         .collect();
     splits.sort();
     for split in splits {
-        let ds = Dataset::load(data_dir, name, Scenario::Unseen, &split)?;
-        ids.extend(ds.instances.into_iter().map(|i| i.id));
+        out.extend(Dataset::load(data_dir, name, Scenario::Unseen, &split)?.instances);
     }
-    Ok(ids)
+    Ok(out)
 }
 
 /// The leak-free instances of `splits` (in order, first occurrence of an id kept).

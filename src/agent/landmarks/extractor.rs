@@ -8,7 +8,7 @@ use std::time::Instant;
 use super::grounding::{filter_grounded, parse_landmarks};
 use super::prompt::{
     fnv1a64, prompt_prefix, prompt_query, PromptChoice, DEFAULT_MAX_TOKENS, PROMPT_FORMAT_VERSION,
-    PROMPT_SETS,
+    PROMPT_SETS, TRAINED_PROMPT,
 };
 use crate::gpu::Recorder;
 use crate::model::error::{ModelError, ModelResult};
@@ -25,6 +25,18 @@ pub struct ExtractorConfig {
     pub cache_dir: Option<PathBuf>,
     /// Apply the grounding filter (on by default).
     pub filter: bool,
+    /// A landmark adapter loaded into the LLM: the extractor then prompts without worked
+    /// examples ([`TRAINED_PROMPT`]) and runs the forward with that adapter. None: the base
+    /// model with the few-shot prompts of `prompt`.
+    pub adapter: Option<TrainedAdapter>,
+}
+
+/// A trained landmark adapter by its name in the LLM (`LoadOptions::adapters`) and a digest of
+/// its weights, which keys the cache (another adapter's outputs are never reused).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct TrainedAdapter {
+    pub name: String,
+    pub digest: u64,
 }
 
 impl Default for ExtractorConfig {
@@ -35,6 +47,7 @@ impl Default for ExtractorConfig {
             prompt: PromptChoice::ByInstruction,
             cache_dir: None,
             filter: true,
+            adapter: None,
         }
     }
 }
@@ -207,8 +220,9 @@ impl<'m> LandmarkExtractor<'m> {
             cache.copy_sequence(&mut rec, p, 0, slot)?;
         }
         rec.submit();
+        let adapter = self.adapter_name();
         let inputs: Vec<SeqInput> = queries.iter().map(|q| SeqInput::tokens(q)).collect();
-        let mut logits = llm.forward(&mut cache, &inputs, LogitRows::Last, None)?;
+        let mut logits = llm.forward(&mut cache, &inputs, LogitRows::Last, adapter)?;
         let mut outs: Vec<Vec<u32>> = vec![Vec::new(); b];
         let mut done = vec![self.config.max_tokens == 0; b];
         loop {
@@ -230,7 +244,19 @@ impl<'m> LandmarkExtractor<'m> {
                 return Ok(outs);
             }
             let inputs: Vec<SeqInput> = next.iter().map(|n| SeqInput::tokens(n)).collect();
-            logits = llm.forward(&mut cache, &inputs, LogitRows::Last, None)?;
+            logits = llm.forward(&mut cache, &inputs, LogitRows::Last, adapter)?;
+        }
+    }
+
+    fn adapter_name(&self) -> Option<&str> {
+        self.config.adapter.as_ref().map(|a| a.name.as_str())
+    }
+
+    /// The prompt set of `instruction`: the trained prompt with an adapter, else the choice's.
+    fn set_for(&self, instruction: &str) -> usize {
+        match self.config.adapter {
+            Some(_) => TRAINED_PROMPT,
+            None => self.config.prompt.set_for(instruction),
         }
     }
 
@@ -239,8 +265,17 @@ impl<'m> LandmarkExtractor<'m> {
             "v{PROMPT_FORMAT_VERSION}|max_tokens={}",
             self.config.max_tokens
         );
-        for e in &PROMPT_SETS[set] {
-            spec.push_str(&format!("|{}=>{}", e.instruction, e.landmarks.join(";")));
+        match &self.config.adapter {
+            Some(a) => spec.push_str(&format!(
+                "|{}|adapter={:016x}",
+                prompt_prefix(set),
+                a.digest
+            )),
+            None => {
+                for e in &PROMPT_SETS[set] {
+                    spec.push_str(&format!("|{}=>{}", e.instruction, e.landmarks.join(";")));
+                }
+            }
         }
         format!(
             "set{set}-{:016x}-{:016x}",
@@ -295,7 +330,7 @@ impl<'m> LandmarkExtractor<'m> {
         let mut out: Vec<Option<Extracted>> = vec![None; items.len()];
         let mut todo = Vec::new();
         for (i, (id, text)) in items.iter().enumerate() {
-            let set = self.config.prompt.set_for(text);
+            let set = self.set_for(text);
             let key = self.cache_key(set, text);
             match cache.as_ref().and_then(|c| c.entries.get(&key)) {
                 Some(raw) => {
@@ -315,8 +350,9 @@ impl<'m> LandmarkExtractor<'m> {
                 if !prefixes.contains_key(set) {
                     let ids = tok.encode(&prompt_prefix(*set))?;
                     let mut c = self.llm.new_cache(1, ids.len())?;
+                    let input = [SeqInput::tokens(&ids)];
                     self.llm
-                        .forward(&mut c, &[SeqInput::tokens(&ids)], LogitRows::Last, None)?;
+                        .forward(&mut c, &input, LogitRows::Last, self.adapter_name())?;
                     prefixes.insert(*set, c);
                 }
             }

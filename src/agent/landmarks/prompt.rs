@@ -108,15 +108,33 @@ pub const PROMPT_FORMAT_VERSION: u32 = 1;
 pub const DEFAULT_MAX_TOKENS: usize = 40;
 
 fn format_answer(landmarks: &[&str]) -> String {
+    format!("Landmarks:{}", answer_text(landmarks))
+}
+
+/// What follows "Landmarks:" in an answer: " a; b; c", or " none".
+pub fn answer_text<S: AsRef<str>>(landmarks: &[S]) -> String {
     if landmarks.is_empty() {
-        "Landmarks: none".to_string()
+        " none".to_string()
     } else {
-        format!("Landmarks: {}", landmarks.join("; "))
+        let names: Vec<&str> = landmarks.iter().map(|l| l.as_ref()).collect();
+        format!(" {}", names.join("; "))
     }
 }
 
-/// The few-shot part of prompt set `set`: its three worked examples.
+/// The prompt "set" of an extractor whose LLM carries a trained landmark adapter: no worked
+/// examples, only [`TRAINED_PROMPT_HEADER`] before the query.
+pub const TRAINED_PROMPT: usize = PROMPT_SETS.len();
+
+/// The whole prefix of the trained prompt (the adapter learned the task; the header only
+/// names it).
+pub const TRAINED_PROMPT_HEADER: &str = "List the landmarks named in the navigation instruction.\n";
+
+/// The few-shot part of prompt set `set`: its three worked examples ([`TRAINED_PROMPT`]: the
+/// trained prompt's header).
 pub fn prompt_prefix(set: usize) -> String {
+    if set == TRAINED_PROMPT {
+        return TRAINED_PROMPT_HEADER.to_string();
+    }
     let mut p = String::new();
     for e in &PROMPT_SETS[set % PROMPT_SETS.len()] {
         p.push_str(&format!(
