@@ -11,7 +11,9 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use navagent_gpu::gpu::{DeviceConfig, Gpu};
-use navagent_gpu::model::bert::{BertConfig, BertEncoder, BertTokenizer, SafetensorsFile};
+use navagent_gpu::model::bert::weights::f32_tensor;
+use navagent_gpu::model::bert::{BertConfig, BertEncoder, BertTokenizer};
+use navagent_gpu::model::loaders::safetensors::SafetensorsFiles;
 
 /// Minimum timed span per measurement, and at least this many repeats.
 const MIN_TIME: Duration = Duration::from_secs(2);
@@ -232,9 +234,9 @@ impl CpuBert {
     fn load(dir: &Path) -> CpuBert {
         let config = BertConfig::from_file(&dir.join("config.json")).unwrap();
         let tokenizer = BertTokenizer::from_file(&dir.join("tokenizer.json")).unwrap();
-        let file = SafetensorsFile::read(&dir.join("model.safetensors")).unwrap();
+        let file = SafetensorsFiles::open(dir.join("model.safetensors")).unwrap();
         let (h, i) = (config.hidden_size, config.intermediate_size);
-        let get = |n: &str, s: &[usize]| file.f32_tensor(n, s).unwrap();
+        let get = |n: &str, s: &[usize]| f32_tensor(&file, n, s).unwrap();
         let linear = |n: &str, out: usize, inp: usize| Linear {
             w: get(&format!("{n}.weight"), &[out, inp]),
             b: get(&format!("{n}.bias"), &[out]),

@@ -8,7 +8,8 @@ use std::sync::{Arc, Mutex};
 
 use common::*;
 use navagent_gpu::gpu::Variant;
-use navagent_gpu::model::bert::{BertEncoder, BertError, BertTokenizer};
+use navagent_gpu::model::bert::{BertEncoder, BertTokenizer};
+use navagent_gpu::model::error::ModelError;
 
 /// f32 on the device vs float64: six post-norm layers of width 384 keep token features within
 /// ~2e-5 absolute of the reference; 1e-4 leaves room for other adapters' rounding.
@@ -213,7 +214,7 @@ fn a_phrase_longer_than_the_context_is_named() {
     let err = enc.embed(&["a bus", &long]).unwrap_err();
     let msg = err.to_string();
     assert!(
-        matches!(&err, BertError::PhraseTooLong { tokens: 552, max: 512, phrase } if phrase == &long),
+        matches!(&err, ModelError::PhraseTooLong { tokens: 552, max: 512, phrase } if phrase == &long),
         "{msg}"
     );
     assert!(

@@ -10,7 +10,8 @@ use std::path::{Path, PathBuf};
 use common::*;
 use navagent_gpu::gpu::kernels::erf_f64;
 use navagent_gpu::gpu::Variant;
-use navagent_gpu::model::bert::{BertConfig, BertError, BertModel, BertWeights};
+use navagent_gpu::model::bert::{BertConfig, BertModel, BertWeights};
+use navagent_gpu::model::error::ModelError;
 
 const VOCAB: usize = 41;
 const HIDDEN: usize = 20;
@@ -120,7 +121,7 @@ fn config() -> BertConfig {
     BertConfig::from_json(&config_json(), Path::new("config.json")).unwrap()
 }
 
-fn load(variant: impl Into<Setup>, file: &Path) -> Result<BertModel, BertError> {
+fn load(variant: impl Into<Setup>, file: &Path) -> Result<BertModel, ModelError> {
     let gpu = gpu_with(variant);
     let weights = BertWeights::load(&gpu, &config(), file)?;
     BertModel::new(gpu, config(), weights)
@@ -316,12 +317,15 @@ fn missing_tensor_is_named() {
         .expect("load must fail");
     let msg = err.to_string();
     assert!(
-        matches!(&err, BertError::MissingTensor { tensor, .. } if tensor == "encoder.layer.1.intermediate.dense.bias"),
+        matches!(&err, ModelError::MissingTensor { tensor, .. } if tensor == "encoder.layer.1.intermediate.dense.bias"),
         "{msg}"
     );
+    // The message names the file, the tensor, the spellings also tried and what the file is not.
     assert!(
         msg.contains("encoder.layer.1.intermediate.dense.bias")
-            && msg.contains("model.safetensors"),
+            && msg.contains("model.safetensors")
+            && msg.contains("\"bert.\" prefix")
+            && msg.contains("BertModel checkpoint"),
         "{msg}"
     );
     std::fs::remove_dir_all(&dir).ok();
@@ -343,7 +347,12 @@ fn shape_disagreeing_with_config_is_named() {
         .err()
         .expect("load must fail");
     let msg = err.to_string();
-    assert!(matches!(err, BertError::TensorShape { .. }), "{msg}");
+    assert!(
+        matches!(&err, ModelError::ShapeMismatch { tensor, got, want, .. }
+            if tensor == "encoder.layer.0.attention.self.key.weight"
+                && got == &[HIDDEN, HIDDEN - 1] && want == &[HIDDEN, HIDDEN]),
+        "{msg}"
+    );
     assert!(
         msg.contains("encoder.layer.0.attention.self.key.weight")
             && msg.contains("[20, 19]")
@@ -366,7 +375,8 @@ fn truncated_file_is_reported_with_its_path() {
             .expect("load must fail");
         let msg = err.to_string();
         assert!(
-            matches!(err, BertError::Truncated { .. }),
+            matches!(err, ModelError::Truncated { len, needed, .. }
+                if len == cut as u64 && needed > len),
             "cut at {cut}: {msg}"
         );
         assert!(
@@ -377,7 +387,7 @@ fn truncated_file_is_reported_with_its_path() {
     let err = load(Variant::Register, &dir.join("absent.safetensors"))
         .err()
         .unwrap();
-    assert!(matches!(err, BertError::Io { .. }) && err.to_string().contains("absent.safetensors"));
+    assert!(matches!(err, ModelError::Io { .. }) && err.to_string().contains("absent.safetensors"));
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -394,7 +404,7 @@ fn over_long_and_empty_sequences_are_refused_before_any_work() {
     assert!(
         matches!(
             err,
-            BertError::SequenceTooLong {
+            ModelError::SequenceTooLong {
                 index: 1,
                 tokens: 17,
                 max: 16
@@ -404,7 +414,7 @@ fn over_long_and_empty_sequences_are_refused_before_any_work() {
     );
     let err = model.forward(&[vec![]], false).unwrap_err();
     assert!(
-        matches!(err, BertError::EmptySequence { index: 0 }),
+        matches!(err, ModelError::EmptySequence { index: 0 }),
         "{err}"
     );
     // An id past the vocabulary is refused by the embedding launcher, not read out of bounds.
@@ -466,7 +476,7 @@ fn long_input_lists_split_into_several_forwards_with_the_same_result() {
     bad[7] = vec![1; MAX_POS + 1];
     let err = model.forward(&bad, false).unwrap_err();
     assert!(
-        matches!(err, BertError::SequenceTooLong { index: 7, .. }),
+        matches!(err, ModelError::SequenceTooLong { index: 7, .. }),
         "{err}"
     );
     std::fs::remove_dir_all(&dir).ok();

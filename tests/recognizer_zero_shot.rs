@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use common::fetched;
 use navagent_gpu::gpu::{DeviceConfig, Gpu};
-use navagent_gpu::model::bert::{BertEncoder, BertError};
+use navagent_gpu::model::bert::BertEncoder;
 use navagent_gpu::model::efficientnet::{class_names, EfficientNetLite0};
 use navagent_gpu::model::error::ModelError;
 use navagent_gpu::model::panorama::View;
@@ -109,7 +109,7 @@ fn phrase_longer_than_the_text_context_is_named() {
     let m = models();
     let long = "a very long landmark ".repeat(200);
     match m.scorer.phrase_weights(&m.text, &["a bus", &long]) {
-        Err(e @ BertError::PhraseTooLong { .. }) => {
+        Err(e @ ModelError::PhraseTooLong { .. }) => {
             let msg = e.to_string();
             assert!(msg.contains("a very long landmark"), "{msg}");
             assert!(msg.contains("512"), "{msg}");

@@ -117,10 +117,8 @@ impl<'m> VisionObserver<'m> {
             .map(|l| l.as_str())
             .collect();
         if !new.is_empty() {
-            let w = self
-                .scorer
-                .phrase_weights(self.text, &new)
-                .map_err(|e| ModelError::Invalid(format!("landmark phrases: {e}")))?;
+            // Its errors name the phrase (too long for the text encoder) or the device.
+            let w = self.scorer.phrase_weights(self.text, &new)?;
             for (p, w) in new.iter().zip(w) {
                 self.weights.insert(p.to_string(), w);
             }

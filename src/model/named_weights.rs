@@ -8,6 +8,10 @@ use crate::gpu::{Gpu, Tensor};
 use crate::model::error::{ModelError, ModelResult};
 use crate::model::loaders::safetensors::SafetensorsFiles;
 
+/// What a weight set missing one of its model's tensors most likely is.
+const MISSING_FIX: &str =
+    "were these weights made with other options? (the file's metadata records its config)";
+
 /// Host copies of the weights, row-major f32, by tensor name.
 pub type HostWeights = BTreeMap<String, Vec<f32>>;
 
@@ -25,6 +29,7 @@ pub fn upload<N: AsRef<str>>(
         let values = host.get(name).ok_or_else(|| ModelError::MissingTensor {
             path: source.to_path_buf(),
             tensor: name.into(),
+            fix: MISSING_FIX,
         })?;
         if values.len() != shape.iter().product::<usize>() {
             return Err(ModelError::ShapeMismatch {
@@ -45,21 +50,7 @@ pub fn read<N: AsRef<str>>(path: &Path, shapes: &[(N, Vec<usize>)]) -> ModelResu
     let mut host = HostWeights::new();
     for (name, shape) in shapes {
         let name = name.as_ref();
-        let t = files
-            .tensors
-            .get(name)
-            .ok_or_else(|| ModelError::MissingTensor {
-                path: path.to_path_buf(),
-                tensor: name.into(),
-            })?;
-        if &t.shape != shape {
-            return Err(ModelError::ShapeMismatch {
-                path: path.to_path_buf(),
-                tensor: name.into(),
-                got: t.shape.clone(),
-                want: shape.clone(),
-            });
-        }
+        let t = files.find_shaped(&[name], shape, MISSING_FIX)?;
         host.insert(name.to_string(), t.data.clone());
     }
     Ok(host)

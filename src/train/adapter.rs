@@ -11,7 +11,7 @@ use std::ops::Range;
 use std::path::Path;
 
 use crate::gpu::{Gpu, Tensor};
-use crate::model::error::{io_err, ModelResult};
+use crate::model::error::{write_err, ModelResult};
 use crate::model::llama::training::{LoraPair, LoraSet, Projection};
 use crate::model::llama::weights::{lora_rows_permuted, reorder_lora_rows};
 use crate::model::llama::LlamaConfig;
@@ -152,9 +152,9 @@ pub fn save_peft(
 ) -> ModelResult<()> {
     let tmp = dir.with_extension("partial");
     if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
+        std::fs::remove_dir_all(&tmp).map_err(write_err(&tmp))?;
     }
-    std::fs::create_dir_all(&tmp).map_err(io_err(&tmp))?;
+    std::fs::create_dir_all(&tmp).map_err(write_err(&tmp))?;
     let mut tensors = BTreeMap::new();
     let mut targets: Vec<&str> = Vec::new();
     for (&(l, p), pair) in &set.pairs {
@@ -191,7 +191,7 @@ pub fn save_peft(
     });
     let cfg_path = tmp.join("adapter_config.json");
     std::fs::write(&cfg_path, serde_json::to_string_pretty(&config).unwrap())
-        .map_err(io_err(&cfg_path))?;
+        .map_err(write_err(&cfg_path))?;
     named_weights::save(
         gpu,
         &tensors,
@@ -199,9 +199,9 @@ pub fn save_peft(
         &tmp.join("adapter_model.safetensors"),
     )?;
     if dir.exists() {
-        std::fs::remove_dir_all(dir).map_err(io_err(dir))?;
+        std::fs::remove_dir_all(dir).map_err(write_err(dir))?;
     }
-    std::fs::rename(&tmp, dir).map_err(io_err(dir))
+    std::fs::rename(&tmp, dir).map_err(write_err(dir))
 }
 
 #[cfg(test)]

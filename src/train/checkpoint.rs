@@ -6,7 +6,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
 use crate::gpu::Tensor;
-use crate::model::error::{io_err, ModelError, ModelResult};
+use crate::model::error::{io_err, write_err, ModelError, ModelResult};
 use crate::model::llama::training::LoraSet;
 use crate::model::named_weights;
 
@@ -54,9 +54,9 @@ fn save(t: &Trainer, dir: &Path) -> ModelResult<()> {
     let gpu = &t.llm().gpu;
     let tmp = dir.with_extension("partial");
     if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
+        std::fs::remove_dir_all(&tmp).map_err(write_err(&tmp))?;
     }
-    std::fs::create_dir_all(&tmp).map_err(io_err(&tmp))?;
+    std::fs::create_dir_all(&tmp).map_err(write_err(&tmp))?;
     let tensors: BTreeMap<String, Tensor> = all_named(t)
         .into_iter()
         .map(|(k, v)| (k, v.clone()))
@@ -68,20 +68,20 @@ fn save(t: &Trainer, dir: &Path) -> ModelResult<()> {
     });
     let state_path = tmp.join(STATE);
     std::fs::write(&state_path, serde_json::to_string_pretty(&state).unwrap())
-        .map_err(io_err(&state_path))?;
+        .map_err(write_err(&state_path))?;
     // Swap without a moment with no complete checkpoint on disk: the old one is moved aside
     // (and found by `resumable` if the process dies here), the new one moved in, then the old
     // one deleted.
     let old = dir.with_extension("old");
     if old.exists() {
-        std::fs::remove_dir_all(&old).map_err(io_err(&old))?;
+        std::fs::remove_dir_all(&old).map_err(write_err(&old))?;
     }
     if dir.exists() {
-        std::fs::rename(dir, &old).map_err(io_err(dir))?;
+        std::fs::rename(dir, &old).map_err(write_err(dir))?;
     }
-    std::fs::rename(&tmp, dir).map_err(io_err(dir))?;
+    std::fs::rename(&tmp, dir).map_err(write_err(dir))?;
     if old.exists() {
-        std::fs::remove_dir_all(&old).map_err(io_err(&old))?;
+        std::fs::remove_dir_all(&old).map_err(write_err(&old))?;
     }
     Ok(())
 }

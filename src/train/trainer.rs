@@ -10,7 +10,7 @@ use crate::gpu::kernels::optimizer::{
     adamw_step, fill_zero, sum_of_squares, warmup_cosine_lr, AdamW,
 };
 use crate::gpu::{Recorder, Tensor};
-use crate::model::error::{io_err, ModelError, ModelResult};
+use crate::model::error::{write_err, ModelError, ModelResult};
 use crate::model::llama::training::{LoraSet, LossTargets};
 use crate::model::llama::Llama;
 use crate::rng::SplitMix64;
@@ -423,6 +423,6 @@ fn token_digest(tokens: &[u32]) -> u64 {
 /// or the new one, never half of one.
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> ModelResult<()> {
     let tmp = path.with_extension("partial");
-    std::fs::write(&tmp, bytes).map_err(io_err(&tmp))?;
-    std::fs::rename(&tmp, path).map_err(io_err(path))
+    std::fs::write(&tmp, bytes).map_err(write_err(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(write_err(path))
 }

@@ -123,7 +123,7 @@ impl DiskCache {
         if !self.dirty {
             return Ok(());
         }
-        let io = |e| ModelError::Io {
+        let io = |e| ModelError::Write {
             path: self.path.clone(),
             source: e,
         };

@@ -1,8 +1,11 @@
 //! A Hugging Face `BertConfig` (config.json): the sizes the weights are checked against.
 use std::path::Path;
 
-use super::BertError;
 use crate::gpu::kernels::Activation;
+use crate::model::error::{io_err, ModelError, ModelResult};
+
+/// How a config.json that does not describe a usable BERT is named in errors.
+const BERT_CONFIG: &str = "BERT config (config.json)";
 
 #[derive(Clone, Debug, PartialEq, serde::Deserialize)]
 pub struct BertConfig {
@@ -41,28 +44,27 @@ fn default_position_type() -> String {
 }
 
 impl BertConfig {
-    pub fn from_file(path: &Path) -> Result<BertConfig, BertError> {
-        let text = std::fs::read_to_string(path).map_err(|error| BertError::Io {
-            path: path.to_path_buf(),
-            error,
-        })?;
+    pub fn from_file(path: &Path) -> ModelResult<BertConfig> {
+        let text = std::fs::read_to_string(path).map_err(io_err(path))?;
         Self::from_json(&text, path)
     }
 
     /// Parse and check config.json text; `path` only names the file in errors.
-    pub fn from_json(text: &str, path: &Path) -> Result<BertConfig, BertError> {
-        let config: BertConfig = serde_json::from_str(text).map_err(|e| BertError::Config {
+    pub fn from_json(text: &str, path: &Path) -> ModelResult<BertConfig> {
+        let config: BertConfig = serde_json::from_str(text).map_err(|e| ModelError::Format {
             path: path.to_path_buf(),
+            format: BERT_CONFIG,
             message: e.to_string(),
         })?;
         config.validate(path)?;
         Ok(config)
     }
 
-    fn validate(&self, path: &Path) -> Result<(), BertError> {
+    fn validate(&self, path: &Path) -> ModelResult<()> {
         let bad = |message: String| {
-            Err(BertError::Config {
+            Err(ModelError::Format {
                 path: path.to_path_buf(),
+                format: BERT_CONFIG,
                 message,
             })
         };

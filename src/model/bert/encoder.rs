@@ -6,7 +6,7 @@
 use std::sync::Arc;
 
 use super::weights::{BertLayerWeights, BertWeights, Linear, Norm};
-use super::{BertConfig, BertError};
+use super::BertConfig;
 use crate::gpu::kernels::attention::{attention, seq_info, AttentionOptions};
 use crate::gpu::kernels::elementwise::add;
 use crate::gpu::kernels::embedding::embedding;
@@ -15,6 +15,7 @@ use crate::gpu::kernels::norm::{layer_norm, rms_norm};
 use crate::gpu::kernels::pool::mean_pool;
 use crate::gpu::kernels::Activation;
 use crate::gpu::{Gpu, GpuResult, Recorder, Tensor};
+use crate::model::error::{ModelError, ModelResult};
 
 /// What one forward returns, per input sequence in input order.
 #[derive(Clone, Debug, Default)]
@@ -42,7 +43,7 @@ pub struct BertModel {
 }
 
 impl BertModel {
-    pub fn new(gpu: Arc<Gpu>, config: BertConfig, weights: BertWeights) -> Result<Self, BertError> {
+    pub fn new(gpu: Arc<Gpu>, config: BertConfig, weights: BertWeights) -> ModelResult<Self> {
         let activation = config.activation().expect("validated with the config");
         let h = config.hidden_size;
         let l2_weight = Tensor::from_f32(&gpu, &[h], &vec![1.0 / (h as f32).sqrt(); h])?;
@@ -59,14 +60,14 @@ impl BertModel {
     /// Run token id sequences (each with its [CLS] ... [SEP]) through the encoder, batched
     /// (one forward per `max_grid_rows` of padded grid); `with_tokens` also reads back the
     /// token features.
-    pub fn forward(&self, ids: &[Vec<u32>], with_tokens: bool) -> Result<BertOutput, BertError> {
+    pub fn forward(&self, ids: &[Vec<u32>], with_tokens: bool) -> ModelResult<BertOutput> {
         let max = self.config.max_position_embeddings;
         for (index, seq) in ids.iter().enumerate() {
             if seq.is_empty() {
-                return Err(BertError::EmptySequence { index });
+                return Err(ModelError::EmptySequence { index });
             }
             if seq.len() > max {
-                return Err(BertError::SequenceTooLong {
+                return Err(ModelError::SequenceTooLong {
                     index,
                     tokens: seq.len(),
                     max,
@@ -98,7 +99,7 @@ impl BertModel {
     }
 
     /// One recorded forward of a batch of checked, non-empty sequences.
-    fn forward_batch(&self, ids: &[Vec<u32>], with_tokens: bool) -> Result<BertOutput, BertError> {
+    fn forward_batch(&self, ids: &[Vec<u32>], with_tokens: bool) -> ModelResult<BertOutput> {
         let h = self.config.hidden_size;
         let mut out = BertOutput {
             hidden_size: h,

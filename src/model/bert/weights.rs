@@ -1,11 +1,12 @@
-//! BertModel weights from a Hugging Face safetensors file onto the device, every tensor's
-//! presence and shape checked against the config first.
-use std::path::{Path, PathBuf};
+//! BertModel weights from a Hugging Face safetensors file onto the device, read by the shared
+//! loader (`model::loaders::safetensors`), every tensor's presence and shape checked against
+//! the config first.
+use std::path::Path;
 
-use safetensors::{Dtype, SafeTensorError, SafeTensors};
-
-use super::{BertConfig, BertError};
+use super::BertConfig;
 use crate::gpu::{Gpu, Tensor};
+use crate::model::error::{ModelError, ModelResult};
+use crate::model::loaders::safetensors::SafetensorsFiles;
 
 /// A Linear layer: weight as PyTorch stores it [out, in], bias [out], and on adapters whose
 /// matmul runs the register variant also the weight transposed to [in, out].
@@ -40,138 +41,71 @@ pub struct BertWeights {
     pub layers: Vec<BertLayerWeights>,
 }
 
-/// The named tensors of one safetensors file, read on the host.
-pub struct SafetensorsFile {
-    path: PathBuf,
-    bytes: Vec<u8>,
+/// Where a tensor the config implies was looked for, when it is in none of its spellings.
+const MISSING_FIX: &str = "also looked for a \"bert.\" prefix and LayerNorm gamma/beta names; \
+                           is it a Hugging Face BertModel checkpoint?";
+
+/// The BERT tensor names are looked up as written and with the `bert.` prefix that
+/// `BertFor*` checkpoints carry; old checkpoints name LayerNorm parameters gamma/beta.
+fn candidates(name: &str) -> Vec<String> {
+    let mut bases = vec![name.to_string()];
+    if let Some(stem) = name.strip_suffix("LayerNorm.weight") {
+        bases.push(format!("{stem}LayerNorm.gamma"));
+    }
+    if let Some(stem) = name.strip_suffix("LayerNorm.bias") {
+        bases.push(format!("{stem}LayerNorm.beta"));
+    }
+    let mut all = bases.clone();
+    all.extend(bases.iter().map(|b| format!("bert.{b}")));
+    all
 }
 
-impl SafetensorsFile {
-    pub fn read(path: &Path) -> Result<SafetensorsFile, BertError> {
-        let bytes = std::fs::read(path).map_err(|error| BertError::Io {
-            path: path.to_path_buf(),
-            error,
-        })?;
-        let file = SafetensorsFile {
-            path: path.to_path_buf(),
-            bytes,
-        };
-        file.parse()?;
-        Ok(file)
-    }
-
-    pub fn path(&self) -> &Path {
-        &self.path
-    }
-
-    fn parse(&self) -> Result<SafeTensors<'_>, BertError> {
-        SafeTensors::deserialize(&self.bytes).map_err(|e| match e {
-            SafeTensorError::MetadataIncompleteBuffer
-            | SafeTensorError::HeaderTooSmall
-            | SafeTensorError::InvalidHeaderLength => BertError::Truncated {
-                path: self.path.clone(),
-                bytes: self.bytes.len(),
-                message: e.to_string(),
-            },
-            other => BertError::Safetensors {
-                path: self.path.clone(),
-                message: other.to_string(),
-            },
-        })
-    }
-
-    /// The BERT tensor names are looked up as written and with the `bert.` prefix that
-    /// `BertFor*` checkpoints carry; old checkpoints name LayerNorm parameters gamma/beta.
-    fn candidates(name: &str) -> Vec<String> {
-        let mut bases = vec![name.to_string()];
-        if let Some(stem) = name.strip_suffix("LayerNorm.weight") {
-            bases.push(format!("{stem}LayerNorm.gamma"));
-        }
-        if let Some(stem) = name.strip_suffix("LayerNorm.bias") {
-            bases.push(format!("{stem}LayerNorm.beta"));
-        }
-        let mut all = bases.clone();
-        all.extend(bases.iter().map(|b| format!("bert.{b}")));
-        all
-    }
-
-    /// Tensor `name` as f32, refused unless its shape is `expected`.
-    pub fn f32_tensor(&self, name: &str, expected: &[usize]) -> Result<Vec<f32>, BertError> {
-        let st = self.parse()?;
-        let view = Self::candidates(name)
-            .iter()
-            .find_map(|n| st.tensor(n).ok())
-            .ok_or_else(|| BertError::MissingTensor {
-                path: self.path.clone(),
-                tensor: name.to_string(),
-            })?;
-        if view.shape() != expected {
-            return Err(BertError::TensorShape {
-                path: self.path.clone(),
-                tensor: name.to_string(),
-                expected: expected.to_vec(),
-                got: view.shape().to_vec(),
-            });
-        }
-        let data = view.data();
-        let values = match view.dtype() {
-            Dtype::F32 => data
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect(),
-            Dtype::F16 => data
-                .chunks_exact(2)
-                .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
-                .collect(),
-            Dtype::BF16 => data
-                .chunks_exact(2)
-                .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
-                .collect(),
-            other => {
-                return Err(BertError::TensorDtype {
-                    path: self.path.clone(),
-                    tensor: name.to_string(),
-                    dtype: format!("{other:?}"),
-                })
-            }
-        };
-        Ok(values)
-    }
+/// Tensor `name` (in any of its spellings) as f32, refused unless its shape is `expected`.
+pub fn f32_tensor(
+    file: &SafetensorsFiles,
+    name: &str,
+    expected: &[usize],
+) -> ModelResult<Vec<f32>> {
+    Ok(file
+        .find_shaped(&candidates(name), expected, MISSING_FIX)?
+        .data
+        .clone())
 }
 
 impl BertWeights {
-    /// Read `path`, check every tensor the config implies, upload them.
-    pub fn load(gpu: &Gpu, config: &BertConfig, path: &Path) -> Result<BertWeights, BertError> {
-        let file = SafetensorsFile::read(path)?;
+    /// Read `path` (a .safetensors file, or a folder of shards), check every tensor the config
+    /// implies, upload them.
+    pub fn load(gpu: &Gpu, config: &BertConfig, path: &Path) -> ModelResult<BertWeights> {
+        let file = SafetensorsFiles::open(path)?;
         Self::from_file(gpu, config, &file)
     }
 
     pub fn from_file(
         gpu: &Gpu,
         config: &BertConfig,
-        file: &SafetensorsFile,
-    ) -> Result<BertWeights, BertError> {
+        file: &SafetensorsFiles,
+    ) -> ModelResult<BertWeights> {
         let h = config.hidden_size;
-        let upload = |name: &str, shape: &[usize]| -> Result<Tensor, BertError> {
-            let data = file.f32_tensor(name, shape)?;
+        let upload = |name: &str, shape: &[usize]| -> ModelResult<Tensor> {
+            let data = f32_tensor(file, name, shape)?;
             Ok(Tensor::from_f32(gpu, shape, &data)?)
         };
         let to_device = |w: Vec<f32>, b: Vec<f32>, out: usize, inp: usize| {
-            Ok::<_, BertError>(Linear {
+            Ok::<_, ModelError>(Linear {
                 weight: Tensor::from_f32(gpu, &[out, inp], &w)?.into_weight(gpu),
                 bias: Tensor::from_f32(gpu, &[out], &b)?,
             })
         };
         let read_linear = |name: &str, out: usize, inp: usize| {
-            let w = file.f32_tensor(&format!("{name}.weight"), &[out, inp])?;
-            let b = file.f32_tensor(&format!("{name}.bias"), &[out])?;
-            Ok::<_, BertError>((w, b))
+            let w = f32_tensor(file, &format!("{name}.weight"), &[out, inp])?;
+            let b = f32_tensor(file, &format!("{name}.bias"), &[out])?;
+            Ok::<_, ModelError>((w, b))
         };
-        let linear = |name: &str, out: usize, inp: usize| -> Result<Linear, BertError> {
+        let linear = |name: &str, out: usize, inp: usize| -> ModelResult<Linear> {
             let (w, b) = read_linear(name, out, inp)?;
             to_device(w, b, out, inp)
         };
-        let qkv = |prefix: &str| -> Result<Linear, BertError> {
+        let qkv = |prefix: &str| -> ModelResult<Linear> {
             let (mut w, mut b) = (Vec::new(), Vec::new());
             for part in ["query", "key", "value"] {
                 let (pw, pb) = read_linear(&format!("{prefix}.{part}"), h, h)?;
@@ -180,7 +114,7 @@ impl BertWeights {
             }
             to_device(w, b, 3 * h, h)
         };
-        let norm = |name: &str| -> Result<Norm, BertError> {
+        let norm = |name: &str| -> ModelResult<Norm> {
             Ok(Norm {
                 weight: upload(&format!("{name}.weight"), &[h])?,
                 bias: upload(&format!("{name}.bias"), &[h])?,
@@ -189,9 +123,13 @@ impl BertWeights {
 
         let word_embeddings = upload("embeddings.word_embeddings.weight", &[config.vocab_size, h])?;
         let positions = config.max_position_embeddings;
-        let mut position =
-            file.f32_tensor("embeddings.position_embeddings.weight", &[positions, h])?;
-        let types = file.f32_tensor(
+        let mut position = f32_tensor(
+            file,
+            "embeddings.position_embeddings.weight",
+            &[positions, h],
+        )?;
+        let types = f32_tensor(
+            file,
             "embeddings.token_type_embeddings.weight",
             &[config.type_vocab_size, h],
         )?;
@@ -216,7 +154,7 @@ impl BertWeights {
                     output_norm: norm(&format!("{p}.output.LayerNorm"))?,
                 })
             })
-            .collect::<Result<Vec<_>, BertError>>()?;
+            .collect::<ModelResult<Vec<_>>>()?;
         Ok(BertWeights {
             word_embeddings,
             position_and_type0,

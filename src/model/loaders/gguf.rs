@@ -478,6 +478,7 @@ impl GgufFile {
             .ok_or_else(|| ModelError::MissingTensor {
                 path: self.path.clone(),
                 tensor: name.to_string(),
+                fix: "is it a complete llama-architecture GGUF (every layer's tensors)?",
             })
     }
 

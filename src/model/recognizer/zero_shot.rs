@@ -16,8 +16,9 @@
 //! near or above 0.75 and count fully; unrelated vehicle classes ("police van", "streetcar")
 //! fall below 0.45-0.6 and count little or nothing (see tests/recognizer_zero_shot.rs for
 //! the measured values).
-use crate::model::bert::{BertEncoder, BertError};
+use crate::model::bert::BertEncoder;
 use crate::model::efficientnet::{class_names, NUM_CLASSES};
+use crate::model::error::ModelResult;
 
 /// Extra names for ImageNet classes whose torchvision name is not what a route description
 /// says (an instruction says "taxi", ImageNet says "cab"). A class's similarity to a phrase is
@@ -109,7 +110,7 @@ pub struct ZeroShotScorer {
 
 impl ZeroShotScorer {
     /// Embed the 1000 class names and the aliases with `text` (one batched encode).
-    pub fn new(text: &BertEncoder, calibration: Calibration) -> Result<Self, BertError> {
+    pub fn new(text: &BertEncoder, calibration: Calibration) -> ModelResult<Self> {
         let names = class_names();
         let mut texts: Vec<String> = names.iter().map(|n| n.to_lowercase()).collect();
         let mut text_class: Vec<usize> = (0..names.len()).collect();
@@ -137,7 +138,7 @@ impl ZeroShotScorer {
         &self,
         text: &BertEncoder,
         phrases: &[&str],
-    ) -> Result<Vec<PhraseWeights>, BertError> {
+    ) -> ModelResult<Vec<PhraseWeights>> {
         // The raw phrase is checked against the encoder's context first, so the error names it.
         for p in phrases {
             text.tokenize(p)?;

@@ -76,6 +76,7 @@ impl TorchCheckpoint {
             .ok_or_else(|| ModelError::MissingTensor {
                 path: self.path.clone(),
                 tensor: name.to_string(),
+                fix: "is it the checkpoint of the architecture and variant this model is?",
             })
     }
 
