@@ -12,10 +12,10 @@ use std::sync::OnceLock;
 use common::{fetched, gpu_with};
 use navagent_gpu::agent::landmarks::{
     filter_grounded, grounded, parse_landmarks, prompt_template, prompt_text, ExtractorConfig,
-    LandmarkExtractor, LandmarkFile, LandmarkFileError, LandmarkRecord, ListScores, PromptChoice,
-    PROMPT_SETS,
+    LandmarkExtractor, LandmarkFile, LandmarkRecord, ListScores, PromptChoice, PROMPT_SETS,
 };
 use navagent_gpu::gpu::Variant;
+use navagent_gpu::model::error::ModelError;
 use navagent_gpu::model::llama::{Llama, LoadOptions};
 
 fn s(v: &[&str]) -> Vec<String> {
@@ -221,14 +221,23 @@ fn velma_file_errors_name_the_file() {
     let bad = temp("bad.json");
     std::fs::write(&bad, "{\"instances\": [").unwrap();
     let e = LandmarkFile::read(&bad).unwrap_err();
-    assert!(matches!(e, LandmarkFileError::Json { .. }));
-    assert!(e.to_string().contains("bad.json"), "{e}");
+    assert!(
+        matches!(e, ModelError::Format { format, .. } if format.contains("VELMA")),
+        "{e}"
+    );
+    assert!(
+        e.to_string().contains("bad.json") && e.to_string().contains("not valid JSON"),
+        "{e}"
+    );
 
     let none = temp("no_instances.json");
     std::fs::write(&none, "{\"model\": \"x\"}").unwrap();
     let e = LandmarkFile::read(&none).unwrap_err();
-    assert!(matches!(e, LandmarkFileError::MissingInstances { .. }));
-    assert!(e.to_string().contains("no_instances.json"), "{e}");
+    assert!(matches!(e, ModelError::Format { .. }), "{e}");
+    assert!(
+        e.to_string().contains("no_instances.json") && e.to_string().contains("no `instances`"),
+        "{e}"
+    );
 
     let wrong = temp("wrong_id.json");
     std::fs::write(
@@ -240,8 +249,9 @@ fn velma_file_errors_name_the_file() {
     assert!(e.contains("wrong_id.json") && e.contains("\"5\""), "{e}");
 
     let missing = temp("absent.json");
-    let e = LandmarkFile::read(&missing).unwrap_err().to_string();
-    assert!(e.contains("absent.json"), "{e}");
+    let e = LandmarkFile::read(&missing).unwrap_err();
+    assert!(matches!(e, ModelError::Io { .. }), "{e}");
+    assert!(e.to_string().contains("absent.json"), "{e}");
 }
 
 fn shared_data() -> Option<PathBuf> {

@@ -255,7 +255,9 @@ impl Models {
             agent = agent.with_map(map)?;
         }
         if let Some(path) = &args.landmarks {
-            agent = agent.with_landmarks(navagent_gpu::agent::landmarks::read_landmarks(path)?);
+            let phrases = navagent_gpu::agent::landmarks::read_landmarks(path)
+                .context("--landmarks (a VELMA landmark file)")?;
+            agent = agent.with_landmarks(phrases);
         }
         if let Some(v) = &self.vision {
             let mut observer = VisionObserver::new(&v.image, &v.text, &v.scorer, v.dir.clone());

@@ -1,31 +1,13 @@
 //! The VELMA landmark file (`landmarks/map2seq/5shot_unfiltered.json`), read and written.
+//! Errors are the agent layer's [`ModelError`], naming the file and the instance.
 
 use std::collections::{BTreeMap, HashMap};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-#[derive(Debug, thiserror::Error)]
-pub enum LandmarkFileError {
-    #[error("reading landmark file {path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("landmark file {path} is not valid JSON: {source}")]
-    Json {
-        path: PathBuf,
-        #[source]
-        source: serde_json::Error,
-    },
-    #[error("landmark file {path} has no `instances` object (VELMA format: {{model, prompt_template, max_tokens, instances: {{id: {{id, instructions_id, instructions, unfiltered: [...]}}}}}})")]
-    MissingInstances { path: PathBuf },
-    #[error("landmark file {path}: instance {key:?}: {message}")]
-    BadInstance {
-        path: PathBuf,
-        key: String,
-        message: String,
-    },
-}
+use crate::model::error::{io_err, write_err, ModelError, ModelResult};
+
+/// How the file is named in errors ("{path}: not a valid VELMA landmark file: ...").
+const VELMA_FILE: &str = "VELMA landmark";
 
 /// One instance of a VELMA landmark file.
 #[derive(Clone, Debug, PartialEq)]
@@ -60,30 +42,32 @@ impl LandmarkFile {
             .collect()
     }
 
-    pub fn read(path: &Path) -> Result<LandmarkFile, LandmarkFileError> {
-        let text = std::fs::read_to_string(path).map_err(|e| LandmarkFileError::Io {
-            path: path.into(),
-            source: e,
-        })?;
+    pub fn read(path: &Path) -> ModelResult<LandmarkFile> {
+        let text = std::fs::read_to_string(path).map_err(io_err(path))?;
         Self::parse(path, &text)
     }
 
     /// Parse `text`; `path` is for error messages.
-    pub fn parse(path: &Path, text: &str) -> Result<LandmarkFile, LandmarkFileError> {
-        let v: serde_json::Value =
-            serde_json::from_str(text).map_err(|e| LandmarkFileError::Json {
-                path: path.into(),
-                source: e,
-            })?;
+    pub fn parse(path: &Path, text: &str) -> ModelResult<LandmarkFile> {
+        let invalid = |message: String| ModelError::Format {
+            path: path.into(),
+            format: VELMA_FILE,
+            message,
+        };
+        let v: serde_json::Value = serde_json::from_str(text)
+            .map_err(|e| invalid(format!("it is not valid JSON: {e}")))?;
         let obj = v
             .get("instances")
             .and_then(|i| i.as_object())
-            .ok_or_else(|| LandmarkFileError::MissingInstances { path: path.into() })?;
-        let bad = |key: &str, message: String| LandmarkFileError::BadInstance {
-            path: path.into(),
-            key: key.to_string(),
-            message,
-        };
+            .ok_or_else(|| {
+                invalid(
+                    "it has no `instances` object (VELMA format: {model, prompt_template, \
+                     max_tokens, instances: {id: {id, instructions_id, instructions, \
+                     unfiltered: [...]}}})"
+                        .into(),
+                )
+            })?;
+        let bad = |key: &str, message: String| invalid(format!("instance {key:?}: {message}"));
         let mut instances = BTreeMap::new();
         for (key, rec) in obj {
             let list = rec
@@ -158,16 +142,13 @@ impl LandmarkFile {
         })
     }
 
-    pub fn write(&self, path: &Path) -> Result<(), LandmarkFileError> {
+    pub fn write(&self, path: &Path) -> ModelResult<()> {
         let text = serde_json::to_string_pretty(&self.to_json()).expect("json");
-        std::fs::write(path, text + "\n").map_err(|e| LandmarkFileError::Io {
-            path: path.into(),
-            source: e,
-        })
+        std::fs::write(path, text + "\n").map_err(write_err(path))
     }
 }
 
 /// Read a VELMA landmark file into phrases per instance id.
-pub fn read_landmarks(path: &Path) -> Result<HashMap<String, Vec<String>>, LandmarkFileError> {
+pub fn read_landmarks(path: &Path) -> ModelResult<HashMap<String, Vec<String>>> {
     Ok(LandmarkFile::read(path)?.phrases())
 }
