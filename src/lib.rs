@@ -20,6 +20,22 @@
 //! - The command line (`src/cli`, in the binary) on top of everything.
 //!
 //! [`rng`] is a leaf every layer may use.
+//!
+//! Errors: one type per layer (thiserror), each variant naming the file, tensor, line, id or
+//! size that was wrong and the fix; they convert upward through `From` or one wrapping variant:
+//! - `gpu` returns [`gpu::GpuError`] (`GpuResult`).
+//! - `model` returns [`model::error::ModelError`] (`ModelResult`) from every loader (one
+//!   safetensors reader, `model::loaders::safetensors`, for all the networks), config,
+//!   tokenizer and network; `From<GpuError>` wraps the gpu layer's errors (`ModelError::Gpu`).
+//! - `nav` returns [`nav::NavError`] (`NavResult`), also for merging sharded runs; it holds
+//!   no GPU or model errors: an agent's failure reaches it through the agent trait, boxed in
+//!   `NavError::Agent`.
+//! - `agent` and `train` have no type of their own: they return `ModelError` for their work
+//!   (landmark files, prompts, adapters, checkpoints, the training loop), and `NavError`
+//!   where they do nav's: the agent trait's methods (the agent's `ModelError` boxed into
+//!   `NavError::Agent`) and `train::data`, which picks leak-free instances from nav's datasets.
+//! - The CLI turns every one into `anyhow::Error` (`?`, adding which flag or file with
+//!   `context`) and prints the chain on one line (`cli::error_text`), exit status 1.
 pub mod agent;
 pub mod bench;
 pub mod gpu;
