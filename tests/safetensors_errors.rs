@@ -131,14 +131,21 @@ fn bytes_after_the_last_tensor_and_unread_dtypes_are_named() {
         "{msg}"
     );
 
-    let header = r#"{"ids":{"dtype":"I32","shape":[2],"data_offsets":[0,8]}}"#;
-    let err = open_bytes(&dir, &st(header, &[0u8; 8]))
-        .err()
-        .expect("I32 refused");
+    // An I64 buffer beside the weights (BERT's position_ids) does not stop the file from
+    // loading; asking for it is refused, naming the file, the tensor and its dtype.
+    let header = r#"{"ids":{"dtype":"I64","shape":[2],"data_offsets":[0,16]},"w":{"dtype":"F32","shape":[1],"data_offsets":[16,20]}}"#;
+    let mut data = vec![0u8; 16];
+    data.extend(f32_bytes(&[7.5]));
+    let files = open_bytes(&dir, &st(header, &data)).unwrap();
+    assert_eq!(files.get("w").unwrap().data, vec![7.5]);
+    assert_eq!(files.names().collect::<Vec<_>>(), vec!["ids", "w"]);
+    let err = files.get("ids").err().expect("I64 refused");
     assert!(
-        matches!(&err, ModelError::UnknownDType { tensor, dtype, .. } if tensor == "ids" && dtype == "I32"),
+        matches!(&err, ModelError::UnknownDType { tensor, dtype, path, .. }
+            if tensor == "ids" && dtype == "I64" && path.ends_with("model.safetensors")),
         "{err}"
     );
+    assert!(err.to_string().contains("F32, F16, BF16"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -150,7 +150,11 @@ fn safetensors() -> Target {
             } else {
                 case.dir.to_path_buf()
             };
-            SafetensorsFiles::open(path).map_err(err)?;
+            // What a model does next: ask for its tensors (an unread dtype is refused here).
+            let files = SafetensorsFiles::open(path).map_err(err)?;
+            for name in files.names() {
+                files.get(name).map_err(err)?;
+            }
             Ok(())
         }),
     }

@@ -1,5 +1,7 @@
 //! Hugging Face layout: `model.safetensors` or shards named by `model.safetensors.index.json`
 //! (also PEFT's `adapter_model.safetensors`); f32, f16 and bf16 tensors, converted to f32 on load.
+//! A tensor of another dtype (BERT checkpoints carry an I64 `position_ids` buffer) is refused
+//! when it is asked for, not when the file is opened.
 //! The one safetensors reader of the crate: every model (LLaMA, BERT, the topology-map
 //! encoder, the recognizer's fusion module, LoRA adapters, training checkpoints) reads through
 //! it, so a truncated file, a bad header or a tensor whose shape and dtype disagree with its
@@ -16,6 +18,9 @@ const MAX_HEADER_BYTES: u64 = 100_000_000;
 /// The little-endian u64 header length every file starts with.
 const LENGTH_FIELD_BYTES: u64 = 8;
 
+/// The dtypes read (as f32).
+const SUPPORTED: &str = "F32, F16, BF16";
+
 /// What a missing tensor of a Hugging Face checkpoint most likely means.
 const MISSING_FIX: &str = "is this a checkpoint of the model its config describes?";
 
@@ -29,6 +34,8 @@ pub struct HostTensor {
 /// Every tensor of one checkpoint, by name, and the file each came from (for errors).
 pub struct SafetensorsFiles {
     pub tensors: BTreeMap<String, HostTensor>,
+    /// The tensors in a dtype this reader does not convert: name to (file, dtype).
+    unread: BTreeMap<String, (PathBuf, String)>,
     pub source: PathBuf,
 }
 
@@ -75,24 +82,31 @@ impl SafetensorsFiles {
         } else {
             files.push(path.to_path_buf());
         }
-        let mut tensors = BTreeMap::new();
-        for file in &files {
-            read_file(file, &mut tensors)?;
-        }
-        Ok(SafetensorsFiles {
-            tensors,
+        let mut out = SafetensorsFiles {
+            tensors: BTreeMap::new(),
+            unread: BTreeMap::new(),
             source: path.to_path_buf(),
-        })
+        };
+        for file in &files {
+            read_file(file, &mut out)?;
+        }
+        Ok(out)
+    }
+
+    /// Every tensor name, those this reader does not convert included.
+    pub fn names(&self) -> impl Iterator<Item = &str> {
+        let mut all: Vec<&str> = self
+            .tensors
+            .keys()
+            .chain(self.unread.keys())
+            .map(|s| s.as_str())
+            .collect();
+        all.sort_unstable();
+        all.into_iter()
     }
 
     pub fn get(&self, name: &str) -> ModelResult<&HostTensor> {
-        self.tensors
-            .get(name)
-            .ok_or_else(|| ModelError::MissingTensor {
-                path: self.source.clone(),
-                tensor: name.to_string(),
-                fix: MISSING_FIX,
-            })
+        self.find(&[name], MISSING_FIX).map(|(_, t)| t)
     }
 
     /// The tensor, checked against the shape the config implies.
@@ -109,16 +123,7 @@ impl SafetensorsFiles {
         want: &[usize],
         fix: &'static str,
     ) -> ModelResult<&HostTensor> {
-        let found = names
-            .iter()
-            .find_map(|n| self.tensors.get_key_value(n.as_ref()));
-        let Some((name, t)) = found else {
-            return Err(ModelError::MissingTensor {
-                path: self.source.clone(),
-                tensor: names.first().map_or("", |n| n.as_ref()).to_string(),
-                fix,
-            });
-        };
+        let (name, t) = self.find(names, fix)?;
         if t.shape != want {
             return Err(ModelError::ShapeMismatch {
                 path: self.source.clone(),
@@ -129,9 +134,35 @@ impl SafetensorsFiles {
         }
         Ok(t)
     }
+
+    /// The first of `names` the files hold, with the name it was found under.
+    fn find<N: AsRef<str>>(
+        &self,
+        names: &[N],
+        fix: &'static str,
+    ) -> ModelResult<(&String, &HostTensor)> {
+        for n in names {
+            if let Some(found) = self.tensors.get_key_value(n.as_ref()) {
+                return Ok(found);
+            }
+            if let Some((file, dtype)) = self.unread.get(n.as_ref()) {
+                return Err(ModelError::UnknownDType {
+                    path: file.clone(),
+                    tensor: n.as_ref().to_string(),
+                    dtype: dtype.clone(),
+                    supported: SUPPORTED,
+                });
+            }
+        }
+        Err(ModelError::MissingTensor {
+            path: self.source.clone(),
+            tensor: names.first().map_or("", |n| n.as_ref()).to_string(),
+            fix,
+        })
+    }
 }
 
-fn read_file(file: &Path, out: &mut BTreeMap<String, HostTensor>) -> ModelResult<()> {
+fn read_file(file: &Path, out: &mut SafetensorsFiles) -> ModelResult<()> {
     let bytes = std::fs::read(file).map_err(io_err(file))?;
     check_layout(file, &bytes)?;
     let format = |message: String| ModelError::Format {
@@ -167,15 +198,12 @@ fn read_file(file: &Path, out: &mut BTreeMap<String, HostTensor>) -> ModelResult
                 .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
                 .collect(),
             other => {
-                return Err(ModelError::UnknownDType {
-                    path: file.to_path_buf(),
-                    tensor: name,
-                    dtype: format!("{other:?}"),
-                    supported: "F32, F16, BF16",
-                })
+                out.unread
+                    .insert(name, (file.to_path_buf(), format!("{other:?}")));
+                continue;
             }
         };
-        out.insert(
+        out.tensors.insert(
             name,
             HostTensor {
                 shape: view.shape().to_vec(),
