@@ -139,7 +139,7 @@ fn bytes_after_the_last_tensor_and_unread_dtypes_are_named() {
     let files = open_bytes(&dir, &st(header, &data)).unwrap();
     assert_eq!(files.get("w").unwrap().data, vec![7.5]);
     assert_eq!(files.names().collect::<Vec<_>>(), vec!["ids", "w"]);
-    let err = files.get("ids").err().expect("I64 refused");
+    let err = files.get("ids").expect_err("I64 refused");
     assert!(
         matches!(&err, ModelError::UnknownDType { tensor, dtype, path, .. }
             if tensor == "ids" && dtype == "I64" && path.ends_with("model.safetensors")),
