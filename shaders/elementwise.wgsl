@@ -23,7 +23,7 @@ struct Params {
 // The backward and loss entries' extra bindings (each keeps one access mode in the file).
 @group(0) @binding(4) var<storage, read_write> y2: array<f32>;
 @group(0) @binding(5) var<storage, read> dy: array<f32>;
-@group(0) @binding(4) var<storage, read_write> y2_4: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> y24: array<vec4<f32>>;
 @group(0) @binding(5) var<storage, read> dy4: array<vec4<f32>>;
 
 {{ACTIVATIONS}}
@@ -153,7 +153,7 @@ fn swiglu_backward_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_work
     let s = one / (one + exp(-g));
     let d = dy4[i];
     y4[i] = d * b4[i] * s * fma(g, one - s, one);
-    y2_4[i] = d * g * s;
+    y24[i] = d * g * s;
 }
 
 const SE_WG: u32 = 256u;

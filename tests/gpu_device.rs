@@ -136,7 +136,7 @@ fn pipelines_are_compiled_once_per_kernel_variant() {
 
 #[test]
 fn generated_kernel_code_is_built_only_when_its_pipeline_is_missing() {
-    use navagent_gpu::gpu::{Access, Defines, KernelSpec};
+    use navagent_gpu::gpu::{Bindings, Defines, KernelSpec, Slot};
     use std::cell::Cell;
     const SOURCE: &str = "@group(0) @binding(0) var<uniform> p: vec4<u32>;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
@@ -161,7 +161,7 @@ fn main(@builtin(global_invocation_id) id: vec3<u32>) {
                 key: key.to_string(),
                 build: &build,
             },
-            bindings: &[Access::Read, Access::ReadWrite],
+            bindings: Bindings(&[Slot::read("x"), Slot::read_write("y")]),
         };
         let y = Tensor::empty(&gpu, &[5], DType::F32).unwrap();
         gpu.record(|rec| rec.dispatch(&spec, &[5u32, 0, 0, 0], &[&x, &y], [1, 1, 1]))

@@ -20,7 +20,7 @@ pub use device::{list_adapters, quiet_headless_vulkan_layers, AdapterSummary, Gp
 pub use dtype::DType;
 pub use error::{GpuError, GpuResult};
 pub use kernel_times::KernelTime;
-pub use pipelines::{Access, Defines, KernelSpec};
+pub use pipelines::{Access, Bindings, Defines, EntryPoint, KernelSpec, Slot};
 pub use profiler::format_kernel_times;
 pub use recorder::{grid_1d, Binding, Recorder};
 pub use registry::{AdapterProfile, KernelPaths, KernelRegistry, Variant};

@@ -2,8 +2,8 @@
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
-/// How a storage binding is used; binding 0 is always the launcher's uniform parameters and
-/// bindings 1.. are the tensors in the order given here.
+/// How a tensor binding is bound (its kind and access); binding 0 is always the launcher's
+/// uniform parameters and bindings 1.. are the tensors of `KernelSpec::bindings`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Access {
     Read,
@@ -17,6 +17,89 @@ pub enum Access {
     TextureWrite,
 }
 
+/// One tensor binding of a kernel: the WGSL variable it fills and how it is bound. The WGSL
+/// variable is `name`, or `name4` for a vec4 view of the same buffer, so a family's scalar and
+/// vec4 entry points share one list.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct Slot {
+    pub name: &'static str,
+    pub access: Access,
+}
+
+impl Slot {
+    pub const fn new(name: &'static str, access: Access) -> Self {
+        Slot { name, access }
+    }
+    /// `var<storage, read>`.
+    pub const fn read(name: &'static str) -> Self {
+        Slot::new(name, Access::Read)
+    }
+    /// `var<storage, read_write>`.
+    pub const fn read_write(name: &'static str) -> Self {
+        Slot::new(name, Access::ReadWrite)
+    }
+    /// `texture_storage_2d<rgba32float, read>`.
+    pub const fn texture(name: &'static str) -> Self {
+        Slot::new(name, Access::Texture)
+    }
+    /// `texture_storage_2d<rgba32float, write>`.
+    pub const fn texture_write(name: &'static str) -> Self {
+        Slot::new(name, Access::TextureWrite)
+    }
+}
+
+/// A kernel's tensor bindings, 1.. in order: the one declaration that `PipelineCache` turns
+/// into the bind group layout and the WGSL variants test checks against the shader. Iterating
+/// yields each binding's `Access`, all the recorder's write bookkeeping reads.
+#[derive(Clone, Copy, Debug)]
+pub struct Bindings<'a>(pub &'a [Slot]);
+
+impl<'a> Bindings<'a> {
+    pub fn len(&self) -> usize {
+        self.0.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+
+    pub fn slots(&self) -> &'a [Slot] {
+        self.0
+    }
+}
+
+fn slot_access(slot: &Slot) -> &Access {
+    &slot.access
+}
+
+impl<'a> IntoIterator for Bindings<'a> {
+    type Item = &'a Access;
+    type IntoIter = std::iter::Map<std::slice::Iter<'a, Slot>, fn(&'a Slot) -> &'a Access>;
+
+    fn into_iter(self) -> Self::IntoIter {
+        self.0.iter().map(slot_access as fn(&'a Slot) -> &'a Access)
+    }
+}
+
+/// An entry point of a shader file with the bindings its launcher dispatches it with. A
+/// launcher of fixed bindings records only entry points declared this way and lists them in
+/// an `ENTRY_POINTS` table, which the WGSL variants test checks against naga's reflection
+/// (generated shaders build their bindings from their description instead).
+#[derive(Clone, Copy, Debug)]
+pub struct EntryPoint {
+    pub name: &'static str,
+    pub bindings: Bindings<'static>,
+}
+
+impl EntryPoint {
+    pub const fn new(name: &'static str, bindings: &'static [Slot]) -> Self {
+        EntryPoint {
+            name,
+            bindings: Bindings(bindings),
+        }
+    }
+}
+
 /// Everything needed to build one pipeline. `defines` replace `{{NAME}}` in the source, which
 /// is how a family's file is specialised (element type of a weight, tile sizes).
 pub struct KernelSpec<'a> {
@@ -24,7 +107,7 @@ pub struct KernelSpec<'a> {
     pub source: &'static str,
     pub entry: &'static str,
     pub defines: Defines<'a>,
-    pub bindings: &'a [Access],
+    pub bindings: Bindings<'a>,
 }
 
 /// A launcher's `{{NAME}}` substitutions.
@@ -112,7 +195,7 @@ impl PipelineCache {
             family: spec.family,
             entry: spec.entry,
             defines: spec.defines.key(),
-            bindings: spec.bindings.to_vec(),
+            bindings: spec.bindings.into_iter().copied().collect(),
         };
         if let Some(hit) = self.map.lock().unwrap().get(&key) {
             return hit.clone();
@@ -142,7 +225,7 @@ impl PipelineCache {
             },
             count: None,
         }];
-        for (i, access) in spec.bindings.iter().enumerate() {
+        for (i, access) in spec.bindings.into_iter().enumerate() {
             let ty = match access {
                 Access::Read | Access::ReadWrite => wgpu::BindingType::Buffer {
                     ty: wgpu::BufferBindingType::Storage {

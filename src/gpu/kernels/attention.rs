@@ -21,8 +21,8 @@ pub use super::kv_store::{KvRef, KvStore};
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
 use crate::gpu::{
-    grid_1d, Access, Binding, DType, Defines, Gpu, KernelSpec, Recorder, Tensor, TexelTensor,
-    Variant,
+    grid_1d, Binding, Bindings, DType, Defines, Gpu, KernelSpec, Recorder, Slot, Tensor,
+    TexelTensor, Variant,
 };
 
 const SOURCE: &str = include_str!("../../../shaders/attention.wgsl");
@@ -295,7 +295,10 @@ fn record(
         t(&lse),
         t(row_seq_t),
     ];
-    debug_assert_eq!(shader.bindings(None)[1..3], [k_access, v_access]);
+    debug_assert!(shader.bindings(None)[1..3]
+        .iter()
+        .map(|slot| slot.access)
+        .eq([k_access, v_access]));
     let (scores_buffer, scores_texels): (Tensor, Option<TexelTensor>);
     // Each pass with its own bindings: the scores pass writes binding 8, the weighting pass
     // reads it (read-only and write-only texture views cannot share one dispatch).
@@ -310,20 +313,15 @@ fn record(
             Some(_) => Tensor::empty(gpu, &[1], DType::F32)?,
             None => Tensor::empty(gpu, &score_shape, DType::F32)?,
         };
-        let (write, read) = match &scores_texels {
-            Some(t) => {
-                tensors.push(Binding::Texture(t.view()));
-                (Access::TextureWrite, Access::Texture)
-            }
-            None => {
-                tensors.push(Binding::Tensor(&scores_buffer));
-                (Access::ReadWrite, Access::ReadWrite)
-            }
-        };
+        let (write, read) = scores_slots(scores_texels.is_some());
+        tensors.push(match &scores_texels {
+            Some(t) => Binding::Texture(t.view()),
+            None => Binding::Tensor(&scores_buffer),
+        });
         if let Some(t) = out.texels() {
             tensors.push(Binding::Texture(t.view()));
         }
-        let with_scores = |access: Access| shader.bindings(Some(access));
+        let with_scores = |slot: Slot| shader.bindings(Some(slot));
         // y: (query row, KV head) pairs, at most FEW_ROWS_MAX · n_kv_heads.
         let pairs = u32_of(batch * q_len * n_kv_heads, KERNEL, "rows · KV heads")?;
         vec![
@@ -363,7 +361,7 @@ fn record(
                 key: key.clone(),
                 build: &build,
             },
-            bindings: &bindings,
+            bindings: Bindings(&bindings),
         };
         rec.dispatch_bindings(&spec, &params, &tensors, groups)?;
     }
@@ -421,26 +419,41 @@ impl AttentionShader {
     }
 
     /// Bindings 1..: q, k, v, seq, out, lse, row_seq; the few-rows passes add the scores
-    /// (`scores`: written by attention_scores, read by attention_weigh) and the output's
-    /// texels.
-    pub(super) fn bindings(&self, scores: Option<Access>) -> Vec<Access> {
-        let texture_or_read = |texture: bool| match texture {
-            true => Access::Texture,
-            false => Access::Read,
-        };
-        let (q, kv) = (
-            texture_or_read(self.q_texels),
-            texture_or_read(self.kv_textures),
-        );
-        let mut bindings = vec![q, kv, kv, Access::Read];
-        bindings.extend([Access::ReadWrite, Access::ReadWrite, Access::Read]);
-        if let Some(access) = scores {
-            bindings.push(access);
+    /// (`scores`, see [`scores_slots`]) and the output's texels.
+    pub(super) fn bindings(&self, scores: Option<Slot>) -> Vec<Slot> {
+        let texture_or_read =
+            |texture: bool, name: &'static str, tex_name: &'static str| match texture {
+                true => Slot::texture(tex_name),
+                false => Slot::read(name),
+            };
+        let mut bindings = vec![
+            texture_or_read(self.q_texels, "q", "q_tex"),
+            texture_or_read(self.kv_textures, "k", "k_tex"),
+            texture_or_read(self.kv_textures, "v", "v_tex"),
+            Slot::read("seq"),
+            Slot::read_write("out"),
+            Slot::read_write("lse"),
+            Slot::read("row_seq"),
+        ];
+        if let Some(slot) = scores {
+            bindings.push(slot);
             if self.out_texels {
-                bindings.push(Access::TextureWrite);
+                bindings.push(Slot::texture_write("out_texels"));
             }
         }
         bindings
+    }
+}
+
+/// The scores binding of (attention_scores, attention_weigh): one read_write buffer, or a
+/// texel tensor the scores pass writes and the weighting pass reads.
+pub(super) fn scores_slots(texels: bool) -> (Slot, Slot) {
+    match texels {
+        true => (
+            Slot::texture_write("scores_out"),
+            Slot::texture("scores_in"),
+        ),
+        false => (Slot::read_write("scores"), Slot::read_write("scores")),
     }
 }
 

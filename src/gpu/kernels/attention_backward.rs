@@ -13,7 +13,9 @@
 use super::attention::AttentionOptions;
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor, Variant};
+use crate::gpu::{
+    grid_1d, DType, Defines, EntryPoint, KernelSpec, Recorder, Slot, Tensor, Variant,
+};
 
 const SOURCE: &str = include_str!("../../../shaders/attention_backward.wgsl");
 const KERNEL: &str = "attention_backward";
@@ -140,27 +142,23 @@ pub fn attention_backward(
         && gpu.info.subgroup_max_size == 8
         && head_dim.is_multiple_of(32);
     let build = || backward_defines(head_dim, share);
-    let dispatch = |rec: &mut Recorder,
-                    entry: &'static str,
-                    bindings: &[Access],
-                    tensors: &[&Tensor],
-                    groups: [u32; 3]| {
-        let spec = KernelSpec {
-            family: KERNEL,
-            source: SOURCE,
-            entry,
-            defines: Defines::Generated {
-                key: format!("head_dim {head_dim} share {share}"),
-                build: &build,
-            },
-            bindings,
+    let dispatch =
+        |rec: &mut Recorder, entry: EntryPoint, tensors: &[&Tensor], groups: [u32; 3]| {
+            let spec = KernelSpec {
+                family: KERNEL,
+                source: SOURCE,
+                entry: entry.name,
+                defines: Defines::Generated {
+                    key: format!("head_dim {head_dim} share {share}"),
+                    build: &build,
+                },
+                bindings: entry.bindings,
+            };
+            rec.dispatch(&spec, &params, tensors, groups)
         };
-        rec.dispatch(&spec, &params, tensors, groups)
-    };
     dispatch(
         rec,
-        "attention_backward_delta",
-        DELTA_BINDINGS,
+        DELTA,
         &[d_out, &stats, lse, out],
         grid_1d(gpu, rows.div_ceil(64)),
     )?;
@@ -169,8 +167,8 @@ pub fn attention_backward(
     let (dq_entry, dkv_entry, dq_groups, dkv_groups) = match variant {
         // One workgroup per (sequence, head) and block of 64 rows.
         Variant::Register => (
-            "attention_backward_dq_register",
-            "attention_backward_dkv_register",
+            DQ_REGISTER,
+            DKV_REGISTER,
             u32_of(batch * n_heads * q_len.div_ceil(BLOCK), KERNEL, "dq blocks")?,
             u32_of(
                 batch * n_kv_heads * kv_cap.div_ceil(BLOCK),
@@ -178,38 +176,63 @@ pub fn attention_backward(
                 "dk blocks",
             )?,
         ),
-        Variant::Workgroup => (
-            "attention_backward_dq_workgroup",
-            "attention_backward_dkv_workgroup",
-            rows,
-            kv_rows,
-        ),
+        Variant::Workgroup => (DQ_WORKGROUP, DKV_WORKGROUP, rows, kv_rows),
     };
     dispatch(
         rec,
         dq_entry,
-        DQ_BINDINGS,
         &[d_out, &stats, q, k, v, seq_t, &dq],
         grid_1d(gpu, dq_groups),
     )?;
     dispatch(
         rec,
         dkv_entry,
-        DKV_BINDINGS,
         &[d_out, &stats, q, k, v, seq_t, &dk, &dv],
         grid_1d(gpu, dkv_groups),
     )?;
     Ok((dq, dk, dv))
 }
 
-const R: Access = Access::Read;
-const RW: Access = Access::ReadWrite;
-/// Bindings 1.. of attention_backward_delta: d_out, stats, lse, out.
-pub(super) const DELTA_BINDINGS: &[Access] = &[R, RW, R, R];
-/// Bindings 1.. of the dq entries: d_out, stats, q, k, v, seq, dq.
-pub(super) const DQ_BINDINGS: &[Access] = &[R, R, R, R, R, R, RW];
-/// Bindings 1.. of the dk/dv entries: d_out, stats, q, k, v, seq, dk, dv.
-pub(super) const DKV_BINDINGS: &[Access] = &[R, R, R, R, R, R, RW, RW];
+/// The delta pass writes the stats (lse, D) from lse and the forward's output.
+const DELTA_BINDINGS: &[Slot] = &[
+    Slot::read("d_out"),
+    Slot::read_write("stats_w"),
+    Slot::read("lse_in"),
+    Slot::read("out_in"),
+];
+const DQ_BINDINGS: &[Slot] = &[
+    Slot::read("d_out"),
+    Slot::read("stats"),
+    Slot::read("q"),
+    Slot::read("k"),
+    Slot::read("v"),
+    Slot::read("seq"),
+    Slot::read_write("dq"),
+];
+const DKV_BINDINGS: &[Slot] = &[
+    Slot::read("d_out"),
+    Slot::read("stats"),
+    Slot::read("q"),
+    Slot::read("k"),
+    Slot::read("v"),
+    Slot::read("seq"),
+    Slot::read_write("dk"),
+    Slot::read_write("dv"),
+];
+const DELTA: EntryPoint = EntryPoint::new("attention_backward_delta", DELTA_BINDINGS);
+const DQ_REGISTER: EntryPoint = EntryPoint::new("attention_backward_dq_register", DQ_BINDINGS);
+const DKV_REGISTER: EntryPoint = EntryPoint::new("attention_backward_dkv_register", DKV_BINDINGS);
+const DQ_WORKGROUP: EntryPoint = EntryPoint::new("attention_backward_dq_workgroup", DQ_BINDINGS);
+const DKV_WORKGROUP: EntryPoint = EntryPoint::new("attention_backward_dkv_workgroup", DKV_BINDINGS);
+/// Every entry point this launcher dispatches, for the WGSL variants test.
+#[cfg(test)]
+pub(super) const ENTRY_POINTS: &[EntryPoint] = &[
+    DELTA,
+    DQ_REGISTER,
+    DKV_REGISTER,
+    DQ_WORKGROUP,
+    DKV_WORKGROUP,
+];
 
 /// The defines of shaders/attention_backward.wgsl for one head size, with or without loads
 /// shared across 8 subgroup lanes.

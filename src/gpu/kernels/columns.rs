@@ -4,10 +4,17 @@
 //! gather's adjoint.
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor};
+use crate::gpu::{grid_1d, DType, Defines, EntryPoint, KernelSpec, Recorder, Slot, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/columns.wgsl");
 const KERNEL: &str = "columns";
+
+const COPY: &[Slot] = &[Slot::read("src"), Slot::read_write("dst")];
+const GATHER_COLUMNS: EntryPoint = EntryPoint::new("gather_columns", COPY);
+const SCATTER_COLUMNS: EntryPoint = EntryPoint::new("scatter_columns", COPY);
+/// Every entry point this launcher dispatches, for the WGSL variants test.
+#[cfg(test)]
+pub(super) const ENTRY_POINTS: &[EntryPoint] = &[GATHER_COLUMNS, SCATTER_COLUMNS];
 
 /// Columns `first, first + step, …` (`width` of them) of a `[rows, cols]` matrix.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -58,7 +65,7 @@ fn check(matrix: &Tensor, view: ColumnView) -> GpuResult<(usize, usize)> {
 
 fn record(
     rec: &mut Recorder,
-    entry: &'static str,
+    entry: EntryPoint,
     rows: usize,
     cols: usize,
     view: ColumnView,
@@ -77,9 +84,9 @@ fn record(
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
-        entry,
+        entry: entry.name,
         defines: Defines::Given(&[]),
-        bindings: &[Access::Read, Access::ReadWrite],
+        bindings: entry.bindings,
     };
     let groups = grid_1d(rec.gpu(), total.div_ceil(64));
     rec.dispatch(&spec, &params, &[src, dst], groups)
@@ -90,7 +97,7 @@ fn record(
 pub fn gather_columns(rec: &mut Recorder, matrix: &Tensor, view: ColumnView) -> GpuResult<Tensor> {
     let (rows, cols) = check(matrix, view)?;
     let out = Tensor::empty(rec.gpu(), &[rows, view.width], DType::F32)?;
-    record(rec, "gather_columns", rows, cols, view, matrix, &out)?;
+    record(rec, GATHER_COLUMNS, rows, cols, view, matrix, &out)?;
     Ok(out)
 }
 
@@ -108,5 +115,5 @@ pub fn scatter_columns(
         KERNEL,
         || format!("part must be f32 [{rows}, {}], got {part:?}", view.width),
     )?;
-    record(rec, "scatter_columns", rows, cols, view, part, matrix)
+    record(rec, SCATTER_COLUMNS, rows, cols, view, part, matrix)
 }

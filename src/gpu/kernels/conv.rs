@@ -13,10 +13,24 @@
 use super::matmul::{matmul, MatmulOptions};
 use super::{u32_of, Activation, ACTIVATIONS_WGSL};
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor};
+use crate::gpu::{grid_1d, DType, Defines, EntryPoint, KernelSpec, Recorder, Slot, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/conv.wgsl");
 const KERNEL: &str = "conv";
+
+const CONV: &[Slot] = &[
+    Slot::read("x"),
+    Slot::read("wt"),
+    Slot::read("bias"),
+    Slot::read_write("out"),
+];
+const CONV2D: EntryPoint = EntryPoint::new("conv2d", CONV);
+const CONV2D_VEC4: EntryPoint = EntryPoint::new("conv2d_vec4", CONV);
+const DEPTHWISE: EntryPoint = EntryPoint::new("depthwise", CONV);
+const DEPTHWISE_TILE4: EntryPoint = EntryPoint::new("depthwise_tile4", CONV);
+/// Every entry point this launcher dispatches, for the WGSL variants test.
+#[cfg(test)]
+pub(super) const ENTRY_POINTS: &[EntryPoint] = &[CONV2D, CONV2D_VEC4, DEPTHWISE, DEPTHWISE_TILE4];
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum Padding {
@@ -128,7 +142,7 @@ pub fn conv2d(
     let cout = weight.dim(3);
     check_bias(bias, cout)?;
     let vec4 = cout.is_multiple_of(4);
-    let entry = if vec4 { "conv2d_vec4" } else { "conv2d" };
+    let entry = if vec4 { CONV2D_VEC4 } else { CONV2D };
     record(
         rec,
         x,
@@ -163,9 +177,9 @@ pub fn depthwise_conv2d(
     // each input load serves up to four outputs. On lavapipe this took the depthwise convs of
     // one Lite0 forward from 175 to 120 ms (2 cores, per-op timing).
     let entry = if c.is_multiple_of(4) && weight.dim(0) == weight.dim(1) {
-        "depthwise_tile4"
+        DEPTHWISE_TILE4
     } else {
-        "depthwise"
+        DEPTHWISE
     };
     record(
         rec,
@@ -188,7 +202,7 @@ fn record(
     opts: ConvOptions,
     [kh, kw]: [usize; 2],
     cout: usize,
-    entry: &'static str,
+    entry: EntryPoint,
 ) -> GpuResult<Tensor> {
     let (n, h, w, cin) = (x.dim(0), x.dim(1), x.dim(2), x.dim(3));
     guard(
@@ -218,7 +232,7 @@ fn record(
         act: opts.activation.code(),
         _pad: [0; 2],
     };
-    let tile4 = entry == "depthwise_tile4";
+    let tile4 = entry.name == DEPTHWISE_TILE4.name;
     // K and STRIDE specialise depthwise_tile4 only; the other entries share one pipeline.
     let (k_def, s_def) = if tile4 { (kh, opts.stride) } else { (1, 1) };
     let defines = [
@@ -229,13 +243,13 @@ fn record(
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
-        entry,
+        entry: entry.name,
         defines: Defines::Given(&defines),
-        bindings: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+        bindings: entry.bindings,
     };
     // Without a bias, the weight stands in for the unused binding (both are read-only).
     let bias = bias.unwrap_or(weight);
-    let invocations = match entry {
+    let invocations = match entry.name {
         "depthwise_tile4" => n * oh * ow.div_ceil(4) * (cout / 4),
         "conv2d_vec4" => out.numel() / 4,
         _ => out.numel(),

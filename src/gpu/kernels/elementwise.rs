@@ -3,10 +3,54 @@
 //! the vec4 entry when the sizes allow.
 use super::{u32_of, Activation, ACTIVATIONS_WGSL};
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor};
+use crate::gpu::{grid_1d, DType, Defines, EntryPoint, KernelSpec, Recorder, Slot, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/elementwise.wgsl");
 const KERNEL: &str = "elementwise";
+
+/// a, b, y: the operands and the result (the unary entries leave b unused, unary_backward
+/// reads x at a and dy at b).
+const BINARY: &[Slot] = &[Slot::read("a"), Slot::read("b"), Slot::read_write("y")];
+/// gate, up, d_gate, d_up, dy.
+const SWIGLU_BACKWARD_SLOTS: &[Slot] = &[
+    Slot::read("a"),
+    Slot::read("b"),
+    Slot::read_write("y"),
+    Slot::read_write("y2"),
+    Slot::read("dy"),
+];
+/// a, b, d_a, loss.
+const SQUARED_ERROR_SLOTS: &[Slot] = &[
+    Slot::read("a"),
+    Slot::read("b"),
+    Slot::read_write("y"),
+    Slot::read_write("y2"),
+];
+const BINARY_SCALAR: EntryPoint = EntryPoint::new("binary", BINARY);
+const BINARY_VEC4: EntryPoint = EntryPoint::new("binary_vec4", BINARY);
+const UNARY: EntryPoint = EntryPoint::new("unary", BINARY);
+const UNARY_VEC4: EntryPoint = EntryPoint::new("unary_vec4", BINARY);
+const UNARY_BACKWARD: EntryPoint = EntryPoint::new("unary_backward", BINARY);
+const SWIGLU: EntryPoint = EntryPoint::new("swiglu", BINARY);
+const SWIGLU_VEC4: EntryPoint = EntryPoint::new("swiglu_vec4", BINARY);
+const SWIGLU_BACKWARD: EntryPoint = EntryPoint::new("swiglu_backward", SWIGLU_BACKWARD_SLOTS);
+const SWIGLU_BACKWARD_VEC4: EntryPoint =
+    EntryPoint::new("swiglu_backward_vec4", SWIGLU_BACKWARD_SLOTS);
+const SQUARED_ERROR: EntryPoint = EntryPoint::new("squared_error", SQUARED_ERROR_SLOTS);
+/// Every entry point this launcher dispatches, for the WGSL variants test.
+#[cfg(test)]
+pub(super) const ENTRY_POINTS: &[EntryPoint] = &[
+    BINARY_SCALAR,
+    BINARY_VEC4,
+    UNARY,
+    UNARY_VEC4,
+    UNARY_BACKWARD,
+    SWIGLU,
+    SWIGLU_VEC4,
+    SWIGLU_BACKWARD,
+    SWIGLU_BACKWARD_VEC4,
+    SQUARED_ERROR,
+];
 
 const OP_ADD: u32 = 0;
 const OP_MUL: u32 = 1;
@@ -88,7 +132,7 @@ pub fn activation_backward(
     let defines = defines();
     let groups = grid_1d(gpu, params.n.div_ceil(64));
     rec.dispatch(
-        &spec("unary_backward", &defines),
+        &spec(UNARY_BACKWARD, &defines),
         &params,
         &[x, dy, &dx],
         groups,
@@ -150,20 +194,12 @@ pub fn swiglu_backward(
     let w = if vec4 { 4 } else { 1 };
     let params = ElementwiseParams::new(u32_of(n / w, KERNEL, "elements")?);
     let entry = if vec4 {
-        "swiglu_backward_vec4"
+        SWIGLU_BACKWARD_VEC4
     } else {
-        "swiglu_backward"
+        SWIGLU_BACKWARD
     };
     let defines = defines();
-    let mut spec = spec(entry, &defines);
-    // Binding order of the shader: gate, up, d_gate, d_up, dy.
-    spec.bindings = &[
-        Access::Read,
-        Access::Read,
-        Access::ReadWrite,
-        Access::ReadWrite,
-        Access::Read,
-    ];
+    let spec = spec(entry, &defines);
     let groups = grid_1d(gpu, params.n.div_ceil(64));
     rec.dispatch(&spec, &params, &[gate, up, &d_gate, &d_up, dy], groups)?;
     Ok((d_gate, d_up))
@@ -186,14 +222,7 @@ pub fn squared_error(rec: &mut Recorder, a: &Tensor, b: &Tensor) -> GpuResult<(T
     let d_a = Tensor::empty(gpu, a.shape(), DType::F32)?;
     let params = ElementwiseParams::new(u32_of(a.numel(), KERNEL, "elements")?);
     let defines = defines();
-    let mut spec = spec("squared_error", &defines);
-    // Binding order of the shader: a, b, d_a, loss.
-    spec.bindings = &[
-        Access::Read,
-        Access::Read,
-        Access::ReadWrite,
-        Access::ReadWrite,
-    ];
+    let spec = spec(SQUARED_ERROR, &defines);
     rec.dispatch(&spec, &params, &[a, b, &d_a, &loss], [1, 1, 1])?;
     Ok((loss, d_a))
 }
@@ -222,13 +251,13 @@ fn check_binary(op: &str, a: &Tensor, b: &Tensor) -> GpuResult<usize> {
     Ok(d)
 }
 
-fn spec<'a>(entry: &'static str, defines: &'a [(&'static str, String)]) -> KernelSpec<'a> {
+fn spec<'a>(entry: EntryPoint, defines: &'a [(&'static str, String)]) -> KernelSpec<'a> {
     KernelSpec {
         family: KERNEL,
         source: SOURCE,
-        entry,
+        entry: entry.name,
         defines: Defines::Given(defines),
-        bindings: &[Access::Read, Access::Read, Access::ReadWrite],
+        bindings: entry.bindings,
     }
 }
 
@@ -245,7 +274,7 @@ fn binary(rec: &mut Recorder, a: &Tensor, b: &Tensor, b_len: usize, op: u32) -> 
     let mut params = ElementwiseParams::new(u32_of(n / w, KERNEL, "elements")?);
     params.b_len = (b_len / w) as u32;
     params.op = op;
-    let entry = if vec4 { "binary_vec4" } else { "binary" };
+    let entry = if vec4 { BINARY_VEC4 } else { BINARY_SCALAR };
     let defines = defines();
     let groups = grid_1d(gpu, params.n.div_ceil(64));
     rec.dispatch(&spec(entry, &defines), &params, &[a, b, &out], groups)?;
@@ -261,7 +290,7 @@ fn unary(rec: &mut Recorder, x: &Tensor, s: f32, act: Activation) -> GpuResult<T
     let mut params = ElementwiseParams::new(u32_of(n / w, KERNEL, "elements")?);
     params.scale = s;
     params.act = act.code();
-    let entry = if vec4 { "unary_vec4" } else { "unary" };
+    let entry = if vec4 { UNARY_VEC4 } else { UNARY };
     let defines = defines();
     let groups = grid_1d(gpu, params.n.div_ceil(64));
     // The unary entries leave binding 2 unused; x fills it.
@@ -287,7 +316,7 @@ fn swiglu_rows(
     params.d = (d / w).max(1) as u32;
     params.stride = u32_of(stride / w, KERNEL, "row stride")?;
     params.up_offset = (up_offset / w) as u32;
-    let entry = if vec4 { "swiglu_vec4" } else { "swiglu" };
+    let entry = if vec4 { SWIGLU_VEC4 } else { SWIGLU };
     let defines = defines();
     let groups = grid_1d(gpu, params.n.div_ceil(64));
     rec.dispatch(&spec(entry, &defines), &params, &[gate, up, &out], groups)?;

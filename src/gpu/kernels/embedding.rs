@@ -1,10 +1,30 @@
 //! Launcher for shaders/embedding.wgsl: gather rows of an f32 or f16 table by token id.
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor};
+use crate::gpu::{grid_1d, DType, Defines, EntryPoint, KernelSpec, Recorder, Slot, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/embedding.wgsl");
 const KERNEL: &str = "embedding";
+
+const GATHER_SLOTS: &[Slot] = &[
+    Slot::read("ids"),
+    Slot::read("table"),
+    Slot::read_write("out"),
+];
+const GATHER: EntryPoint = EntryPoint::new("gather", GATHER_SLOTS);
+const GATHER_VEC4: EntryPoint = EntryPoint::new("gather_vec4", GATHER_SLOTS);
+/// An f16 table read four halves (one vec2<u32>) at a time.
+const GATHER_F16X4: EntryPoint = EntryPoint::new(
+    "gather_f16x4",
+    &[
+        Slot::read("ids"),
+        Slot::read("table_h4"),
+        Slot::read_write("out"),
+    ],
+);
+/// Every entry point this launcher dispatches, for the WGSL variants test.
+#[cfg(test)]
+pub(super) const ENTRY_POINTS: &[EntryPoint] = &[GATHER, GATHER_VEC4, GATHER_F16X4];
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -49,9 +69,9 @@ pub fn embedding(rec: &mut Recorder, table: &Tensor, ids: &[u32]) -> GpuResult<T
     let out = Tensor::empty(gpu, &[n, d], DType::F32)?;
     let total = n * d;
     let (entry, width) = match table.dtype() {
-        DType::F32 if d % 4 == 0 => ("gather_vec4", 4),
-        DType::F16 if d % 4 == 0 => ("gather_f16x4", 4),
-        _ => ("gather", 1),
+        DType::F32 if d % 4 == 0 => (GATHER_VEC4, 4),
+        DType::F16 if d % 4 == 0 => (GATHER_F16X4, 4),
+        _ => (GATHER, 1),
     };
     let params = EmbeddingParams {
         total: u32_of(total / width, KERNEL, "ids*d")?,
@@ -66,9 +86,9 @@ pub fn embedding(rec: &mut Recorder, table: &Tensor, ids: &[u32]) -> GpuResult<T
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
-        entry,
+        entry: entry.name,
         defines: Defines::Given(&defines),
-        bindings: &[Access::Read, Access::Read, Access::ReadWrite],
+        bindings: entry.bindings,
     };
     let groups = grid_1d(gpu, params.total.div_ceil(64));
     rec.dispatch(&spec, &params, &[&ids_t, table, &out], groups)?;

@@ -15,10 +15,45 @@
 use super::matmul::{matmul, MatmulOptions};
 use super::{u32_of, Activation, ACTIVATIONS_WGSL};
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor};
+use crate::gpu::{grid_1d, DType, Defines, EntryPoint, KernelSpec, Recorder, Slot, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/gcn.wgsl");
 const KERNEL: &str = "gcn";
+
+/// The adjacency (dense entries, or the CSR arrays), t, D^-1/2, base, bias, out; an entry
+/// leaves the slots it does not need unused.
+const DENSE: &[Slot] = &[
+    Slot::read("adj"),
+    Slot::read("col_idx"),
+    Slot::read("values"),
+    Slot::read("t"),
+    Slot::read("dinv"),
+    Slot::read("base"),
+    Slot::read("bias"),
+    Slot::read_write("out"),
+];
+const CSR: &[Slot] = &[
+    Slot::read("row_ptr"),
+    Slot::read("col_idx"),
+    Slot::read("values"),
+    Slot::read("t"),
+    Slot::read("dinv"),
+    Slot::read("base"),
+    Slot::read("bias"),
+    Slot::read_write("out"),
+];
+const GCN_DEGREE_DENSE: EntryPoint = EntryPoint::new("gcn_degree_dense", DENSE);
+const GCN_DEGREE_CSR: EntryPoint = EntryPoint::new("gcn_degree_csr", CSR);
+const GCN_AGGREGATE_DENSE: EntryPoint = EntryPoint::new("gcn_aggregate_dense", DENSE);
+const GCN_AGGREGATE_CSR: EntryPoint = EntryPoint::new("gcn_aggregate_csr", CSR);
+/// Every entry point this launcher dispatches, for the WGSL variants test.
+#[cfg(test)]
+pub(super) const ENTRY_POINTS: &[EntryPoint] = &[
+    GCN_DEGREE_DENSE,
+    GCN_DEGREE_CSR,
+    GCN_AGGREGATE_DENSE,
+    GCN_AGGREGATE_CSR,
+];
 
 /// A graph's adjacency on the device.
 #[derive(Clone, Copy, Debug)]
@@ -130,8 +165,8 @@ pub fn inv_sqrt_degree(
     let (graphs, n) = graph_dims(adj)?;
     let out = Tensor::empty(rec.gpu(), &[graphs * n], DType::F32)?;
     let (entry, has_values) = match adj {
-        Adjacency::Dense(_) => ("gcn_degree_dense", false),
-        Adjacency::Csr { values, .. } => ("gcn_degree_csr", values.is_some()),
+        Adjacency::Dense(_) => (GCN_DEGREE_DENSE, false),
+        Adjacency::Csr { values, .. } => (GCN_DEGREE_CSR, values.is_some()),
     };
     let params = params(
         n,
@@ -189,7 +224,7 @@ fn params(
 #[allow(clippy::too_many_arguments)]
 fn launch(
     rec: &mut Recorder,
-    entry: &'static str,
+    entry: EntryPoint,
     params: &GcnParams,
     adj: &Adjacency,
     t: Option<&Tensor>,
@@ -220,14 +255,12 @@ fn launch(
         out,
     ];
     let defines = vec![("ACTIVATIONS", ACTIVATIONS_WGSL.to_string())];
-    let mut bindings = [Access::Read; 8];
-    bindings[7] = Access::ReadWrite;
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
-        entry,
+        entry: entry.name,
         defines: Defines::Given(&defines),
-        bindings: &bindings,
+        bindings: entry.bindings,
     };
     let groups = grid_1d(rec.gpu(), invocations.div_ceil(64) as u32);
     rec.dispatch(&spec, params, &tensors, groups)
@@ -275,8 +308,8 @@ fn aggregate(
         return Ok(out);
     }
     let (entry, has_values) = match adj {
-        Adjacency::Dense(_) => ("gcn_aggregate_dense", false),
-        Adjacency::Csr { values, .. } => ("gcn_aggregate_csr", values.is_some()),
+        Adjacency::Dense(_) => (GCN_AGGREGATE_DENSE, false),
+        Adjacency::Csr { values, .. } => (GCN_AGGREGATE_CSR, values.is_some()),
     };
     let params = params(
         n,

@@ -19,10 +19,45 @@ use super::gcn::{Adjacency, GcnOptions};
 use super::matmul::{matmul, MatmulOptions};
 use super::{u32_of, Activation};
 use crate::gpu::error::{guard, shape_error, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, Defines, Gpu, KernelSpec, Recorder, Tensor};
+use crate::gpu::{grid_1d, DType, Defines, EntryPoint, Gpu, KernelSpec, Recorder, Slot, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/gcn_backward.wgsl");
 const KERNEL: &str = "gcn_backward";
+
+/// The adjacency (dense entries, or the CSR of Aᵀ), in_src, in_edge, values, t, D^-1/2, x,
+/// out; an entry leaves the slots it does not need unused.
+const DENSE: &[Slot] = &[
+    Slot::read("adj"),
+    Slot::read("in_src"),
+    Slot::read("in_edge"),
+    Slot::read("values"),
+    Slot::read("t"),
+    Slot::read("dinv"),
+    Slot::read("x"),
+    Slot::read_write("out"),
+];
+const CSR: &[Slot] = &[
+    Slot::read("in_ptr"),
+    Slot::read("in_src"),
+    Slot::read("in_edge"),
+    Slot::read("values"),
+    Slot::read("t"),
+    Slot::read("dinv"),
+    Slot::read("x"),
+    Slot::read_write("out"),
+];
+const GCN_ACT_BACKWARD: EntryPoint = EntryPoint::new("gcn_act_backward", DENSE);
+const GCN_AGGREGATE_T_DENSE: EntryPoint = EntryPoint::new("gcn_aggregate_t_dense", DENSE);
+const GCN_AGGREGATE_T_CSR: EntryPoint = EntryPoint::new("gcn_aggregate_t_csr", CSR);
+const GCN_WEIGHT_GRAD: EntryPoint = EntryPoint::new("gcn_weight_grad", DENSE);
+/// Every entry point this launcher dispatches, for the WGSL variants test.
+#[cfg(test)]
+pub(super) const ENTRY_POINTS: &[EntryPoint] = &[
+    GCN_ACT_BACKWARD,
+    GCN_AGGREGATE_T_DENSE,
+    GCN_AGGREGATE_T_CSR,
+    GCN_WEIGHT_GRAD,
+];
 
 /// Every node's in-edges: the rows of Aᵀ for a CSR adjacency `row_ptr` [n + 1], `col_idx`
 /// [nnz]. Build it from the same host arrays that were uploaded for the forward.
@@ -140,7 +175,7 @@ struct Operands<'a> {
 
 fn launch(
     rec: &mut Recorder,
-    entry: &'static str,
+    entry: EntryPoint,
     params: &GcnBackwardParams,
     ops: Operands,
     t: &Tensor,
@@ -157,14 +192,12 @@ fn launch(
         ops.x.unwrap_or(t),
         out,
     ];
-    let mut bindings = [Access::Read; 8];
-    bindings[7] = Access::ReadWrite;
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
-        entry,
+        entry: entry.name,
         defines: Defines::Given(&[]),
-        bindings: &bindings,
+        bindings: entry.bindings,
     };
     let groups = grid_1d(rec.gpu(), u32_of(workgroups, KERNEL, "workgroups")?);
     rec.dispatch(&spec, params, &tensors, groups)
@@ -197,7 +230,7 @@ fn act_backward(
     };
     launch(
         rec,
-        "gcn_act_backward",
+        GCN_ACT_BACKWARD,
         &params,
         ops,
         d_output,
@@ -240,13 +273,13 @@ fn aggregate_t(
     let entry = match (*adj, in_edges) {
         (Adjacency::Dense(a), _) => {
             ops.adj = Some(a);
-            "gcn_aggregate_t_dense"
+            GCN_AGGREGATE_T_DENSE
         }
         (Adjacency::Csr { values, .. }, Some(inv)) => {
             params.has_values = values.is_some() as u32;
             (ops.adj, ops.in_src, ops.in_edge, ops.values) =
                 (Some(&inv.row_ptr), Some(&inv.src), Some(&inv.edge), values);
-            "gcn_aggregate_t_csr"
+            GCN_AGGREGATE_T_CSR
         }
         (Adjacency::Csr { .. }, None) => unreachable!("checked by check_in_edges"),
     };
@@ -285,7 +318,7 @@ fn weight_grad(
         x,
         ..Default::default()
     };
-    launch(rec, "gcn_weight_grad", &params, ops, t, &out, f_in * f_out)?;
+    launch(rec, GCN_WEIGHT_GRAD, &params, ops, t, &out, f_in * f_out)?;
     Ok(out)
 }
 

@@ -2,10 +2,27 @@
 use super::matmul_operands::{b_defines, check_operands, MatmulOptions, MatmulParams};
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor, Variant};
+use crate::gpu::{
+    grid_1d, DType, Defines, EntryPoint, KernelSpec, Recorder, Slot, Tensor, Variant,
+};
 
 const SOURCE: &str = include_str!("../../../shaders/gemv.wgsl");
 const KERNEL: &str = "gemv";
+
+const GEMV: &[Slot] = &[
+    Slot::read("x"),
+    Slot::read("b"),
+    Slot::read("bias"),
+    Slot::read_write("y"),
+];
+const GEMV_ROWS_WORKGROUP: EntryPoint = EntryPoint::new("gemv_rows_workgroup", GEMV);
+const GEMV_ROWS_VEC4: EntryPoint = EntryPoint::new("gemv_rows_vec4", GEMV);
+const GEMV_ROWS: EntryPoint = EntryPoint::new("gemv_rows", GEMV);
+const GEMV_COLS: EntryPoint = EntryPoint::new("gemv_cols", GEMV);
+/// Every entry point this launcher dispatches, for the WGSL variants test.
+#[cfg(test)]
+pub(super) const ENTRY_POINTS: &[EntryPoint] =
+    &[GEMV_ROWS_WORKGROUP, GEMV_ROWS_VEC4, GEMV_ROWS, GEMV_COLS];
 
 /// x f32 [.., 1, k] (or [k]); B f32/f16 [k, n] or [n, k] with `transpose_b`; bias f32 [n].
 #[track_caller]
@@ -46,20 +63,20 @@ pub fn gemv(
         _pad: [0; 2],
     };
     let (entry, outputs_per_group) = match (opts.transpose_b, gpu.registry.variant(KERNEL)) {
-        (true, Variant::Workgroup) => ("gemv_rows_workgroup", 1),
+        (true, Variant::Workgroup) => (GEMV_ROWS_WORKGROUP, 1),
         (true, Variant::Register) if b.dtype() == DType::F32 && s.k % 4 == 0 => {
-            ("gemv_rows_vec4", 256)
+            (GEMV_ROWS_VEC4, 256)
         }
-        (true, Variant::Register) => ("gemv_rows", 256),
-        (false, _) => ("gemv_cols", 256),
+        (true, Variant::Register) => (GEMV_ROWS, 256),
+        (false, _) => (GEMV_COLS, 256),
     };
     let defines = b_defines(b.dtype());
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
-        entry,
+        entry: entry.name,
         defines: Defines::Given(&defines),
-        bindings: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+        bindings: entry.bindings,
     };
     let bias = bias.unwrap_or(x);
     let groups = grid_1d(gpu, s.n.div_ceil(outputs_per_group) as u32);

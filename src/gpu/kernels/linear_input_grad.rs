@@ -16,7 +16,9 @@ use super::u32_of;
 use crate::gpu::dtype::QUANT_BLOCK;
 use crate::gpu::error::{guard, GpuResult};
 use crate::gpu::weight_texture::wgsl_texture_fn;
-use crate::gpu::{Access, Binding, DType, Defines, KernelSpec, Recorder, Tensor, Variant};
+use crate::gpu::{
+    Access, Binding, Bindings, DType, Defines, KernelSpec, Recorder, Slot, Tensor, Variant,
+};
 
 /// Most rows of dY one linear_input_grad invocation owns (8 vec4 accumulators per row for a
 /// quantized W: 4 rows are what a GPU's registers hold; lavapipe spills them but still
@@ -68,12 +70,12 @@ pub(super) struct LinearKernel {
 }
 
 impl LinearKernel {
-    /// Bindings 1..: dY, W (texture copies or buffers), dX.
-    pub(super) fn bindings(self) -> [Access; 3] {
+    /// Bindings 1..: dY (the buffer `a`), W (texture copies or buffers), dX (`c`).
+    pub(super) fn bindings(self) -> [Slot; 3] {
         [
-            texture_or_read(self.dy_texture),
-            texture_or_read(self.w_texture),
-            Access::ReadWrite,
+            texture_or_read(self.dy_texture, "a", "dy_tex"),
+            texture_or_read(self.w_texture, "w", "w_tex"),
+            Slot::read_write("c"),
         ]
     }
 
@@ -328,7 +330,7 @@ pub(super) fn record_linear(
             key: format!("{kernel:?}"),
             build: &build,
         },
-        bindings: &kernel.bindings(),
+        bindings: Bindings(&kernel.bindings()),
     };
     let dy_binding = dy_texture
         .as_ref()
@@ -340,10 +342,10 @@ pub(super) fn record_linear(
     })
 }
 
-/// A read-only operand's access: a texture copy's words, or its storage buffer.
-fn texture_or_read(texture: bool) -> Access {
+/// A read-only operand's slot: a texture copy's words, or its storage buffer.
+fn texture_or_read(texture: bool, name: &'static str, tex_name: &'static str) -> Slot {
     match texture {
-        true => Access::TextureU32,
-        false => Access::Read,
+        true => Slot::new(tex_name, Access::TextureU32),
+        false => Slot::read(name),
     }
 }

@@ -10,7 +10,7 @@
 use super::matmul::{matmul, MatmulOptions};
 use super::{u32_of, Activation, ACTIVATIONS_WGSL};
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor};
+use crate::gpu::{grid_1d, DType, Defines, EntryPoint, KernelSpec, Recorder, Slot, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/lora.wgsl");
 const KERNEL: &str = "lora";
@@ -108,13 +108,46 @@ fn params(lora: &LoraAdapter, rows: usize, n_in: usize, n_out: usize, r: usize) 
     }
 }
 
-fn spec<'a>(entry: &'static str, defines: &'a [(&'static str, String)]) -> KernelSpec<'a> {
+/// x·W + bias, x·A, B, out.
+const LORA_UPDATE: EntryPoint = EntryPoint::new(
+    "lora_update",
+    &[
+        Slot::read("base"),
+        Slot::read("u"),
+        Slot::read("lb"),
+        Slot::read_write("out"),
+    ],
+);
+/// W, A, B, the merged W.
+const LORA_MERGE_F32: EntryPoint = EntryPoint::new(
+    "lora_merge_f32",
+    &[
+        Slot::read("base"),
+        Slot::read("a"),
+        Slot::read("lb"),
+        Slot::read_write("out"),
+    ],
+);
+const LORA_MERGE_F16: EntryPoint = EntryPoint::new(
+    "lora_merge_f16",
+    &[
+        Slot::read("w16"),
+        Slot::read("a"),
+        Slot::read("lb"),
+        Slot::read_write("out16"),
+    ],
+);
+/// Every entry point this launcher dispatches, for the WGSL variants test.
+#[cfg(test)]
+pub(super) const ENTRY_POINTS: &[EntryPoint] = &[LORA_UPDATE, LORA_MERGE_F32, LORA_MERGE_F16];
+
+fn spec<'a>(entry: EntryPoint, defines: &'a [(&'static str, String)]) -> KernelSpec<'a> {
     KernelSpec {
         family: KERNEL,
         source: SOURCE,
-        entry,
+        entry: entry.name,
         defines: Defines::Given(defines),
-        bindings: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+        bindings: entry.bindings,
     }
 }
 
@@ -185,7 +218,7 @@ pub fn lora_linear(
     let defines = [("ACTIVATIONS", ACTIVATIONS_WGSL.to_string())];
     let groups = grid_1d(rec.gpu(), (rows * n_out.div_ceil(4)).div_ceil(64) as u32);
     rec.dispatch(
-        &spec("lora_update", &defines),
+        &spec(LORA_UPDATE, &defines),
         &p,
         &[&base, &u, lora.b, &out],
         groups,
@@ -219,8 +252,8 @@ pub fn merge_lora(
         ..params(lora, 0, n_in, n_out, r)
     };
     let (entry, invocations) = match w.dtype() {
-        DType::F16 => ("lora_merge_f16", total.div_ceil(2)),
-        _ => ("lora_merge_f32", total),
+        DType::F16 => (LORA_MERGE_F16, total.div_ceil(2)),
+        _ => (LORA_MERGE_F32, total),
     };
     let defines = [("ACTIVATIONS", ACTIVATIONS_WGSL.to_string())];
     let groups = grid_1d(rec.gpu(), invocations.div_ceil(64) as u32);

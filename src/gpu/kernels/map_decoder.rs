@@ -7,10 +7,26 @@
 //! weigh alike; the loss and dL/dZ come from one dispatch, like the cross-entropy's.
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor};
+use crate::gpu::{grid_1d, DType, Defines, EntryPoint, KernelSpec, Recorder, Slot, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/map_decoder.wgsl");
 const KERNEL: &str = "map_decoder";
+
+const ADJACENCY_LOSS: EntryPoint = EntryPoint::new(
+    "adjacency_loss",
+    &[
+        Slot::read("z"),
+        Slot::read("map_of"),
+        Slot::read("offsets"),
+        Slot::read("row_ptr"),
+        Slot::read("col"),
+        Slot::read_write("row_loss"),
+        Slot::read_write("d_z"),
+    ],
+);
+/// Every entry point this launcher dispatches, for the WGSL variants test.
+#[cfg(test)]
+pub(super) const ENTRY_POINTS: &[EntryPoint] = &[ADJACENCY_LOSS];
 /// The gradient row is kept in registers: wider embeddings than this are refused.
 pub const MAX_DIM: usize = 256;
 
@@ -88,17 +104,9 @@ pub fn adjacency_loss(
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
-        entry: "adjacency_loss",
+        entry: ADJACENCY_LOSS.name,
         defines: Defines::Given(&defines),
-        bindings: &[
-            Access::Read,
-            Access::Read,
-            Access::Read,
-            Access::Read,
-            Access::Read,
-            Access::ReadWrite,
-            Access::ReadWrite,
-        ],
+        bindings: ADJACENCY_LOSS.bindings,
     };
     let groups = grid_1d(gpu, params.nodes.div_ceil(64));
     rec.dispatch(

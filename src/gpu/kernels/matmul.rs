@@ -4,10 +4,47 @@ pub use super::matmul_operands::MatmulOptions;
 use super::matmul_operands::{b_defines, check_operands, MatmulParams, ProductShape};
 use super::u32_of;
 use crate::gpu::error::GpuResult;
-use crate::gpu::{Access, Binding, DType, Defines, KernelSpec, Recorder, Tensor, Variant};
+use crate::gpu::{
+    Binding, DType, Defines, EntryPoint, KernelSpec, Recorder, Slot, Tensor, Variant,
+};
 
 const SOURCE: &str = include_str!("../../../shaders/matmul.wgsl");
 const KERNEL: &str = "matmul";
+
+const PRODUCT: &[Slot] = &[
+    Slot::read("a"),
+    Slot::read("b"),
+    Slot::read("bias"),
+    Slot::read_write("c"),
+];
+const MATMUL_WORKGROUP: EntryPoint = EntryPoint::new("matmul_workgroup", PRODUCT);
+const MATMUL_REGISTER_VEC4_BT: EntryPoint = EntryPoint::new("matmul_register_vec4_bt", PRODUCT);
+const MATMUL_REGISTER_VEC4: EntryPoint = EntryPoint::new("matmul_register_vec4", PRODUCT);
+const MATMUL_REGISTER: EntryPoint = EntryPoint::new("matmul_register", PRODUCT);
+/// A row-major buffer (bound as `a`) into a texture.
+const PACK_ROWS_RGBA: EntryPoint = EntryPoint::new(
+    "pack_rows_rgba",
+    &[Slot::read("a"), Slot::texture_write("packed_out")],
+);
+const MATMUL_TEXTURE: EntryPoint = EntryPoint::new(
+    "matmul_texture",
+    &[
+        Slot::texture("a_tex"),
+        Slot::texture("b_tex"),
+        Slot::read("bias"),
+        Slot::read_write("c"),
+    ],
+);
+/// Every entry point this launcher dispatches, for the WGSL variants test.
+#[cfg(test)]
+pub(super) const ENTRY_POINTS: &[EntryPoint] = &[
+    MATMUL_WORKGROUP,
+    MATMUL_REGISTER_VEC4_BT,
+    MATMUL_REGISTER_VEC4,
+    MATMUL_REGISTER,
+    PACK_ROWS_RGBA,
+    MATMUL_TEXTURE,
+];
 
 /// C = act(A · B + bias). A f32 [.., m, k]; B f32/f16 [k, n] (or [n, k] with `transpose_b`),
 /// optionally batched [batch, .., ..]; bias f32 [n]. Returns f32 [.., m, n].
@@ -71,18 +108,18 @@ pub fn matmul(
     }
     let vec4_ok = b.dtype() == DType::F32 && s.k % 4 == 0 && (opts.transpose_b || s.n % 4 == 0);
     let (entry, cols_per_group, rows_per_group) = match gpu.registry.variant(KERNEL) {
-        Variant::Workgroup => ("matmul_workgroup", 64, 64),
-        Variant::Register if vec4_ok && opts.transpose_b => ("matmul_register_vec4_bt", 32, 32),
-        Variant::Register if vec4_ok => ("matmul_register_vec4", 64, 32),
-        Variant::Register => ("matmul_register", 32, 32),
+        Variant::Workgroup => (MATMUL_WORKGROUP, 64, 64),
+        Variant::Register if vec4_ok && opts.transpose_b => (MATMUL_REGISTER_VEC4_BT, 32, 32),
+        Variant::Register if vec4_ok => (MATMUL_REGISTER_VEC4, 64, 32),
+        Variant::Register => (MATMUL_REGISTER, 32, 32),
     };
     let defines = b_defines(b.dtype());
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
-        entry,
+        entry: entry.name,
         defines: Defines::Given(&defines),
-        bindings: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+        bindings: entry.bindings,
     };
     // Without a bias, A stands in for the unused binding (both are read-only).
     let bias = bias.unwrap_or(a);
@@ -121,9 +158,9 @@ fn pack_texture(
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
-        entry: "pack_rows_rgba",
+        entry: PACK_ROWS_RGBA.name,
         defines: Defines::Given(&defines),
-        bindings: &[Access::Read, Access::TextureWrite],
+        bindings: PACK_ROWS_RGBA.bindings,
     };
     let groups = [width.div_ceil(8), (rows as u32).div_ceil(8), 1];
     rec.dispatch_bindings(
@@ -150,14 +187,9 @@ fn matmul_texture(
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
-        entry: "matmul_texture",
+        entry: MATMUL_TEXTURE.name,
         defines: Defines::Given(&defines),
-        bindings: &[
-            Access::Texture,
-            Access::Texture,
-            Access::Read,
-            Access::ReadWrite,
-        ],
+        bindings: MATMUL_TEXTURE.bindings,
     };
     let bias = bias.unwrap_or(a);
     let groups = [s.n.div_ceil(64) as u32, s.m.div_ceil(64) as u32, 1];

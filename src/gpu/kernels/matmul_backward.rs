@@ -15,7 +15,19 @@ use super::matmul_backward_split::{
 };
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{Access, DType, Defines, KernelSpec, Recorder, Tensor, Variant};
+use crate::gpu::{DType, Defines, EntryPoint, KernelSpec, Recorder, Slot, Tensor, Variant};
+
+const PRODUCT: &[Slot] = &[Slot::read("a"), Slot::read("b"), Slot::read_write("c")];
+const PRODUCT_WORKGROUP: EntryPoint = EntryPoint::new("product_workgroup", PRODUCT);
+const PRODUCT_REGISTER: EntryPoint = EntryPoint::new("product_register", PRODUCT);
+/// The entry points of shaders/matmul_backward.wgsl with given defines, for the WGSL variants
+/// test (linear_input_grad's is generated: gpu::kernels::linear_input_grad).
+#[cfg(test)]
+pub(super) const ENTRY_POINTS: &[EntryPoint] = &[
+    PRODUCT_WORKGROUP,
+    PRODUCT_REGISTER,
+    super::matmul_backward_split::REDUCE_SPLITS,
+];
 
 /// Reduction terms per workgroup tile of product_workgroup (the shader's TILE_K).
 const TILE_K: usize = 16;
@@ -82,8 +94,8 @@ pub fn matmul_product(
     u32_of(m * n, KERNEL, "m * n")?;
     let variant = rec.gpu().registry.variant(VARIANT_FAMILY);
     let (entry, tile, align) = match variant {
-        Variant::Workgroup if m > SKINNY_ROWS => ("product_workgroup", 64, TILE_K),
-        _ => ("product_register", 32, 1),
+        Variant::Workgroup if m > SKINNY_ROWS => (PRODUCT_WORKGROUP, 64, TILE_K),
+        _ => (PRODUCT_REGISTER, 32, 1),
     };
     let (gx, gy) = (n.div_ceil(tile), m.div_ceil(tile));
     let (splits, chunk) = split_reduction(rec, k, gx * gy, TARGET_WORKGROUPS, m * n, align);
@@ -109,9 +121,9 @@ pub fn matmul_product(
         let spec = KernelSpec {
             family: KERNEL,
             source: SOURCE,
-            entry,
+            entry: entry.name,
             defines: Defines::Given(&defs),
-            bindings: &[Access::Read, Access::Read, Access::ReadWrite],
+            bindings: entry.bindings,
         };
         rec.dispatch(&spec, &params, &[a, b, dst], groups)
     })

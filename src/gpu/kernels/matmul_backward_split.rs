@@ -4,7 +4,7 @@ use std::sync::Arc;
 
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor};
+use crate::gpu::{grid_1d, DType, Defines, EntryPoint, KernelSpec, Recorder, Slot, Tensor};
 
 pub(super) const SOURCE: &str = include_str!("../../../shaders/matmul_backward.wgsl");
 pub(super) const KERNEL: &str = "matmul_backward";
@@ -17,6 +17,11 @@ pub(super) const TARGET_WORKGROUPS: usize = 128;
 /// Fewest reduction terms per split range: shorter ranges would spend more on partial sums
 /// than they save.
 const MIN_CHUNK: usize = 64;
+/// The partial sums (bound as `a`) into C.
+pub(super) const REDUCE_SPLITS: EntryPoint = EntryPoint::new(
+    "reduce_splits",
+    &[Slot::read("a"), Slot::read_write("sum_out")],
+);
 /// Most bytes a partial-sum buffer may take (the split count is capped to fit).
 const MAX_PARTIAL_BYTES: u64 = 64 << 20;
 
@@ -133,9 +138,9 @@ pub(super) fn run_split(
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
-        entry: "reduce_splits",
+        entry: REDUCE_SPLITS.name,
         defines: Defines::Given(&defs),
-        bindings: &[Access::Read, Access::ReadWrite],
+        bindings: REDUCE_SPLITS.bindings,
     };
     let groups = grid_1d(gpu, u32_of(elems.div_ceil(64), KERNEL, "m * n / 64")?);
     rec.dispatch(&spec, &params, &[&partial, &out], groups)?;

@@ -2,10 +2,40 @@
 //! and RMSNorm's backward (dx only: the weight is frozen in training).
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor, Variant};
+use crate::gpu::{
+    grid_1d, DType, Defines, EntryPoint, KernelSpec, Recorder, Slot, Tensor, Variant,
+};
 
 const SOURCE: &str = include_str!("../../../shaders/norm.wgsl");
 const KERNEL: &str = "norm";
+
+/// x, weight, bias (forward) or dy (backward), y.
+const FORWARD: &[Slot] = &[
+    Slot::read("x"),
+    Slot::read("w"),
+    Slot::read("b"),
+    Slot::read_write("y"),
+];
+const BACKWARD: &[Slot] = &[
+    Slot::read("x"),
+    Slot::read("w"),
+    Slot::read("dy"),
+    Slot::read_write("y"),
+];
+const NORM_WORKGROUP: EntryPoint = EntryPoint::new("norm_workgroup", FORWARD);
+const NORM_REGISTER: EntryPoint = EntryPoint::new("norm_register", FORWARD);
+const NORM_REGISTER_VEC4: EntryPoint = EntryPoint::new("norm_register_vec4", FORWARD);
+const RMS_BACKWARD_WORKGROUP: EntryPoint = EntryPoint::new("rms_backward_workgroup", BACKWARD);
+const RMS_BACKWARD_REGISTER: EntryPoint = EntryPoint::new("rms_backward_register", BACKWARD);
+/// Every entry point this launcher dispatches, for the WGSL variants test.
+#[cfg(test)]
+pub(super) const ENTRY_POINTS: &[EntryPoint] = &[
+    NORM_WORKGROUP,
+    NORM_REGISTER,
+    NORM_REGISTER_VEC4,
+    RMS_BACKWARD_WORKGROUP,
+    RMS_BACKWARD_REGISTER,
+];
 
 const MODE_RMS: u32 = 0;
 const MODE_LAYER: u32 = 1;
@@ -94,18 +124,18 @@ fn record(
         mode,
     };
     let (entry, rows_per_group) = match (gpu.registry.variant(KERNEL), backward) {
-        (Variant::Workgroup, false) => ("norm_workgroup", 1),
-        (Variant::Workgroup, true) => ("rms_backward_workgroup", 1),
-        (Variant::Register, true) => ("rms_backward_register", 64),
-        (Variant::Register, false) if d.is_multiple_of(4) => ("norm_register_vec4", 64),
-        (Variant::Register, false) => ("norm_register", 64),
+        (Variant::Workgroup, false) => (NORM_WORKGROUP, 1),
+        (Variant::Workgroup, true) => (RMS_BACKWARD_WORKGROUP, 1),
+        (Variant::Register, true) => (RMS_BACKWARD_REGISTER, 64),
+        (Variant::Register, false) if d.is_multiple_of(4) => (NORM_REGISTER_VEC4, 64),
+        (Variant::Register, false) => (NORM_REGISTER, 64),
     };
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
-        entry,
+        entry: entry.name,
         defines: Defines::Given(&[]),
-        bindings: &[Access::Read, Access::Read, Access::Read, Access::ReadWrite],
+        bindings: entry.bindings,
     };
     let groups = grid_1d(gpu, rows.div_ceil(rows_per_group) as u32);
     rec.dispatch(&spec, &params, &[x, weight, third, &out], groups)?;

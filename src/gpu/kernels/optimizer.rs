@@ -5,7 +5,7 @@ use std::sync::Arc;
 
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor};
+use crate::gpu::{grid_1d, DType, Defines, EntryPoint, KernelSpec, Recorder, Slot, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/optimizer.wgsl");
 const KERNEL: &str = "optimizer";
@@ -75,17 +75,48 @@ impl OptimizerParams {
     }
 }
 
-fn spec(entry: &'static str, bindings: &'static [Access]) -> KernelSpec<'static> {
+fn spec(entry: EntryPoint) -> KernelSpec<'static> {
     KernelSpec {
         family: KERNEL,
         source: SOURCE,
-        entry,
+        entry: entry.name,
         defines: Defines::Given(&[]),
-        bindings,
+        bindings: entry.bindings,
     }
 }
 
-const READ_WRITE: &[Access] = &[Access::Read, Access::ReadWrite];
+const SRC_DST: &[Slot] = &[Slot::read("src"), Slot::read_write("dst")];
+/// grad, the clip's sum of squares, param, m, v.
+const ADAMW_SLOTS: &[Slot] = &[
+    Slot::read("grad"),
+    Slot::read("sumsq"),
+    Slot::read_write("param"),
+    Slot::read_write("m1"),
+    Slot::read_write("m2"),
+];
+const FILL_ZERO_SLOTS: &[Slot] = &[Slot::read_write("zeroed")];
+const SUMSQ_PARTIAL: EntryPoint = EntryPoint::new("sumsq_partial", SRC_DST);
+const SUMSQ_PARTIAL_VEC4: EntryPoint = EntryPoint::new("sumsq_partial_vec4", SRC_DST);
+const SUMSQ_FINAL: EntryPoint = EntryPoint::new("sumsq_final", SRC_DST);
+const ADAMW: EntryPoint = EntryPoint::new("adamw", ADAMW_SLOTS);
+const ADAMW_VEC4: EntryPoint = EntryPoint::new("adamw_vec4", ADAMW_SLOTS);
+const FILL_ZERO: EntryPoint = EntryPoint::new("fill_zero", FILL_ZERO_SLOTS);
+const FILL_ZERO_VEC4: EntryPoint = EntryPoint::new("fill_zero_vec4", FILL_ZERO_SLOTS);
+const ADD_SCALED: EntryPoint = EntryPoint::new("add_scaled", SRC_DST);
+const ADD_SCALED_VEC4: EntryPoint = EntryPoint::new("add_scaled_vec4", SRC_DST);
+/// Every entry point this launcher dispatches, for the WGSL variants test.
+#[cfg(test)]
+pub(super) const ENTRY_POINTS: &[EntryPoint] = &[
+    SUMSQ_PARTIAL,
+    SUMSQ_PARTIAL_VEC4,
+    SUMSQ_FINAL,
+    ADAMW,
+    ADAMW_VEC4,
+    FILL_ZERO,
+    FILL_ZERO_VEC4,
+    ADD_SCALED,
+    ADD_SCALED_VEC4,
+];
 
 /// Two bindings of one dispatch on one buffer where either is written is a wgpu usage conflict.
 fn same_buffer(a: &Tensor, b: &Tensor) -> bool {
@@ -126,21 +157,16 @@ pub fn sum_of_squares(rec: &mut Recorder, tensors: &[&Tensor]) -> GpuResult<Tens
         params.offset = offset as u32;
         params.groups = groups as u32;
         let entry = if vec4 {
-            "sumsq_partial_vec4"
+            SUMSQ_PARTIAL_VEC4
         } else {
-            "sumsq_partial"
+            SUMSQ_PARTIAL
         };
         let grid = grid_1d(gpu, groups as u32);
-        rec.dispatch(&spec(entry, READ_WRITE), &params, &[t, &partials], grid)?;
+        rec.dispatch(&spec(entry), &params, &[t, &partials], grid)?;
         offset += groups;
     }
     let params = OptimizerParams::new(count);
-    rec.dispatch(
-        &spec("sumsq_final", READ_WRITE),
-        &params,
-        &[&partials, &out],
-        [1, 1, 1],
-    )?;
+    rec.dispatch(&spec(SUMSQ_FINAL), &params, &[&partials, &out], [1, 1, 1])?;
     Ok(out)
 }
 
@@ -229,21 +255,9 @@ pub fn adamw_step(
         }
         None => grad,
     };
-    let entry = if vec4 { "adamw_vec4" } else { "adamw" };
-    let bindings = &[
-        Access::Read,
-        Access::Read,
-        Access::ReadWrite,
-        Access::ReadWrite,
-        Access::ReadWrite,
-    ];
+    let entry = if vec4 { ADAMW_VEC4 } else { ADAMW };
     let groups = grid_1d(rec.gpu(), params.n.div_ceil(64));
-    rec.dispatch(
-        &spec(entry, bindings),
-        &params,
-        &[grad, sumsq, param, m, v],
-        groups,
-    )
+    rec.dispatch(&spec(entry), &params, &[grad, sumsq, param, m, v], groups)
 }
 
 /// Set every element to zero in place (gradient accumulators between steps).
@@ -256,9 +270,9 @@ pub fn fill_zero(rec: &mut Recorder, t: &Tensor) -> GpuResult<()> {
     let vec4 = n.is_multiple_of(4);
     let w = if vec4 { 4 } else { 1 };
     let params = OptimizerParams::new(u32_of(n / w, KERNEL, "fill_zero elements")?);
-    let entry = if vec4 { "fill_zero_vec4" } else { "fill_zero" };
+    let entry = if vec4 { FILL_ZERO_VEC4 } else { FILL_ZERO };
     let groups = grid_1d(rec.gpu(), params.n.div_ceil(64));
-    rec.dispatch(&spec(entry, &[Access::ReadWrite]), &params, &[t], groups)
+    rec.dispatch(&spec(entry), &params, &[t], groups)
 }
 
 /// y += s·x in place (f32, same element count): gradient accumulation across micro-batches.
@@ -277,13 +291,9 @@ pub fn add_scaled_in_place(rec: &mut Recorder, y: &Tensor, x: &Tensor, s: f32) -
     let w = if vec4 { 4 } else { 1 };
     let mut params = OptimizerParams::new(u32_of(n / w, KERNEL, "add_scaled_in_place elements")?);
     params.scale = s;
-    let entry = if vec4 {
-        "add_scaled_vec4"
-    } else {
-        "add_scaled"
-    };
+    let entry = if vec4 { ADD_SCALED_VEC4 } else { ADD_SCALED };
     let groups = grid_1d(rec.gpu(), params.n.div_ceil(64));
-    rec.dispatch(&spec(entry, READ_WRITE), &params, &[x, y], groups)
+    rec.dispatch(&spec(entry), &params, &[x, y], groups)
 }
 
 /// The learning rate at 0-based `step` of `total`: linear warmup over `warmup` steps from 0

@@ -3,10 +3,22 @@
 //! directly a batch for the image encoder.
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor};
+use crate::gpu::{grid_1d, DType, Defines, EntryPoint, KernelSpec, Recorder, Slot, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/panorama.wgsl");
 const KERNEL: &str = "panorama";
+
+const GNOMONIC: EntryPoint = EntryPoint::new(
+    "gnomonic",
+    &[
+        Slot::read("pano"),
+        Slot::read("headings"),
+        Slot::read_write("out"),
+    ],
+);
+/// Every entry point this launcher dispatches, for the WGSL variants test.
+#[cfg(test)]
+pub(super) const ENTRY_POINTS: &[EntryPoint] = &[GNOMONIC];
 
 #[derive(Clone, Copy, Debug)]
 pub struct GnomonicOptions {
@@ -108,9 +120,9 @@ pub fn gnomonic_views(
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
-        entry: "gnomonic",
+        entry: GNOMONIC.name,
         defines: Defines::Given(&[]),
-        bindings: &[Access::Read, Access::Read, Access::ReadWrite],
+        bindings: GNOMONIC.bindings,
     };
     let groups = grid_1d(gpu, (views * opts.out_h * opts.out_w).div_ceil(64) as u32);
     rec.dispatch(&spec, &params, &[pano, &headings, &out], groups)?;

@@ -9,10 +9,19 @@
 //! [`mean_pool_backward`] gives dL/dx from dL/dout (the mask gets no gradient).
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor};
+use crate::gpu::{grid_1d, DType, Defines, EntryPoint, KernelSpec, Recorder, Slot, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/pool.wgsl");
 const KERNEL: &str = "pool";
+
+/// x (d_output backward), mask, out (dx backward).
+const POOL_SLOTS: &[Slot] = &[Slot::read("x"), Slot::read("mask"), Slot::read_write("out")];
+const POOL: EntryPoint = EntryPoint::new("pool", POOL_SLOTS);
+const POOL_VEC4: EntryPoint = EntryPoint::new("pool_vec4", POOL_SLOTS);
+const MEAN_POOL_BACKWARD: EntryPoint = EntryPoint::new("mean_pool_backward", POOL_SLOTS);
+/// Every entry point this launcher dispatches, for the WGSL variants test.
+#[cfg(test)]
+pub(super) const ENTRY_POINTS: &[EntryPoint] = &[POOL, POOL_VEC4, MEAN_POOL_BACKWARD];
 
 const MODE_MEAN: u32 = 0;
 const MODE_MAX: u32 = 1;
@@ -86,9 +95,9 @@ pub fn mean_pool_backward(
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
-        entry: "mean_pool_backward",
+        entry: MEAN_POOL_BACKWARD.name,
         defines: Defines::Given(&[]),
-        bindings: &[Access::Read, Access::Read, Access::ReadWrite],
+        bindings: MEAN_POOL_BACKWARD.bindings,
     };
     let mask = mask.unwrap_or(d_output);
     let groups = grid_1d(gpu, (batch * d).div_ceil(64) as u32);
@@ -117,9 +126,9 @@ fn record(rec: &mut Recorder, x: &Tensor, mask: Option<&Tensor>, mode: u32) -> G
     let gpu = rec.gpu();
     let out = Tensor::empty(gpu, &[batch, d], DType::F32)?;
     let (entry, width) = if d % 4 == 0 {
-        ("pool_vec4", 4)
+        (POOL_VEC4, 4)
     } else {
-        ("pool", 1)
+        (POOL, 1)
     };
     u32_of(x.numel(), KERNEL, "batch*rows*d")?;
     let params = PoolParams {
@@ -134,9 +143,9 @@ fn record(rec: &mut Recorder, x: &Tensor, mask: Option<&Tensor>, mode: u32) -> G
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
-        entry,
+        entry: entry.name,
         defines: Defines::Given(&[]),
-        bindings: &[Access::Read, Access::Read, Access::ReadWrite],
+        bindings: entry.bindings,
     };
     let mask = mask.unwrap_or(x);
     let groups = grid_1d(gpu, (batch * d / width).div_ceil(64) as u32);

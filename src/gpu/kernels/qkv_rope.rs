@@ -5,7 +5,9 @@ use super::kv_store::{wgsl_cache_writers, KvRef};
 use super::qmatmul::{rope_geometry, QkvRope};
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, Binding, DType, Defines, KernelSpec, Recorder, Tensor};
+use crate::gpu::{
+    grid_1d, Binding, DType, Defines, EntryPoint, KernelSpec, Recorder, Slot, Tensor,
+};
 
 const SCATTER_SOURCE: &str = include_str!("../../../shaders/qkv_rope_scatter.wgsl");
 const SCATTER: &str = "qkv_rope_scatter";
@@ -76,16 +78,16 @@ pub fn qkv_rope_scatter<'a>(
         params.total = u32_of(rows * (n_heads + 2 * n_kv) * d / 4, SCATTER, "texels")?;
     }
     let build = || scatter_defines(texels);
-    let accesses = scatter_bindings(texels);
+    let entry = scatter_entry(texels);
     let spec = KernelSpec {
         family: SCATTER,
         source: SCATTER_SOURCE,
-        entry: scatter_entry(texels),
+        entry: entry.name,
         defines: Defines::Generated {
             key: format!("texels {texels}"),
             build: &build,
         },
-        bindings: &accesses,
+        bindings: entry.bindings,
     };
     let q = Tensor::empty(rec.gpu(), &[rows, n_heads, d], DType::F32)?;
     let groups = grid_1d(rec.gpu(), params.total.div_ceil(64));
@@ -102,12 +104,36 @@ pub fn qkv_rope_scatter<'a>(
     Ok(q)
 }
 
+/// Bindings 1..: qkv, seq, q, k and v caches, row_seq.
+const SCATTER_BUFFERS: EntryPoint = EntryPoint::new(
+    "qkv_rope_scatter",
+    &[
+        Slot::read("qkv"),
+        Slot::read("seq"),
+        Slot::read_write("q_out"),
+        Slot::read_write("k_cache"),
+        Slot::read_write("v_cache"),
+        Slot::read("row_seq"),
+    ],
+);
+const SCATTER_TEXELS: EntryPoint = EntryPoint::new(
+    "qkv_rope_scatter_texels",
+    &[
+        Slot::read("qkv"),
+        Slot::read("seq"),
+        Slot::read_write("q_out"),
+        Slot::texture_write("k_cache_tex"),
+        Slot::texture_write("v_cache_tex"),
+        Slot::read("row_seq"),
+    ],
+);
+
 /// The scatter's entry point for caches in texel tensors or buffers.
-pub(super) fn scatter_entry(texels: bool) -> &'static str {
+pub(super) fn scatter_entry(texels: bool) -> EntryPoint {
     if texels {
-        "qkv_rope_scatter_texels"
+        SCATTER_TEXELS
     } else {
-        "qkv_rope_scatter"
+        SCATTER_BUFFERS
     }
 }
 
@@ -116,15 +142,4 @@ pub(super) fn scatter_defines(texels: bool) -> Vec<(&'static str, String)> {
         ("ROPE_ANGLE", super::ROPE_ANGLE_WGSL.to_string()),
         ("KV_DECL", wgsl_cache_writers(texels, [4, 5])),
     ]
-}
-
-/// Bindings 1..: qkv, seq, q, k and v caches, row_seq.
-pub(super) fn scatter_bindings(texels: bool) -> [Access; 6] {
-    let cache = if texels {
-        Access::TextureWrite
-    } else {
-        Access::ReadWrite
-    };
-    let (r, rw) = (Access::Read, Access::ReadWrite);
-    [r, r, rw, cache, cache, r]
 }

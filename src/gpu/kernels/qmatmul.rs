@@ -16,7 +16,7 @@ pub(super) use super::qmatmul_wgsl::QmatmulShader;
 use super::{u32_of, Activation};
 use crate::gpu::dtype::QUANT_BLOCK;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{Binding, DType, Defines, KernelSpec, Recorder, Tensor, TexelTensor};
+use crate::gpu::{Binding, Bindings, DType, Defines, KernelSpec, Recorder, Tensor, TexelTensor};
 
 const SOURCE: &str = include_str!("../../../shaders/qmatmul.wgsl");
 const KERNEL: &str = "qmatmul";
@@ -327,7 +327,7 @@ pub fn qmatmul(
         source: SOURCE,
         entry: "qmatmul",
         defines: Defines::Generated { key, build: &build },
-        bindings: &bindings,
+        bindings: Bindings(&bindings),
     };
     let out = if out_texels {
         Tensor::empty_activation(rec.gpu(), &out_shape)?

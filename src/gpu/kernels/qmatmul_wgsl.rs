@@ -10,7 +10,7 @@ use crate::gpu::texel_tensor::{wgsl_load, wgsl_store};
 use crate::gpu::weight_texture::{
     wgsl_buffer_fn, wgsl_buffer_load, wgsl_texture_fn, wgsl_texture_load,
 };
-use crate::gpu::{Access, DType};
+use crate::gpu::{Access, DType, Slot};
 
 const ROPE_SOURCE: &str = include_str!("../../../shaders/qmatmul_rope.wgsl");
 
@@ -347,44 +347,40 @@ impl QmatmulShader {
     }
 
     /// Bindings 1.. in order: x, W, residual, y, norm weight, bias, [seq, row_seq, k and v
-    /// caches], [y's texels].
-    pub(super) fn bindings(&self) -> Vec<Access> {
+    /// caches], [y's texels]; each named as the declaration snippet above names it.
+    pub(super) fn bindings(&self) -> Vec<Slot> {
+        let weight = |texture: bool, name: &'static str, tex_name: &'static str| match texture {
+            true => Slot::new(tex_name, Access::TextureU32),
+            false => Slot::read(name),
+        };
         let mut bindings = vec![
             if self.x_texels {
-                Access::Texture
-            } else if self.x_texture {
-                Access::TextureU32
+                Slot::texture("x_texels")
             } else {
-                Access::Read
+                weight(self.x_texture, "x", "x_tex")
             },
-            if self.w_texture {
-                Access::TextureU32
-            } else {
-                Access::Read
-            },
+            weight(self.w_texture, "w", "w_tex"),
             if self.residual_texels {
-                Access::Texture
+                Slot::texture("residual_texels")
             } else {
-                Access::Read
+                Slot::read("residual")
             },
-            Access::ReadWrite,
-            if self.norm_texture {
-                Access::TextureU32
-            } else {
-                Access::Read
-            },
-            Access::Read,
+            Slot::read_write("y"),
+            weight(self.norm_texture, "norm_w", "norm_w_tex"),
+            Slot::read("bias"),
         ];
         if self.rope {
-            let cache = if self.kv_texels {
-                Access::TextureWrite
-            } else {
-                Access::ReadWrite
-            };
-            bindings.extend([Access::Read, Access::Read, cache, cache]);
+            bindings.extend([Slot::read("rope_seq"), Slot::read("rope_row_seq")]);
+            bindings.extend(match self.kv_texels {
+                true => [
+                    Slot::texture_write("k_cache_tex"),
+                    Slot::texture_write("v_cache_tex"),
+                ],
+                false => [Slot::read_write("k_cache"), Slot::read_write("v_cache")],
+            });
         }
         if self.out_texels {
-            bindings.push(Access::TextureWrite);
+            bindings.push(Slot::texture_write("y_texels"));
         }
         bindings
     }

@@ -2,10 +2,18 @@
 //! batched sequences at different KV-cache offsets share one dispatch; and its backward.
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor};
+use crate::gpu::{grid_1d, DType, Defines, EntryPoint, KernelSpec, Recorder, Slot, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/rope.wgsl");
 const KERNEL: &str = "rope";
+
+/// x (dy backward), positions, y (dx).
+const BINDINGS: &[Slot] = &[Slot::read("x"), Slot::read("pos"), Slot::read_write("y")];
+const ROPE: EntryPoint = EntryPoint::new("rope", BINDINGS);
+const ROPE_BACKWARD: EntryPoint = EntryPoint::new("rope_backward", BINDINGS);
+/// Every entry point this launcher dispatches, for the WGSL variants test.
+#[cfg(test)]
+pub(super) const ENTRY_POINTS: &[EntryPoint] = &[ROPE, ROPE_BACKWARD];
 
 /// Which dims form a rotated pair.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -57,7 +65,7 @@ pub fn rope(
     positions: &Tensor,
     opts: RopeOptions,
 ) -> GpuResult<Tensor> {
-    record(rec, x, "x", positions, opts, "rope")
+    record(rec, x, "x", positions, opts, ROPE)
 }
 
 /// dx of [`rope`] for the upstream gradient dy, with the same positions and options (layout,
@@ -70,7 +78,7 @@ pub fn rope_backward(
     positions: &Tensor,
     opts: RopeOptions,
 ) -> GpuResult<Tensor> {
-    record(rec, dy, "dy", positions, opts, "rope_backward")
+    record(rec, dy, "dy", positions, opts, ROPE_BACKWARD)
 }
 
 /// Guards and records one rotation of `x` (named `what` in errors) with the entry `entry`.
@@ -81,7 +89,7 @@ fn record(
     what: &str,
     positions: &Tensor,
     opts: RopeOptions,
-    entry: &'static str,
+    entry: EntryPoint,
 ) -> GpuResult<Tensor> {
     guard(x.dtype() == DType::F32 && x.rank() == 3, KERNEL, || {
         format!("{what} must be f32 [tokens, heads, head_dim], got {x:?}")
@@ -129,9 +137,9 @@ fn record(
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
-        entry,
+        entry: entry.name,
         defines: Defines::Given(&[("ROPE_ANGLE", super::ROPE_ANGLE_WGSL.to_string())]),
-        bindings: &[Access::Read, Access::Read, Access::ReadWrite],
+        bindings: entry.bindings,
     };
     let groups = grid_1d(gpu, total_pairs.div_ceil(64));
     rec.dispatch(&spec, &params, &[x, positions, &out], groups)?;

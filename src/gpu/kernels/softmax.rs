@@ -16,10 +16,37 @@
 //! Also softmax cross-entropy for training ([`cross_entropy`]): loss and d_logits in one pass.
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor, Variant};
+use crate::gpu::{
+    grid_1d, DType, Defines, EntryPoint, KernelSpec, Recorder, Slot, Tensor, Variant,
+};
 
 const SOURCE: &str = include_str!("../../../shaders/softmax.wgsl");
 const KERNEL: &str = "softmax";
+
+const SOFTMAX: &[Slot] = &[Slot::read("x"), Slot::read("mask"), Slot::read_write("y")];
+/// logits, targets, d_logits, row_weight, loss.
+const CROSS_ENTROPY: &[Slot] = &[
+    Slot::read("x"),
+    Slot::read("targets"),
+    Slot::read_write("y"),
+    Slot::read("row_weight"),
+    Slot::read_write("loss"),
+];
+const SOFTMAX_WORKGROUP: EntryPoint = EntryPoint::new("softmax_workgroup", SOFTMAX);
+const SOFTMAX_REGISTER: EntryPoint = EntryPoint::new("softmax_register", SOFTMAX);
+const SOFTMAX_REGISTER_VEC4: EntryPoint = EntryPoint::new("softmax_register_vec4", SOFTMAX);
+const CROSS_ENTROPY_WORKGROUP: EntryPoint =
+    EntryPoint::new("cross_entropy_workgroup", CROSS_ENTROPY);
+const CROSS_ENTROPY_REGISTER: EntryPoint = EntryPoint::new("cross_entropy_register", CROSS_ENTROPY);
+/// Every entry point this launcher dispatches, for the WGSL variants test.
+#[cfg(test)]
+pub(super) const ENTRY_POINTS: &[EntryPoint] = &[
+    SOFTMAX_WORKGROUP,
+    SOFTMAX_REGISTER,
+    SOFTMAX_REGISTER_VEC4,
+    CROSS_ENTROPY_WORKGROUP,
+    CROSS_ENTROPY_REGISTER,
+];
 
 #[derive(Clone, Copy, Debug)]
 pub struct SoftmaxOptions<'a> {
@@ -109,16 +136,16 @@ pub fn softmax(rec: &mut Recorder, x: &Tensor, opts: SoftmaxOptions) -> GpuResul
         _pad: [0; 3],
     };
     let (entry, rows_per_group) = match gpu.registry.variant(KERNEL) {
-        Variant::Workgroup => ("softmax_workgroup", 1),
-        Variant::Register if cols.is_multiple_of(4) => ("softmax_register_vec4", 64),
-        Variant::Register => ("softmax_register", 64),
+        Variant::Workgroup => (SOFTMAX_WORKGROUP, 1),
+        Variant::Register if cols.is_multiple_of(4) => (SOFTMAX_REGISTER_VEC4, 64),
+        Variant::Register => (SOFTMAX_REGISTER, 64),
     };
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
-        entry,
+        entry: entry.name,
         defines: Defines::Given(&[]),
-        bindings: &[Access::Read, Access::Read, Access::ReadWrite],
+        bindings: entry.bindings,
     };
     // Without a mask, x stands in for the unused binding (both are read-only).
     let mask = opts.mask.unwrap_or(x);
@@ -178,22 +205,15 @@ pub fn cross_entropy(
         _pad: [0; 3],
     };
     let entry = match gpu.registry.variant(KERNEL) {
-        Variant::Workgroup => "cross_entropy_workgroup",
-        Variant::Register => "cross_entropy_register",
+        Variant::Workgroup => CROSS_ENTROPY_WORKGROUP,
+        Variant::Register => CROSS_ENTROPY_REGISTER,
     };
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
-        entry,
+        entry: entry.name,
         defines: Defines::Given(&[]),
-        // The shader's order: logits, targets, d_logits, row_weight, loss.
-        bindings: &[
-            Access::Read,
-            Access::Read,
-            Access::ReadWrite,
-            Access::Read,
-            Access::ReadWrite,
-        ],
+        bindings: entry.bindings,
     };
     let groups = grid_1d(gpu, params.rows);
     rec.dispatch(

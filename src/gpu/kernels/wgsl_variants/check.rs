@@ -1,6 +1,6 @@
 //! The naga side of the WGSL variants test: validation with an adapter's capabilities and
 //! the check of an entry point's bindings against its launcher's declaration.
-use crate::gpu::{Access, Defines, KernelSpec};
+use crate::gpu::{Access, Bindings, Defines, KernelSpec, Slot};
 use naga::valid::{Capabilities, ModuleInfo, ValidationFlags, Validator};
 use std::collections::HashSet;
 
@@ -40,6 +40,18 @@ impl Checker {
         }
         check_bindings(&self.last.as_ref().unwrap().1, spec, label);
         self.entry_checks += 1;
+    }
+
+    /// The entry points of the module `check` validated last.
+    pub(super) fn last_entry_points(&self) -> Vec<&str> {
+        let Some((_, v)) = &self.last else {
+            return Vec::new();
+        };
+        v.module
+            .entry_points
+            .iter()
+            .map(|e| e.name.as_str())
+            .collect()
     }
 
     pub(super) fn report(&self, what: &str) {
@@ -98,28 +110,42 @@ fn declared_kind(module: &naga::Module, var: &naga::GlobalVariable) -> Option<Ac
     }
 }
 
+/// Whether the WGSL variable `var_name` is the launcher's `slot`: the same name, or the name
+/// with `4` appended for a vec4 view of the same buffer.
+fn names_match(var_name: &str, slot: &Slot) -> bool {
+    var_name
+        .strip_prefix(slot.name)
+        .is_some_and(|rest| rest.is_empty() || rest == "4")
+}
+
 /// Every global the entry point uses is in group 0 and either the uniform at binding 0 or a
-/// slot of `spec.bindings` of the same kind; every slot is declared in the module with its
-/// kind (a variant may leave a slot unused: the launcher binds a stand-in, which wgpu allows,
-/// but a slot the WGSL lacks or declares otherwise is a stale declaration).
+/// slot of `spec.bindings` of the same kind and name; every slot is declared in the module
+/// with its kind and name (a variant may leave a slot unused: the launcher binds a stand-in,
+/// which wgpu allows, but a slot the WGSL lacks or declares otherwise is a stale declaration).
 fn check_bindings(v: &Validated, spec: &KernelSpec, label: &str) {
     let index = v
         .module
         .entry_points
         .iter()
         .position(|e| e.name == spec.entry)
-        .unwrap_or_else(|| panic!("{label}: no entry point {}", spec.entry));
+        .unwrap_or_else(|| {
+            panic!(
+                "{label}: the launcher dispatches {}, which the WGSL lacks",
+                spec.entry
+            )
+        });
     let uses = v.info.get_entry_point(index);
-    // (binding, kind) of every global of group 0 the module declares.
-    let mut declared_in_module = HashSet::new();
+    let slots = spec.bindings.slots();
+    // (binding, kind, name) of every global of group 0 the module declares.
+    let mut declared_in_module = Vec::new();
     for (handle, var) in v.module.global_variables.iter() {
         let Some(slot) = &var.binding else { continue };
         let kind = declared_kind(&v.module, var);
-        declared_in_module.insert((slot.binding, kind));
+        let name = var.name.as_deref().unwrap_or("?");
+        declared_in_module.push((slot.binding, kind, name));
         if uses[handle].is_empty() {
             continue;
         }
-        let name = var.name.as_deref().unwrap_or("?");
         let at = format!(
             "{label}: {} uses {name} @binding({})",
             spec.entry, slot.binding
@@ -133,27 +159,35 @@ fn check_bindings(v: &Validated, spec: &KernelSpec, label: &str) {
             );
             continue;
         }
-        let declared = *spec
-            .bindings
+        let declared = slots
             .get(slot.binding as usize - 1)
-            .unwrap_or_else(|| {
-                panic!(
-                    "{at}, the launcher declares {} bindings",
-                    spec.bindings.len()
-                )
-            });
+            .unwrap_or_else(|| panic!("{at}, the launcher declares {} bindings", slots.len()));
         assert_eq!(
             kind,
-            Some(declared),
-            "{at}: the WGSL declares {kind:?}, the launcher {declared:?}"
+            Some(declared.access),
+            "{at}: the WGSL declares {kind:?}, the launcher {:?} ({})",
+            declared.access,
+            declared.name
+        );
+        assert!(
+            names_match(name, declared),
+            "{at}: the launcher names binding {} {:?}",
+            slot.binding,
+            declared.name
         );
     }
-    for (i, access) in spec.bindings.iter().enumerate() {
+    for (i, slot) in slots.iter().enumerate() {
         let binding = i as u32 + 1;
         assert!(
-            declared_in_module.contains(&(binding, Some(*access))),
-            "{label}: {} declares binding {binding} as {access:?}, which the WGSL has not",
-            spec.entry
+            declared_in_module
+                .iter()
+                .any(|&(b, kind, name)| b == binding
+                    && kind == Some(slot.access)
+                    && names_match(name, slot)),
+            "{label}: {} declares binding {binding} as {:?} {:?}, which the WGSL has not",
+            spec.entry,
+            slot.access,
+            slot.name
         );
     }
 }
@@ -163,14 +197,14 @@ pub(super) fn spec<'a>(
     source: &'static str,
     entry: &'static str,
     defines: &'a [(&'static str, String)],
-    bindings: &'a [Access],
+    bindings: &'a [Slot],
 ) -> KernelSpec<'a> {
     KernelSpec {
         family,
         source,
         entry,
         defines: Defines::Given(defines),
-        bindings,
+        bindings: Bindings(bindings),
     }
 }
 

@@ -2,23 +2,23 @@
 //! (`KernelSpec::wgsl`) and validated with naga, no adapter needed: a CPU-only CI never
 //! compiles the variants only a GPU's registry picks (workgroup tiles, subgroup loads on
 //! adapters lavapipe is not, f16 weights on adapters without texture copies, ...), so this is
-//! their only guard. Each generated entry point's bindings are also checked against the
-//! launcher's `KernelSpec::bindings` (kind and read/read_write access, as wgpu will when it
-//! builds the pipeline).
+//! their only guard. Every entry point a launcher can dispatch also has its bindings checked
+//! against the launcher's declaration (`KernelSpec::bindings`): the numbers, the kind and
+//! read/read_write access, as wgpu will when it builds the pipeline, and the WGSL variable's
+//! name, so two swapped tensors of one kind cannot pass either.
 //!
 //! A unit test inside the crate rather than a tests/ file: it reads the launchers'
 //! `pub(super)` shader descriptions (`QmatmulShader`, `AttentionShader`, ...) instead of a
 //! public API that only tests would use.
 mod check;
 
-use super::attention::AttentionShader;
-use super::attention_backward::{backward_defines, DELTA_BINDINGS, DKV_BINDINGS, DQ_BINDINGS};
+use super::attention::{scores_slots, AttentionShader};
+use super::attention_backward::backward_defines;
 use super::linear_input_grad::LinearKernel;
-use super::qkv_rope::{scatter_bindings, scatter_defines, scatter_entry};
+use super::qkv_rope::{scatter_defines, scatter_entry};
 use super::qmatmul::QmatmulShader;
-use super::{ACTIVATIONS_WGSL, ROPE_ANGLE_WGSL};
-use crate::gpu::{Access, DType};
-use check::{iproduct2, iproduct3, iproduct4, spec, validate, Checker};
+use crate::gpu::{DType, EntryPoint};
+use check::{iproduct2, iproduct3, iproduct4, spec, Checker};
 use std::collections::HashSet;
 
 type DefineList = Vec<(&'static str, String)>;
@@ -197,10 +197,7 @@ fn attention_variants_validate() {
                         score_texels,
                     };
                     let defines = shader.defines();
-                    let (write, read) = match score_texels {
-                        true => (Access::TextureWrite, Access::Texture),
-                        false => (Access::ReadWrite, Access::ReadWrite),
-                    };
+                    let (write, read) = scores_slots(score_texels);
                     // The launcher's passes for this shader (attention.rs, `passes`).
                     let passes = match (subgroup, few_rows) {
                         (_, true) => vec![
@@ -235,23 +232,24 @@ fn attention_backward_and_scatter_variants_validate() {
                 continue;
             }
             let defines = backward_defines(head_dim, share);
-            for (entry, bindings) in [
-                ("attention_backward_delta", DELTA_BINDINGS),
-                ("attention_backward_dq_register", DQ_BINDINGS),
-                ("attention_backward_dkv_register", DKV_BINDINGS),
-                ("attention_backward_dq_workgroup", DQ_BINDINGS),
-                ("attention_backward_dkv_workgroup", DKV_BINDINGS),
-            ] {
-                let spec = spec("attention_backward", BACKWARD, entry, &defines, bindings);
+            for entry in super::attention_backward::ENTRY_POINTS {
+                let bindings = entry.bindings.slots();
+                let spec = spec(
+                    "attention_backward",
+                    BACKWARD,
+                    entry.name,
+                    &defines,
+                    bindings,
+                );
                 let label = format!("attention_backward head_dim {head_dim} share {share}");
                 checker.check(&spec, &label, share);
             }
         }
     }
     for texels in [false, true] {
-        let (defines, bindings) = (scatter_defines(texels), scatter_bindings(texels));
-        let entry = scatter_entry(texels);
-        let spec = spec("qkv_rope_scatter", SCATTER, entry, &defines, &bindings);
+        let (defines, entry) = (scatter_defines(texels), scatter_entry(texels));
+        let bindings = entry.bindings.slots();
+        let spec = spec("qkv_rope_scatter", SCATTER, entry.name, &defines, bindings);
         checker.check(&spec, &format!("qkv_rope_scatter texels {texels}"), false);
     }
     checker.report("attention_backward, qkv_rope_scatter");
@@ -292,78 +290,135 @@ fn linear_input_grad_variants_validate() {
     checker.report("linear_input_grad");
 }
 
-/// (file name, its text, define sets) of one shader file.
+/// One shader file with given defines: its name, its text, each define set its launchers can
+/// pass, and the entry points they dispatch with their bindings.
+struct GivenFamily {
+    file: &'static str,
+    source: &'static str,
+    define_sets: Vec<DefineList>,
+    entry_points: Vec<EntryPoint>,
+}
+
 macro_rules! family {
-    ($file:literal, $define_sets:expr) => {
-        (
-            $file,
-            include_str!(concat!("../../../../shaders/", $file)),
-            $define_sets,
-        )
+    ($file:literal, $define_sets:expr, $($entry_points:expr),+) => {
+        GivenFamily {
+            file: $file,
+            source: include_str!(concat!("../../../../shaders/", $file)),
+            define_sets: $define_sets,
+            entry_points: [$($entry_points),+].concat(),
+        }
     };
 }
 
-/// The families whose launchers substitute short `Given` defines: each file with each define
-/// set its launcher can pass (every entry point of the module is validated with it).
-fn given_families() -> Vec<(&'static str, &'static str, Vec<DefineList>)> {
+/// Entry points of given-define files that a generated launcher dispatches and a test above
+/// checks with its generated defines.
+const GENERATED_ENTRIES: &[(&str, &str)] = &[("matmul_backward.wgsl", "linear_input_grad")];
+
+/// The families whose launchers substitute short `Given` defines, with the `ENTRY_POINTS`
+/// tables of their launchers.
+fn given_families() -> Vec<GivenFamily> {
+    use super::*;
     let activations = || vec![("ACTIVATIONS", ACTIVATIONS_WGSL.to_string())];
     let by_dtype = |f: fn(DType) -> DefineList| vec![f(DType::F32), f(DType::F16)];
-    let mut conv = Vec::new();
+    let mut conv_defines = Vec::new();
     // K and STRIDE specialise depthwise_tile4 (EfficientNet's 3x3 and 5x5, stride 1 or 2);
     // every other entry gets (1, 1).
     for (k, stride) in [(1, 1), (3, 1), (3, 2), (5, 1), (5, 2)] {
         let mut d = activations();
         d.extend([("K", k.to_string()), ("STRIDE", stride.to_string())]);
-        conv.push(d);
+        conv_defines.push(d);
     }
-    let backward = |dtype| super::matmul_backward_split::defines(dtype, String::new());
+    let backward = |dtype| matmul_backward_split::defines(dtype, String::new());
     vec![
-        family!("matmul.wgsl", by_dtype(super::matmul_operands::b_defines)),
-        family!("gemv.wgsl", by_dtype(super::matmul_operands::b_defines)),
+        family!(
+            "matmul.wgsl",
+            by_dtype(matmul_operands::b_defines),
+            matmul::ENTRY_POINTS
+        ),
+        family!(
+            "gemv.wgsl",
+            by_dtype(matmul_operands::b_defines),
+            gemv::ENTRY_POINTS
+        ),
         family!(
             "matmul_backward.wgsl",
-            vec![backward(DType::F32), backward(DType::F16)]
+            vec![backward(DType::F32), backward(DType::F16)],
+            matmul_backward::ENTRY_POINTS
         ),
-        family!("embedding.wgsl", by_dtype(super::embedding::table_defines)),
-        family!("conv.wgsl", conv),
-        family!("elementwise.wgsl", vec![activations()]),
-        family!("lora.wgsl", vec![activations()]),
-        family!("gcn.wgsl", vec![activations()]),
+        family!(
+            "embedding.wgsl",
+            by_dtype(embedding::table_defines),
+            embedding::ENTRY_POINTS
+        ),
+        family!("conv.wgsl", conv_defines, conv::ENTRY_POINTS),
+        family!(
+            "elementwise.wgsl",
+            vec![activations()],
+            elementwise::ENTRY_POINTS
+        ),
+        family!("lora.wgsl", vec![activations()], lora::ENTRY_POINTS),
+        family!("gcn.wgsl", vec![activations()], gcn::ENTRY_POINTS),
         family!(
             "rope.wgsl",
-            vec![vec![("ROPE_ANGLE", ROPE_ANGLE_WGSL.to_string())]]
+            vec![vec![("ROPE_ANGLE", ROPE_ANGLE_WGSL.to_string())]],
+            rope::ENTRY_POINTS
         ),
         family!(
             "map_decoder.wgsl",
-            vec![vec![("DIM", "1".into())], vec![("DIM", "64".into())]]
+            vec![vec![("DIM", "1".into())], vec![("DIM", "64".into())]],
+            map_decoder::ENTRY_POINTS
         ),
-        family!("norm.wgsl", vec![vec![]]),
-        family!("softmax.wgsl", vec![vec![]]),
-        family!("pool.wgsl", vec![vec![]]),
-        family!("columns.wgsl", vec![vec![]]),
-        family!("panorama.wgsl", vec![vec![]]),
-        family!("optimizer.wgsl", vec![vec![]]),
-        family!("gcn_backward.wgsl", vec![vec![]]),
+        family!("norm.wgsl", vec![vec![]], norm::ENTRY_POINTS),
+        family!("softmax.wgsl", vec![vec![]], softmax::ENTRY_POINTS),
+        family!("pool.wgsl", vec![vec![]], pool::ENTRY_POINTS),
+        family!("columns.wgsl", vec![vec![]], columns::ENTRY_POINTS),
+        family!("panorama.wgsl", vec![vec![]], panorama::ENTRY_POINTS),
+        family!("optimizer.wgsl", vec![vec![]], optimizer::ENTRY_POINTS),
+        family!(
+            "gcn_backward.wgsl",
+            vec![vec![]],
+            gcn_backward::ENTRY_POINTS
+        ),
     ]
 }
 
+/// Each given-define file with each define set: valid WGSL, every entry point it has listed
+/// by its launchers (or dispatched by a generated launcher), and each listed entry point's
+/// bindings equal to the launcher's declaration.
 #[test]
 fn given_define_families_validate() {
-    let mut modules = 0;
-    for (file, source, define_sets) in given_families() {
-        for defines in define_sets {
-            let spec = spec(file, source, "", &defines, &[]);
-            validate(&spec.wgsl(), file, false);
-            modules += 1;
+    let mut checker = Checker::default();
+    for family in given_families() {
+        let mut listed: HashSet<&str> = family.entry_points.iter().map(|e| e.name).collect();
+        listed.extend(
+            GENERATED_ENTRIES
+                .iter()
+                .filter(|(file, _)| *file == family.file)
+                .map(|(_, entry)| *entry),
+        );
+        for defines in &family.define_sets {
+            for entry in &family.entry_points {
+                let bindings = entry.bindings.slots();
+                let spec = spec(family.file, family.source, entry.name, defines, bindings);
+                checker.check(&spec, family.file, false);
+            }
+            for entry in checker.last_entry_points() {
+                assert!(
+                    listed.contains(entry),
+                    "shaders/{}: entry point {entry} is in no launcher's ENTRY_POINTS, so its \
+                     bindings are checked by no test",
+                    family.file
+                );
+            }
         }
     }
-    println!("Given-define families: validated {modules} WGSL modules with naga");
+    checker.report("Given-define families");
 }
 
 /// A new shader file must join a test here (or be listed as a snippet) before it can ship.
 #[test]
 fn every_shader_file_is_covered() {
-    let mut covered: HashSet<&str> = given_families().iter().map(|f| f.0).collect();
+    let mut covered: HashSet<&str> = given_families().iter().map(|f| f.file).collect();
     covered.extend(SNIPPETS);
     covered.extend([
         "qmatmul.wgsl",
