@@ -16,13 +16,13 @@
 //! - log-sum-exp (optional, for a later backward pass): f32 `[batch, q_len, n_heads]`,
 //!   `ln Σ_j exp(scale · q·k_j)` over the visible keys. A row that sees no key gets output 0
 //!   and log-sum-exp -inf.
-use super::attention_wgsl::{load_fns, scores_entry, subgroup_entry};
-pub use super::kv_store::{KvRef, KvStore};
+use super::attention_wgsl::{scores_slots, AttentionShader};
+pub use super::kv_store::{seq_info, KvCache, KvRef, KvStore};
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
 use crate::gpu::{
-    grid_1d, Binding, Bindings, DType, Defines, Gpu, KernelSpec, Recorder, Slot, Tensor,
-    TexelTensor, Variant,
+    grid_1d, Binding, Bindings, DType, Defines, KernelSpec, Recorder, Slot, Tensor, TexelTensor,
+    Variant,
 };
 
 const SOURCE: &str = include_str!("../../../shaders/attention.wgsl");
@@ -69,23 +69,6 @@ const FEW_ROWS_MAX: usize = 64;
 const SCORE_KEYS: usize = 8;
 const SCORE_WG: usize = 8;
 const WEIGH_WG: usize = 8;
-
-/// Per-sequence `(kv_len, q_offset)` as the u32 `[batch, 2]` tensor `attention` reads.
-pub fn seq_info(gpu: &Gpu, kv_lens: &[usize], q_offsets: &[usize]) -> GpuResult<Tensor> {
-    guard(kv_lens.len() == q_offsets.len(), KERNEL, || {
-        format!(
-            "seq_info: {} kv lengths but {} query offsets",
-            kv_lens.len(),
-            q_offsets.len()
-        )
-    })?;
-    let mut words = Vec::with_capacity(2 * kv_lens.len());
-    for (&l, &o) in kv_lens.iter().zip(q_offsets) {
-        words.push(u32_of(l, KERNEL, "kv_len")?);
-        words.push(u32_of(o, KERNEL, "q_offset")?);
-    }
-    Tensor::from_u32(gpu, &[kv_lens.len(), 2], &words)
-}
 
 /// softmax(scale · q kᵀ + mask) v, per sequence and head. See the module docs for layouts.
 #[track_caller]
@@ -366,210 +349,4 @@ fn record(
         rec.dispatch_bindings(&spec, &params, &tensors, groups)?;
     }
     Ok((out, want_lse.then_some(lse)))
-}
-
-/// Everything the generated attention WGSL and its bindings depend on: one module, whose
-/// entry points are chosen per dispatch. The launcher fills it from its operands and the
-/// registry; the WGSL variants test enumerates it.
-#[derive(Clone, Copy, Debug)]
-pub(super) struct AttentionShader {
-    pub head_dim: usize,
-    /// Query heads per KV head.
-    pub group: usize,
-    /// attention_subgroup (8 lanes share k/v loads) is generated.
-    pub subgroup: bool,
-    /// The two-pass few-rows entries (attention_scores, attention_weigh) are generated.
-    pub few_rows: bool,
-    /// k and v are texel tensors; q, the output and the scores have texel copies.
-    pub kv_textures: bool,
-    pub q_texels: bool,
-    pub out_texels: bool,
-    pub score_texels: bool,
-}
-
-impl AttentionShader {
-    pub(super) fn defines(&self) -> Vec<(&'static str, String)> {
-        let head_dim = self.head_dim;
-        // Only the entry points this shader's dispatches use are generated; the others stay
-        // empty.
-        let subgroup_code = match self.subgroup {
-            true => subgroup_entry(head_dim / 32),
-            false => String::new(),
-        };
-        let scores_code = match self.few_rows {
-            true => scores_entry(
-                self.group,
-                head_dim.div_ceil(4),
-                self.score_texels,
-                self.out_texels,
-            ),
-            false => String::new(),
-        };
-        vec![
-            ("HEAD_DIM", head_dim.to_string()),
-            ("HEAD_DIM4", head_dim.div_ceil(4).to_string()),
-            ("HEAD_CHUNKS", head_dim.div_ceil(64).to_string()),
-            (
-                "LOAD_FNS",
-                load_fns(head_dim, self.kv_textures, self.q_texels),
-            ),
-            ("SUBGROUP_ENTRY", subgroup_code),
-            ("SCORES_ENTRY", scores_code),
-        ]
-    }
-
-    /// Bindings 1..: q, k, v, seq, out, lse, row_seq; the few-rows passes add the scores
-    /// (`scores`, see [`scores_slots`]) and the output's texels.
-    pub(super) fn bindings(&self, scores: Option<Slot>) -> Vec<Slot> {
-        let texture_or_read =
-            |texture: bool, name: &'static str, tex_name: &'static str| match texture {
-                true => Slot::texture(tex_name),
-                false => Slot::read(name),
-            };
-        let mut bindings = vec![
-            texture_or_read(self.q_texels, "q", "q_tex"),
-            texture_or_read(self.kv_textures, "k", "k_tex"),
-            texture_or_read(self.kv_textures, "v", "v_tex"),
-            Slot::read("seq"),
-            Slot::read_write("out"),
-            Slot::read_write("lse"),
-            Slot::read("row_seq"),
-        ];
-        if let Some(slot) = scores {
-            bindings.push(slot);
-            if self.out_texels {
-                bindings.push(Slot::texture_write("out_texels"));
-            }
-        }
-        bindings
-    }
-}
-
-/// The scores binding of (attention_scores, attention_weigh): one read_write buffer, or a
-/// texel tensor the scores pass writes and the weighting pass reads.
-pub(super) fn scores_slots(texels: bool) -> (Slot, Slot) {
-    match texels {
-        true => (
-            Slot::texture_write("scores_out"),
-            Slot::texture("scores_in"),
-        ),
-        false => (Slot::read_write("scores"), Slot::read_write("scores")),
-    }
-}
-
-/// Keys and values of `batch` sequences with room for `max_len` rows each, in the layout
-/// `attention` reads (`[batch, max_len, n_kv_heads, head_dim]` f32). The host keeps each
-/// sequence's length; `append` records copies of new rows at those lengths.
-pub struct KvCache {
-    pub k: Tensor,
-    pub v: Tensor,
-    lens: Vec<usize>,
-}
-
-impl KvCache {
-    pub fn new(
-        gpu: &Gpu,
-        batch: usize,
-        max_len: usize,
-        n_kv_heads: usize,
-        head_dim: usize,
-    ) -> GpuResult<KvCache> {
-        let shape = [batch, max_len, n_kv_heads, head_dim];
-        Ok(KvCache {
-            k: Tensor::empty(gpu, &shape, DType::F32)?,
-            v: Tensor::empty(gpu, &shape, DType::F32)?,
-            lens: vec![0; batch],
-        })
-    }
-
-    pub fn batch(&self) -> usize {
-        self.k.dim(0)
-    }
-    pub fn max_len(&self) -> usize {
-        self.k.dim(1)
-    }
-    /// Rows held per sequence.
-    pub fn lens(&self) -> &[usize] {
-        &self.lens
-    }
-
-    /// Forget sequence `b` (its slot is reused by the next episode); rows are overwritten later.
-    pub fn reset(&mut self, b: usize) {
-        self.lens[b] = 0;
-    }
-
-    /// Record copies of `rows[b]` new rows of sequence b (the first ones of `k_new[b]`,
-    /// `v_new[b]`, both `[batch, t, n_kv_heads, head_dim]` f32) to its current length, and
-    /// advance the lengths. Returns the `seq` tensor for attention of the new rows as queries:
-    /// `(kv_len, q_offset) = (new length, old length)`.
-    #[track_caller]
-    pub fn append(
-        &mut self,
-        rec: &mut Recorder,
-        k_new: &Tensor,
-        v_new: &Tensor,
-        rows: &[usize],
-    ) -> GpuResult<Tensor> {
-        const KV: &str = "kv_cache_append";
-        let (batch, max_len) = (self.batch(), self.max_len());
-        let row_shape = &self.k.shape()[2..];
-        for (name, t) in [("k_new", k_new), ("v_new", v_new)] {
-            guard(
-                t.dtype() == DType::F32
-                    && t.rank() == 4
-                    && t.dim(0) == batch
-                    && &t.shape()[2..] == row_shape,
-                KV,
-                || {
-                    format!(
-                        "{name} must be f32 [batch = {batch}, t, {}, {}], got {t:?}",
-                        row_shape[0], row_shape[1]
-                    )
-                },
-            )?;
-        }
-        guard(k_new.shape() == v_new.shape(), KV, || {
-            format!("k_new {k_new:?} and v_new {v_new:?} differ")
-        })?;
-        guard(rows.len() == batch, KV, || {
-            format!("{} row counts for a batch of {batch}", rows.len())
-        })?;
-        let t = k_new.dim(1);
-        for (b, &n) in rows.iter().enumerate() {
-            guard(n <= t, KV, || {
-                format!("sequence {b}: {n} new rows but k_new {k_new:?} holds {t}")
-            })?;
-            guard(self.lens[b] + n <= max_len, KV, || {
-                format!(
-                    "sequence {b}: {} rows + {n} new exceed the cache's max_len = {max_len}",
-                    self.lens[b]
-                )
-            })?;
-        }
-        let row_bytes = (row_shape[0] * row_shape[1] * 4) as u64;
-        let old = self.lens.clone();
-        for (b, &n) in rows.iter().enumerate() {
-            if n == 0 {
-                continue;
-            }
-            let src = (b * t) as u64 * row_bytes;
-            let dst = (b * max_len + old[b]) as u64 * row_bytes;
-            rec.copy(k_new, src, &self.k, dst, n as u64 * row_bytes);
-            rec.copy(v_new, src, &self.v, dst, n as u64 * row_bytes);
-            self.lens[b] += n;
-        }
-        seq_info(rec.gpu(), &self.lens, &old)
-    }
-
-    /// The `seq` tensor for queries at the current lengths minus `q_rows` (e.g. 1 after a
-    /// decode append), for layers after the first that share this cache's lengths.
-    pub fn seq_for_last(&self, gpu: &Gpu, q_rows: &[usize]) -> GpuResult<Tensor> {
-        let offsets: Vec<usize> = self
-            .lens
-            .iter()
-            .zip(q_rows)
-            .map(|(&l, &q)| l.saturating_sub(q))
-            .collect();
-        seq_info(gpu, &self.lens, &offsets)
-    }
 }

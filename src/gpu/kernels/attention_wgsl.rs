@@ -1,7 +1,97 @@
-//! The generated parts of shaders/attention.wgsl: its load helpers, and the subgroup and scores
+//! The generated parts of shaders/attention.wgsl: the shader description a dispatch compiles
+//! ([`AttentionShader`], with its bindings), its load helpers, and the subgroup and scores
 //! entry points with their per-key code unrolled (constant indices keep private arrays in
 //! registers on lavapipe; a dynamically indexed one is per-lane memory).
-use crate::gpu::texel_tensor;
+use crate::gpu::{texel_tensor, Slot};
+
+/// Everything the generated attention WGSL and its bindings depend on: one module, whose
+/// entry points are chosen per dispatch. The launcher fills it from its operands and the
+/// registry; the WGSL variants test enumerates it.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct AttentionShader {
+    pub head_dim: usize,
+    /// Query heads per KV head.
+    pub group: usize,
+    /// attention_subgroup (8 lanes share k/v loads) is generated.
+    pub subgroup: bool,
+    /// The two-pass few-rows entries (attention_scores, attention_weigh) are generated.
+    pub few_rows: bool,
+    /// k and v are texel tensors; q, the output and the scores have texel copies.
+    pub kv_textures: bool,
+    pub q_texels: bool,
+    pub out_texels: bool,
+    pub score_texels: bool,
+}
+
+impl AttentionShader {
+    pub(super) fn defines(&self) -> Vec<(&'static str, String)> {
+        let head_dim = self.head_dim;
+        // Only the entry points this shader's dispatches use are generated; the others stay
+        // empty.
+        let subgroup_code = match self.subgroup {
+            true => subgroup_entry(head_dim / 32),
+            false => String::new(),
+        };
+        let scores_code = match self.few_rows {
+            true => scores_entry(
+                self.group,
+                head_dim.div_ceil(4),
+                self.score_texels,
+                self.out_texels,
+            ),
+            false => String::new(),
+        };
+        vec![
+            ("HEAD_DIM", head_dim.to_string()),
+            ("HEAD_DIM4", head_dim.div_ceil(4).to_string()),
+            ("HEAD_CHUNKS", head_dim.div_ceil(64).to_string()),
+            (
+                "LOAD_FNS",
+                load_fns(head_dim, self.kv_textures, self.q_texels),
+            ),
+            ("SUBGROUP_ENTRY", subgroup_code),
+            ("SCORES_ENTRY", scores_code),
+        ]
+    }
+
+    /// Bindings 1..: q, k, v, seq, out, lse, row_seq; the few-rows passes add the scores
+    /// (`scores`, see [`scores_slots`]) and the output's texels.
+    pub(super) fn bindings(&self, scores: Option<Slot>) -> Vec<Slot> {
+        let texture_or_read =
+            |texture: bool, name: &'static str, tex_name: &'static str| match texture {
+                true => Slot::texture(tex_name),
+                false => Slot::read(name),
+            };
+        let mut bindings = vec![
+            texture_or_read(self.q_texels, "q", "q_tex"),
+            texture_or_read(self.kv_textures, "k", "k_tex"),
+            texture_or_read(self.kv_textures, "v", "v_tex"),
+            Slot::read("seq"),
+            Slot::read_write("out"),
+            Slot::read_write("lse"),
+            Slot::read("row_seq"),
+        ];
+        if let Some(slot) = scores {
+            bindings.push(slot);
+            if self.out_texels {
+                bindings.push(Slot::texture_write("out_texels"));
+            }
+        }
+        bindings
+    }
+}
+
+/// The scores binding of (attention_scores, attention_weigh): one read_write buffer, or a
+/// texel tensor the scores pass writes and the weighting pass reads.
+pub(super) fn scores_slots(texels: bool) -> (Slot, Slot) {
+    match texels {
+        true => (
+            Slot::texture_write("scores_out"),
+            Slot::texture("scores_in"),
+        ),
+        false => (Slot::read_write("scores"), Slot::read_write("scores")),
+    }
+}
 
 /// The k and v bindings (2 and 3) and the load helpers every entry point reads q, k and v
 /// through: `load_q4/k4/v4(base, c)`, dims 4c..4c+3 of the row starting at element `base`

@@ -1,10 +1,14 @@
 //! Where a layer's keys and values live for the kernels that write and read them (the QKV
 //! projection's epilogue, qkv_rope_scatter, attention): storage buffers, or on CPU adapters
-//! texel tensors.
+//! texel tensors; and the [`KvCache`] that decode steps append to, with the per-sequence
+//! lengths attention reads ([`seq_info`]). Both are re-exported by gpu::kernels::attention.
+use super::u32_of;
 use crate::gpu::error::{guard, shape_error, GpuResult};
 use crate::gpu::{Access, Binding, DType, Gpu, Recorder, Tensor, TexelTensor};
 
 const KERNEL: &str = "kv store";
+/// `seq_info` reports as part of the attention launcher, whose `seq` tensor it builds.
+const ATTENTION: &str = "attention";
 
 /// Where one layer's keys (or values) live: a storage buffer, or on CPU adapters a texel
 /// tensor (gpu::texel_tensor), which lavapipe reads with vector gathers instead of a loop over
@@ -160,4 +164,138 @@ pub(crate) fn wgsl_cache_writers(texels: bool, bindings: [u32; 2]) -> String {
         }
     }
     text
+}
+
+/// Per-sequence `(kv_len, q_offset)` as the u32 `[batch, 2]` tensor `attention` reads.
+pub fn seq_info(gpu: &Gpu, kv_lens: &[usize], q_offsets: &[usize]) -> GpuResult<Tensor> {
+    guard(kv_lens.len() == q_offsets.len(), ATTENTION, || {
+        format!(
+            "seq_info: {} kv lengths but {} query offsets",
+            kv_lens.len(),
+            q_offsets.len()
+        )
+    })?;
+    let mut words = Vec::with_capacity(2 * kv_lens.len());
+    for (&l, &o) in kv_lens.iter().zip(q_offsets) {
+        words.push(u32_of(l, ATTENTION, "kv_len")?);
+        words.push(u32_of(o, ATTENTION, "q_offset")?);
+    }
+    Tensor::from_u32(gpu, &[kv_lens.len(), 2], &words)
+}
+
+/// Keys and values of `batch` sequences with room for `max_len` rows each, in the layout
+/// `attention` reads (`[batch, max_len, n_kv_heads, head_dim]` f32). The host keeps each
+/// sequence's length; `append` records copies of new rows at those lengths.
+pub struct KvCache {
+    pub k: Tensor,
+    pub v: Tensor,
+    lens: Vec<usize>,
+}
+
+impl KvCache {
+    pub fn new(
+        gpu: &Gpu,
+        batch: usize,
+        max_len: usize,
+        n_kv_heads: usize,
+        head_dim: usize,
+    ) -> GpuResult<KvCache> {
+        let shape = [batch, max_len, n_kv_heads, head_dim];
+        Ok(KvCache {
+            k: Tensor::empty(gpu, &shape, DType::F32)?,
+            v: Tensor::empty(gpu, &shape, DType::F32)?,
+            lens: vec![0; batch],
+        })
+    }
+
+    pub fn batch(&self) -> usize {
+        self.k.dim(0)
+    }
+    pub fn max_len(&self) -> usize {
+        self.k.dim(1)
+    }
+    /// Rows held per sequence.
+    pub fn lens(&self) -> &[usize] {
+        &self.lens
+    }
+
+    /// Forget sequence `b` (its slot is reused by the next episode); rows are overwritten later.
+    pub fn reset(&mut self, b: usize) {
+        self.lens[b] = 0;
+    }
+
+    /// Record copies of `rows[b]` new rows of sequence b (the first ones of `k_new[b]`,
+    /// `v_new[b]`, both `[batch, t, n_kv_heads, head_dim]` f32) to its current length, and
+    /// advance the lengths. Returns the `seq` tensor for attention of the new rows as queries:
+    /// `(kv_len, q_offset) = (new length, old length)`.
+    #[track_caller]
+    pub fn append(
+        &mut self,
+        rec: &mut Recorder,
+        k_new: &Tensor,
+        v_new: &Tensor,
+        rows: &[usize],
+    ) -> GpuResult<Tensor> {
+        const KV: &str = "kv_cache_append";
+        let (batch, max_len) = (self.batch(), self.max_len());
+        let row_shape = &self.k.shape()[2..];
+        for (name, t) in [("k_new", k_new), ("v_new", v_new)] {
+            guard(
+                t.dtype() == DType::F32
+                    && t.rank() == 4
+                    && t.dim(0) == batch
+                    && &t.shape()[2..] == row_shape,
+                KV,
+                || {
+                    format!(
+                        "{name} must be f32 [batch = {batch}, t, {}, {}], got {t:?}",
+                        row_shape[0], row_shape[1]
+                    )
+                },
+            )?;
+        }
+        guard(k_new.shape() == v_new.shape(), KV, || {
+            format!("k_new {k_new:?} and v_new {v_new:?} differ")
+        })?;
+        guard(rows.len() == batch, KV, || {
+            format!("{} row counts for a batch of {batch}", rows.len())
+        })?;
+        let t = k_new.dim(1);
+        for (b, &n) in rows.iter().enumerate() {
+            guard(n <= t, KV, || {
+                format!("sequence {b}: {n} new rows but k_new {k_new:?} holds {t}")
+            })?;
+            guard(self.lens[b] + n <= max_len, KV, || {
+                format!(
+                    "sequence {b}: {} rows + {n} new exceed the cache's max_len = {max_len}",
+                    self.lens[b]
+                )
+            })?;
+        }
+        let row_bytes = (row_shape[0] * row_shape[1] * 4) as u64;
+        let old = self.lens.clone();
+        for (b, &n) in rows.iter().enumerate() {
+            if n == 0 {
+                continue;
+            }
+            let src = (b * t) as u64 * row_bytes;
+            let dst = (b * max_len + old[b]) as u64 * row_bytes;
+            rec.copy(k_new, src, &self.k, dst, n as u64 * row_bytes);
+            rec.copy(v_new, src, &self.v, dst, n as u64 * row_bytes);
+            self.lens[b] += n;
+        }
+        seq_info(rec.gpu(), &self.lens, &old)
+    }
+
+    /// The `seq` tensor for queries at the current lengths minus `q_rows` (e.g. 1 after a
+    /// decode append), for layers after the first that share this cache's lengths.
+    pub fn seq_for_last(&self, gpu: &Gpu, q_rows: &[usize]) -> GpuResult<Tensor> {
+        let offsets: Vec<usize> = self
+            .lens
+            .iter()
+            .zip(q_rows)
+            .map(|(&l, &q)| l.saturating_sub(q))
+            .collect();
+        seq_info(gpu, &self.lens, &offsets)
+    }
 }

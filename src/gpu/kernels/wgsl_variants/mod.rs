@@ -12,8 +12,8 @@
 //! public API that only tests would use.
 mod check;
 
-use super::attention::{scores_slots, AttentionShader};
 use super::attention_backward::backward_defines;
+use super::attention_wgsl::{scores_slots, AttentionShader};
 use super::linear_input_grad::LinearKernel;
 use super::qkv_rope::{scatter_defines, scatter_entry};
 use super::qmatmul::QmatmulShader;
