@@ -206,9 +206,15 @@ impl LinearKernel {
                 false => "let sv = wl(si >> 2u)[si & 3u];\n",
             };
         }
-        for u in 0..step {
+        for (u, component) in C.iter().enumerate().take(step) {
             // Component u of a vec4 of four values of o, or the one value.
-            let at = |v: String| if self.o4 { format!("{v}.{}", C[u]) } else { v };
+            let at = |v: String| {
+                if self.o4 {
+                    format!("{v}.{component}")
+                } else {
+                    v
+                }
+            };
             s += &self.values(u, &at("sv".into()));
             for r in 0..rows {
                 let y = at(format!("y{r}"));
