@@ -18,6 +18,7 @@ pub mod elementwise;
 pub mod embedding;
 pub mod gcn;
 pub mod gcn_backward;
+mod gcn_in_edges;
 pub mod gemv;
 pub mod kv_store;
 pub mod linear_input_grad;
