@@ -3,10 +3,17 @@
 //! the same call on dY with the same mask, so one launcher serves both.
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, Defines, KernelSpec, Recorder, Tensor};
+use crate::gpu::{grid_1d, DType, Defines, EntryPoint, KernelSpec, Recorder, Slot, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/dropout.wgsl");
 const KERNEL: &str = "dropout";
+
+const SLOTS: &[Slot] = &[Slot::read("x"), Slot::read_write("y")];
+const DROPOUT: EntryPoint = EntryPoint::new("dropout", SLOTS);
+const DROPOUT_VEC4: EntryPoint = EntryPoint::new("dropout_vec4", SLOTS);
+/// Every entry point this launcher dispatches, for the WGSL variants test.
+#[cfg(test)]
+pub(super) const ENTRY_POINTS: &[EntryPoint] = &[DROPOUT, DROPOUT_VEC4];
 
 /// Which elements survive: probability `p` of dropping each, drawn from `key`. Two masks with
 /// the same key and p are equal element for element.
@@ -107,12 +114,13 @@ pub fn dropout(
         scale: 1.0 / (1.0 - mask.p),
         pad: [0; 3],
     };
+    let entry = if vec4 { DROPOUT_VEC4 } else { DROPOUT };
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
-        entry: if vec4 { "dropout_vec4" } else { "dropout" },
+        entry: entry.name,
         defines: Defines::Given(&[]),
-        bindings: &[Access::Read, Access::ReadWrite],
+        bindings: entry.bindings,
     };
     let groups = grid_1d(gpu, params.n.div_ceil(64));
     rec.dispatch(&spec, &params, &[x, &out], groups)?;

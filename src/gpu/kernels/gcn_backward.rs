@@ -16,73 +16,49 @@
 use super::elementwise::add;
 use super::gcn::{check_features, check_weight, graph_dims, inv_sqrt_degree};
 use super::gcn::{Adjacency, GcnOptions};
+pub use super::gcn_in_edges::InEdges;
 use super::matmul::{matmul, MatmulOptions};
 use super::{u32_of, Activation};
 use crate::gpu::error::{guard, shape_error, GpuResult};
-use crate::gpu::{grid_1d, Access, DType, Defines, Gpu, KernelSpec, Recorder, Tensor};
+use crate::gpu::{grid_1d, DType, Defines, EntryPoint, KernelSpec, Recorder, Slot, Tensor};
 
 const SOURCE: &str = include_str!("../../../shaders/gcn_backward.wgsl");
 const KERNEL: &str = "gcn_backward";
 
-/// Every node's in-edges: the rows of Aᵀ for a CSR adjacency `row_ptr` [n + 1], `col_idx`
-/// [nnz]. Build it from the same host arrays that were uploaded for the forward.
-#[derive(Clone, Debug)]
-pub struct InEdges {
-    /// u32 [n + 1]: node j's in-edges are entries row_ptr[j]..row_ptr[j + 1].
-    pub row_ptr: Tensor,
-    /// u32 [m]: the edge's source node i (the forward's row).
-    pub src: Tensor,
-    /// u32 [m]: the edge's index e into the forward's `col_idx` / `values`.
-    pub edge: Tensor,
-    nnz: usize,
-}
-
-impl InEdges {
-    /// Counting sort of the edges by column, stable, so each node's in-edges are in increasing
-    /// source order. Columns >= n are dropped, as the forward skips them.
-    pub fn from_csr(gpu: &Gpu, row_ptr: &[u32], col_idx: &[u32]) -> GpuResult<Self> {
-        let bad = |message: String| Err(shape_error(KERNEL, message));
-        let Some(&last) = row_ptr.last() else {
-            return bad("in-edges: CSR row_ptr is empty; it needs n + 1 entries".into());
-        };
-        if last as usize != col_idx.len() || row_ptr.windows(2).any(|w| w[0] > w[1]) {
-            return bad(format!(
-                "in-edges: CSR row_ptr must be non-decreasing and end at nnz = {} (col_idx's \
-                 length); it runs {}..{last}",
-                col_idx.len(),
-                row_ptr[0]
-            ));
-        }
-        let n = row_ptr.len() - 1;
-        let mut start = vec![0u32; n + 1];
-        for &j in col_idx.iter().filter(|&&j| (j as usize) < n) {
-            start[j as usize + 1] += 1;
-        }
-        for j in 0..n {
-            start[j + 1] += start[j];
-        }
-        let m = start[n] as usize;
-        let (mut src, mut edge) = (vec![0u32; m], vec![0u32; m]);
-        let mut next = start.clone();
-        for i in 0..n {
-            let lo = row_ptr[i] as usize;
-            for (e, &j) in (lo..).zip(&col_idx[lo..row_ptr[i + 1] as usize]) {
-                let j = j as usize;
-                if j < n {
-                    let q = next[j] as usize;
-                    (src[q], edge[q]) = (i as u32, e as u32);
-                    next[j] += 1;
-                }
-            }
-        }
-        Ok(InEdges {
-            row_ptr: Tensor::from_u32(gpu, &[n + 1], &start)?,
-            src: Tensor::from_u32(gpu, &[m], &src)?,
-            edge: Tensor::from_u32(gpu, &[m], &edge)?,
-            nnz: col_idx.len(),
-        })
-    }
-}
+/// The adjacency (dense entries, or the CSR of Aᵀ), in_src, in_edge, values, t, D^-1/2, x,
+/// out; an entry leaves the slots it does not need unused.
+const DENSE: &[Slot] = &[
+    Slot::read("adj"),
+    Slot::read("in_src"),
+    Slot::read("in_edge"),
+    Slot::read("values"),
+    Slot::read("t"),
+    Slot::read("dinv"),
+    Slot::read("x"),
+    Slot::read_write("out"),
+];
+const CSR: &[Slot] = &[
+    Slot::read("in_ptr"),
+    Slot::read("in_src"),
+    Slot::read("in_edge"),
+    Slot::read("values"),
+    Slot::read("t"),
+    Slot::read("dinv"),
+    Slot::read("x"),
+    Slot::read_write("out"),
+];
+const GCN_ACT_BACKWARD: EntryPoint = EntryPoint::new("gcn_act_backward", DENSE);
+const GCN_AGGREGATE_T_DENSE: EntryPoint = EntryPoint::new("gcn_aggregate_t_dense", DENSE);
+const GCN_AGGREGATE_T_CSR: EntryPoint = EntryPoint::new("gcn_aggregate_t_csr", CSR);
+const GCN_WEIGHT_GRAD: EntryPoint = EntryPoint::new("gcn_weight_grad", DENSE);
+/// Every entry point this launcher dispatches, for the WGSL variants test.
+#[cfg(test)]
+pub(super) const ENTRY_POINTS: &[EntryPoint] = &[
+    GCN_ACT_BACKWARD,
+    GCN_AGGREGATE_T_DENSE,
+    GCN_AGGREGATE_T_CSR,
+    GCN_WEIGHT_GRAD,
+];
 
 /// Gradients of [`propagate`](super::gcn::propagate).
 pub struct PropagateGrads {
@@ -140,7 +116,7 @@ struct Operands<'a> {
 
 fn launch(
     rec: &mut Recorder,
-    entry: &'static str,
+    entry: EntryPoint,
     params: &GcnBackwardParams,
     ops: Operands,
     t: &Tensor,
@@ -157,14 +133,12 @@ fn launch(
         ops.x.unwrap_or(t),
         out,
     ];
-    let mut bindings = [Access::Read; 8];
-    bindings[7] = Access::ReadWrite;
     let spec = KernelSpec {
         family: KERNEL,
         source: SOURCE,
-        entry,
+        entry: entry.name,
         defines: Defines::Given(&[]),
-        bindings: &bindings,
+        bindings: entry.bindings,
     };
     let groups = grid_1d(rec.gpu(), u32_of(workgroups, KERNEL, "workgroups")?);
     rec.dispatch(&spec, params, &tensors, groups)
@@ -197,7 +171,7 @@ fn act_backward(
     };
     launch(
         rec,
-        "gcn_act_backward",
+        GCN_ACT_BACKWARD,
         &params,
         ops,
         d_output,
@@ -240,13 +214,13 @@ fn aggregate_t(
     let entry = match (*adj, in_edges) {
         (Adjacency::Dense(a), _) => {
             ops.adj = Some(a);
-            "gcn_aggregate_t_dense"
+            GCN_AGGREGATE_T_DENSE
         }
         (Adjacency::Csr { values, .. }, Some(inv)) => {
             params.has_values = values.is_some() as u32;
             (ops.adj, ops.in_src, ops.in_edge, ops.values) =
                 (Some(&inv.row_ptr), Some(&inv.src), Some(&inv.edge), values);
-            "gcn_aggregate_t_csr"
+            GCN_AGGREGATE_T_CSR
         }
         (Adjacency::Csr { .. }, None) => unreachable!("checked by check_in_edges"),
     };
@@ -285,7 +259,7 @@ fn weight_grad(
         x,
         ..Default::default()
     };
-    launch(rec, "gcn_weight_grad", &params, ops, t, &out, f_in * f_out)?;
+    launch(rec, GCN_WEIGHT_GRAD, &params, ops, t, &out, f_in * f_out)?;
     Ok(out)
 }
 
