@@ -4,6 +4,8 @@
 //! One JSON object per line. Wall time and process CPU time are both given: on a shared
 //! machine the CPU time is the steadier figure. With NAVAGENT_PROFILE=1 each decode case also
 //! prints device time per kernel to stderr (timed dispatches are slower: read the split).
+//! Each decode case gives the device buffers and textures created per decode step (the
+//! 16-token prompts' prefill and the caches included, spread over the steps).
 use std::time::Instant;
 
 use navagent_gpu::bench::{load_bench_smollm2, process_cpu_secs};
@@ -71,8 +73,10 @@ fn main() {
             .unwrap();
         gpu.kernel_times(true);
         let c0 = process_cpu_secs();
+        let made_before = gpu.allocation_stats();
         let outs = model.generate_batch(&prompts, &opts).unwrap();
         let cpu = process_cpu_secs() - c0 - 0.0;
+        let made = gpu.allocation_stats().since(&made_before);
         if gpu.is_profiling() {
             eprintln!("decode batch {batch}, device time per kernel (NAVAGENT_PROFILE=1):");
             eprint!("{}", format_kernel_times(&gpu.kernel_times(true)));
@@ -90,8 +94,11 @@ fn main() {
             g.decode_secs,
             cpu * g.decode_secs / (g.decode_secs + g.prefill_secs),
             format!(
-                ",\"bytes_per_step\":{step_bytes},\"weight_bytes\":{weights},\"gb_per_s\":{:.2}",
-                step_bytes as f64 / step_secs / 1e9
+                ",\"bytes_per_step\":{step_bytes},\"weight_bytes\":{weights},\"gb_per_s\":{:.2},\
+                 \"buffers_per_step\":{:.1},\"textures_per_step\":{:.1}",
+                step_bytes as f64 / step_secs / 1e9,
+                made.buffers_created as f64 / g.decode_steps as f64,
+                made.textures_created as f64 / g.decode_steps as f64
             ),
         );
     }

@@ -54,11 +54,20 @@ fn main() {
     };
     for batch in [1usize, 8] {
         run(batch);
+        let made_before = gpu.allocation_stats();
         let (agent, summary, secs) = run(batch);
+        let made = gpu.allocation_stats().since(&made_before);
         let rate = summary.steps as f64 / secs;
         println!(
             "batch {batch}: {} steps in {secs:.1} s = {rate:.2} steps/s; TC {:.1}",
             summary.steps, summary.aggregate.tc
+        );
+        println!(
+            "  device allocations: {} buffers and {} textures created, {:.1} and {:.1} per step",
+            made.buffers_created,
+            made.textures_created,
+            made.buffers_created as f64 / summary.steps.max(1) as f64,
+            made.textures_created as f64 / summary.steps.max(1) as f64
         );
         println!("{}", agent.report().unwrap_or_default());
         let t = &agent.times;

@@ -78,6 +78,9 @@ pub struct TrainThroughput {
     pub train_cpu_seconds: f64,
     pub prefill_cpu_seconds: f64,
     pub final_loss: f64,
+    /// Device buffers and textures created per timed optimizer step (see gpu::buffer_pool).
+    pub buffers_per_step: f64,
+    pub textures_per_step: f64,
 }
 
 impl TrainThroughput {
@@ -90,6 +93,8 @@ impl TrainThroughput {
             "train_cpu_seconds": self.train_cpu_seconds,
             "prefill_cpu_seconds": self.prefill_cpu_seconds,
             "loss": self.final_loss,
+            "buffers_per_step": self.buffers_per_step,
+            "textures_per_step": self.textures_per_step,
         });
         if let (Some(o), serde_json::Value::Object(e)) = (v.as_object_mut(), extra) {
             o.extend(e);
@@ -99,11 +104,14 @@ impl TrainThroughput {
 
     pub fn line(&self) -> String {
         format!(
-            "{} | train {:.1} tok/s, prefill {:.1} tok/s (median of {})",
+            "{} | train {:.1} tok/s, prefill {:.1} tok/s (median of {}); {:.1} buffers and {:.1} \
+             textures created per step",
             self.row.line(),
             self.train_tokens_per_s,
             self.prefill_tokens_per_s,
-            self.repeats
+            self.repeats,
+            self.buffers_per_step,
+            self.textures_per_step
         )
     }
 }
@@ -217,10 +225,13 @@ pub fn train_throughput(llm: &Llama, opts: &TrainBenchOptions) -> anyhow::Result
         trainer.train_step(&examples)?;
     }
     let mut loss = f64::NAN;
+    let before = llm.gpu.allocation_stats();
     let (train_s, train_cpu) = time_steps(opts.step_repeats, || {
         loss = trainer.train_step(&examples)?.loss;
         Ok(())
     })?;
+    let made = llm.gpu.allocation_stats().since(&before);
+    let per_step = |n: u64| n as f64 / opts.step_repeats.max(1) as f64;
     drop(trainer);
     let prefill = || -> anyhow::Result<()> {
         let mut cache = llm.new_cache(1, t)?;
@@ -253,6 +264,8 @@ pub fn train_throughput(llm: &Llama, opts: &TrainBenchOptions) -> anyhow::Result
         train_cpu_seconds: train_cpu,
         prefill_cpu_seconds: prefill_cpu,
         final_loss: loss,
+        buffers_per_step: per_step(made.buffers_created),
+        textures_per_step: per_step(made.textures_created),
     })
 }
 

@@ -2,6 +2,7 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
+use super::buffer_pool::{AllocationStats, BufferPool};
 use super::config::{AdapterChoice, DeviceConfig};
 use super::core_keeper::{self, CoreKeeper};
 use super::error::{GpuError, GpuResult};
@@ -116,6 +117,8 @@ pub struct Gpu {
     /// Per-kernel device time while profiling (see gpu::profiler).
     pub(crate) kernel_profile: KernelProfile,
     poison_new_tensors: AtomicBool,
+    /// Allocation counts (see gpu::buffer_pool).
+    pub(crate) pool: Arc<BufferPool>,
     /// CPU adapters: keeps the cores from halting while work is in flight (see core_keeper).
     keeper: Option<&'static CoreKeeper>,
 }
@@ -123,6 +126,18 @@ pub struct Gpu {
 impl std::fmt::Debug for Gpu {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(f, "Gpu({} on {:?})", self.info.name, self.info.backend)
+    }
+}
+
+/// Set to 1 to print the device's allocation counts to stderr when it closes (a whole
+/// `run`, `generate` or `train`: compare runs of different lengths for per-step figures).
+pub const ALLOCATION_STATS_ENV: &str = "NAVAGENT_ALLOCATION_STATS";
+
+impl Drop for Gpu {
+    fn drop(&mut self) {
+        if std::env::var(ALLOCATION_STATS_ENV).is_ok_and(|v| v == "1") {
+            eprintln!("device allocations: {:?}", self.allocation_stats());
+        }
     }
 }
 
@@ -200,6 +215,7 @@ impl Gpu {
             pipelines: PipelineCache::default(),
             kernel_profile: KernelProfile::default(),
             poison_new_tensors: AtomicBool::new(false),
+            pool: BufferPool::new(),
             keeper: (profile == AdapterProfile::Cpu
                 && config
                     .keep_cores_awake
@@ -239,6 +255,11 @@ impl Gpu {
 
     pub(crate) fn poison_new_tensors(&self) -> bool {
         self.poison_new_tensors.load(Ordering::Relaxed)
+    }
+
+    /// Buffers and textures created on this device so far.
+    pub fn allocation_stats(&self) -> AllocationStats {
+        self.pool.stats()
     }
 
     /// Largest buffer one storage binding may cover on this adapter.
@@ -323,6 +344,7 @@ pub(crate) fn read_buffer_words(
 ) -> GpuResult<Vec<u32>> {
     let bytes = buffer.size();
     let staging = gpu.allocate(&format!("reading back {what}"), bytes, || {
+        gpu.pool.note_buffer_created(bytes);
         gpu.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),
             size: bytes,

@@ -1,5 +1,6 @@
 //! The only layer that talks to wgpu: device, tensors, pipelines, kernel launchers (the
 //! order inside it is in the crate's documentation).
+pub mod buffer_pool;
 pub mod config;
 pub mod core_keeper;
 pub mod device;
@@ -15,6 +16,7 @@ pub mod tensor;
 pub mod texel_tensor;
 pub mod weight_texture;
 
+pub use buffer_pool::AllocationStats;
 pub use config::{AdapterChoice, DeviceConfig, Switch};
 pub use device::{list_adapters, quiet_headless_vulkan_layers, AdapterSummary, Gpu};
 pub use dtype::DType;

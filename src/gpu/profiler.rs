@@ -65,6 +65,7 @@ impl DispatchTimer {
             return None;
         }
         let total = 2 * self.kernels.len() as u64;
+        gpu.pool.note_buffer_created(total * 8);
         let buffer = gpu.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("dispatch timestamps"),
             size: total * 8,

@@ -56,6 +56,7 @@ impl ParamArena {
             (data.len() as u64).next_multiple_of(align) + len <= buffer.size()
         };
         if !self.buffers.last().is_some_and(fits) {
+            gpu.pool.note_buffer_created(PARAM_ARENA_BYTES.max(len));
             let buffer = gpu.device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some("params"),
                 size: PARAM_ARENA_BYTES.max(len),

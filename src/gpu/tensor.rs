@@ -125,6 +125,7 @@ impl Tensor {
     pub fn empty(gpu: &Gpu, shape: &[usize], dtype: DType) -> GpuResult<Tensor> {
         let bytes = Self::check_size(gpu, "output", shape, dtype)?;
         let what = format!("tensor {}", describe(shape, dtype));
+        gpu.pool.note_buffer_created(bytes);
         let buffer = if gpu.poison_new_tensors() {
             let words = vec![dtype.nan_word(); (bytes / 4) as usize];
             gpu.allocate(&what, bytes, || {
@@ -167,6 +168,7 @@ impl Tensor {
             contents.push(0);
         }
         let label = format!("{what} {}", describe(shape, dtype));
+        gpu.pool.note_buffer_created(bytes);
         let buffer = gpu.allocate(&label, bytes, || {
             gpu.device
                 .create_buffer_init(&wgpu::util::BufferInitDescriptor {

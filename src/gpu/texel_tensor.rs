@@ -156,6 +156,7 @@ impl TexelTensor {
     pub fn read_f32(&self, gpu: &Gpu) -> GpuResult<Vec<f32>> {
         let rows = self.texture.height();
         let bytes = rows as u64 * self.width as u64 * 16;
+        gpu.pool.note_buffer_created(bytes);
         let staging = gpu.allocate("texel tensor readback", bytes, || {
             gpu.device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some("texel readback"),

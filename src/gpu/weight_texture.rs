@@ -168,6 +168,7 @@ pub(crate) fn texture_2d(
 ) -> GpuResult<wgpu::Texture> {
     let bytes = size[0] as u64 * size[1] as u64 * format.block_copy_size(None).unwrap_or(16) as u64;
     let what = format!("texture {label} {}x{} {format:?}", size[0], size[1]);
+    gpu.pool.note_texture_created(bytes);
     gpu.allocate(&what, bytes, || {
         gpu.device.create_texture(&wgpu::TextureDescriptor {
             label: Some(label),
