@@ -2,7 +2,7 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
-use super::buffer_pool::{AllocationStats, BufferPool};
+use super::buffer_pool::{AllocationStats, BufferPool, PooledBuffer};
 use super::config::{AdapterChoice, DeviceConfig};
 use super::core_keeper::{self, CoreKeeper};
 use super::error::{GpuError, GpuResult};
@@ -117,7 +117,7 @@ pub struct Gpu {
     /// Per-kernel device time while profiling (see gpu::profiler).
     pub(crate) kernel_profile: KernelProfile,
     poison_new_tensors: AtomicBool,
-    /// Allocation counts (see gpu::buffer_pool).
+    /// Allocation counts and the free buffers of dropped tensors (see gpu::buffer_pool).
     pub(crate) pool: Arc<BufferPool>,
     /// CPU adapters: keeps the cores from halting while work is in flight (see core_keeper).
     keeper: Option<&'static CoreKeeper>,
@@ -203,6 +203,8 @@ impl Gpu {
                     source,
                 }
             })?;
+        let pool_bytes =
+            BufferPool::cap_from_env().map_err(|message| GpuError::Config { message })?;
         let profile = AdapterProfile::of(&info);
         let paths = kernel_paths(config, profile, &limits, subgroup_min(&features, &info));
         let gpu = Arc::new(Gpu {
@@ -215,7 +217,7 @@ impl Gpu {
             pipelines: PipelineCache::default(),
             kernel_profile: KernelProfile::default(),
             poison_new_tensors: AtomicBool::new(false),
-            pool: BufferPool::new(),
+            pool: BufferPool::new(pool_bytes),
             keeper: (profile == AdapterProfile::Cpu
                 && config
                     .keep_cores_awake
@@ -257,9 +259,76 @@ impl Gpu {
         self.poison_new_tensors.load(Ordering::Relaxed)
     }
 
-    /// Buffers and textures created on this device so far.
+    /// Buffers and textures created on this device so far, buffers reused, and what the
+    /// pool holds now.
     pub fn allocation_stats(&self) -> AllocationStats {
         self.pool.stats()
+    }
+
+    /// Device memory the buffer pool may keep in free buffers (free ones past it are dropped
+    /// now; 0 turns pooling off). The default is `NAVAGENT_POOL_BYTES`, else 512 MiB.
+    pub fn set_buffer_pool_bytes(&self, bytes: u64) {
+        self.pool.set_cap_bytes(bytes);
+    }
+
+    pub fn buffer_pool_bytes(&self) -> u64 {
+        self.pool.cap_bytes()
+    }
+
+    /// A free pooled buffer of exactly `bytes` and `usage`, if one may be handed out now.
+    pub(crate) fn reuse_buffer(
+        &self,
+        bytes: u64,
+        usage: wgpu::BufferUsages,
+    ) -> Option<PooledBuffer> {
+        let buffer = self.pool.take(bytes, usage)?;
+        Some(PooledBuffer::new(buffer, usage, Some(&self.pool)))
+    }
+
+    /// A new buffer from `create` (`bytes` of `usage` for `what`), counted and returned to the
+    /// pool when dropped. When the device is out of memory the pool's free buffers are freed
+    /// and `create` runs once more, so pooling never turns a fitting allocation into an error.
+    pub(crate) fn new_buffer(
+        &self,
+        what: &str,
+        bytes: u64,
+        usage: wgpu::BufferUsages,
+        create: impl Fn() -> wgpu::Buffer,
+    ) -> GpuResult<PooledBuffer> {
+        let buffer = match self.allocate(what, bytes, &create) {
+            Err(GpuError::OutOfMemory { .. }) if self.pool.release_all() > 0 => {
+                // Let wgpu destroy the freed buffers before the second try.
+                let _ = self.device.poll(wgpu::PollType::Poll);
+                self.allocate(what, bytes, create)
+            }
+            other => other,
+        }?;
+        self.pool.note_buffer_created(bytes);
+        Ok(PooledBuffer::new(buffer, usage, Some(&self.pool)))
+    }
+
+    /// Submit `commands`, after the clears of reused output buffers (see gpu::buffer_pool):
+    /// every submission goes through here.
+    pub(crate) fn submit(
+        &self,
+        commands: impl IntoIterator<Item = wgpu::CommandBuffer>,
+    ) -> wgpu::SubmissionIndex {
+        let _turn = self.pool.submit_turn();
+        let mut clears = None;
+        if self.pool.has_clears() {
+            let mut encoder = self.device.create_command_encoder(&Default::default());
+            if self.pool.record_clears(&mut encoder) {
+                clears = Some(encoder.finish());
+            }
+        }
+        let index = self.queue.submit(clears.into_iter().chain(commands));
+        self.submitted();
+        index
+    }
+
+    /// Submit the pending clears now (a host write of a reused buffer must land after them).
+    pub(crate) fn submit_clears(&self) {
+        self.submit(None);
     }
 
     /// Largest buffer one storage binding may cover on this adapter.
@@ -343,18 +412,24 @@ pub(crate) fn read_buffer_words(
     what: &str,
 ) -> GpuResult<Vec<u32>> {
     let bytes = buffer.size();
-    let staging = gpu.allocate(&format!("reading back {what}"), bytes, || {
-        gpu.pool.note_buffer_created(bytes);
-        gpu.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("readback"),
-            size: bytes,
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        })
-    })?;
+    const USAGE: wgpu::BufferUsages =
+        wgpu::BufferUsages::MAP_READ.union(wgpu::BufferUsages::COPY_DST);
+    let staging = match gpu.reuse_buffer(bytes, USAGE) {
+        Some(b) => b,
+        None => gpu.new_buffer(&format!("reading back {what}"), bytes, USAGE, || {
+            gpu.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("readback"),
+                size: bytes,
+                usage: USAGE,
+                mapped_at_creation: false,
+            })
+        })?,
+    };
+    // Back to the pool only once unmapped: a failed read drops it instead.
+    let staging = staging.detach();
     let mut encoder = gpu.device.create_command_encoder(&Default::default());
     encoder.copy_buffer_to_buffer(buffer, 0, &staging, 0, bytes);
-    gpu.queue.submit([encoder.finish()]);
+    gpu.submit([encoder.finish()]);
     let (tx, rx) = std::sync::mpsc::channel();
     staging.map_async(wgpu::MapMode::Read, .., move |r| {
         let _ = tx.send(r);
@@ -373,5 +448,6 @@ pub(crate) fn read_buffer_words(
     let words: Vec<u32> = bytemuck::cast_slice(&view).to_vec();
     drop(view);
     staging.unmap();
+    gpu.pool.give_back(staging, USAGE, None);
     Ok(words)
 }

@@ -5,6 +5,7 @@
 //! buffer the device holds, an allocation per buffer).
 use std::num::NonZeroU64;
 
+use super::buffer_pool::{OpenRecording, PooledBuffer};
 use super::device::Gpu;
 use super::error::{shape_error, GpuResult};
 use super::pipelines::{Access, KernelSpec};
@@ -27,6 +28,8 @@ pub struct Recorder<'g> {
     dispatches: usize,
     /// While the device is profiling: the timestamps around each dispatch.
     timer: Option<DispatchTimer>,
+    /// Buffers dropped while this is open are not handed out again before it submits.
+    _open: OpenRecording,
 }
 
 /// Bytes of each uniform buffer the parameters of a recorder's dispatches are packed into.
@@ -36,8 +39,9 @@ const PARAM_ARENA_BYTES: u64 = 64 << 10;
 /// just before the recorder's commands are submitted (each buffer serves one submission).
 struct ParamArena {
     align: u64,
-    /// Each buffer with the bytes it will hold; the last one is being filled.
-    buffers: Vec<(wgpu::Buffer, Vec<u8>)>,
+    /// Each buffer with the bytes it will hold; the last one is being filled. Pooled: the
+    /// recorder is open until its submission, so none is handed out before the write lands.
+    buffers: Vec<(PooledBuffer, Vec<u8>)>,
 }
 
 impl ParamArena {
@@ -52,16 +56,22 @@ impl ParamArena {
     fn push(&mut self, gpu: &Gpu, bytes: &[u8]) -> (wgpu::Buffer, u64) {
         let len = bytes.len() as u64;
         let align = self.align;
-        let fits = |(buffer, data): &(wgpu::Buffer, Vec<u8>)| {
+        let fits = |(buffer, data): &(PooledBuffer, Vec<u8>)| {
             (data.len() as u64).next_multiple_of(align) + len <= buffer.size()
         };
         if !self.buffers.last().is_some_and(fits) {
-            gpu.pool.note_buffer_created(PARAM_ARENA_BYTES.max(len));
-            let buffer = gpu.device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("params"),
-                size: PARAM_ARENA_BYTES.max(len),
-                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-                mapped_at_creation: false,
+            const USAGE: wgpu::BufferUsages =
+                wgpu::BufferUsages::UNIFORM.union(wgpu::BufferUsages::COPY_DST);
+            let size = PARAM_ARENA_BYTES.max(len);
+            let buffer = gpu.reuse_buffer(size, USAGE).unwrap_or_else(|| {
+                gpu.pool.note_buffer_created(size);
+                let buffer = gpu.device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("params"),
+                    size,
+                    usage: USAGE,
+                    mapped_at_creation: false,
+                });
+                PooledBuffer::new(buffer, USAGE, Some(&gpu.pool))
             });
             self.buffers.push((buffer, Vec::new()));
         }
@@ -69,7 +79,7 @@ impl ParamArena {
         let offset = (data.len() as u64).next_multiple_of(align);
         data.resize(offset as usize, 0);
         data.extend_from_slice(bytes);
-        (buffer.clone(), offset)
+        (wgpu::Buffer::clone(buffer), offset)
     }
 
     /// Queue the writes of every buffer's bytes (they land before the next submission).
@@ -94,6 +104,7 @@ impl<'g> Recorder<'g> {
             params: ParamArena::new(gpu),
             dispatches: 0,
             timer: gpu.is_profiling().then(DispatchTimer::new),
+            _open: OpenRecording::new(&gpu.pool),
         }
     }
 
@@ -327,8 +338,9 @@ impl<'g> Recorder<'g> {
         let resolved = timer
             .as_ref()
             .and_then(|t| t.resolve(self.gpu, &mut self.encoder));
-        let index = self.gpu.queue.submit([self.encoder.finish()]);
-        self.gpu.submitted();
+        let index = self.gpu.submit([self.encoder.finish()]);
+        // Only now may buffers dropped during the recording go to a new owner.
+        drop(self._open);
         if let (Some(timer), Some(resolved)) = (timer, resolved) {
             if let Err(e) = timer.collect(self.gpu, &resolved) {
                 eprintln!("warning: dispatch timings lost: {e}");

@@ -4,6 +4,7 @@ use std::sync::Arc;
 
 use wgpu::util::DeviceExt;
 
+use super::buffer_pool::PooledBuffer;
 use super::device::{read_buffer_words, Gpu};
 use super::dtype::{
     dequantize_words, pack_f16, repack_ggml_blocks, unpack_f16, DType, QUANT_BLOCK,
@@ -14,7 +15,8 @@ use super::weight_texture::WeightTexture;
 
 #[derive(Clone)]
 pub struct Tensor {
-    pub(crate) buffer: Arc<wgpu::Buffer>,
+    /// Back to the device's pool when the last tensor holding it drops (gpu::buffer_pool).
+    pub(crate) buffer: Arc<PooledBuffer>,
     shape: Vec<usize>,
     dtype: DType,
     /// A read-only copy for kernels that read weights as a texture (see [`Tensor::into_weight`]).
@@ -122,37 +124,53 @@ impl Tensor {
         .union(wgpu::BufferUsages::COPY_DST);
 
     /// An output tensor. Contents are zero, or NaN when the device poisons new tensors.
+    /// A pooled buffer is cleared (or poisoned) before any later use, like a new one.
     pub fn empty(gpu: &Gpu, shape: &[usize], dtype: DType) -> GpuResult<Tensor> {
         let bytes = Self::check_size(gpu, "output", shape, dtype)?;
-        let what = format!("tensor {}", describe(shape, dtype));
-        gpu.pool.note_buffer_created(bytes);
-        let buffer = if gpu.poison_new_tensors() {
-            let words = vec![dtype.nan_word(); (bytes / 4) as usize];
-            gpu.allocate(&what, bytes, || {
-                gpu.device
-                    .create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                        label: Some("tensor(poisoned)"),
-                        contents: bytemuck::cast_slice(&words),
-                        usage: Self::USAGE,
-                    })
-            })?
-        } else {
-            gpu.allocate(&what, bytes, || {
-                gpu.device.create_buffer(&wgpu::BufferDescriptor {
-                    label: Some("tensor"),
-                    size: bytes,
-                    usage: Self::USAGE,
-                    mapped_at_creation: false,
-                })
-            })?
+        let poison = gpu.poison_new_tensors();
+        let nan_words = || vec![dtype.nan_word(); (bytes / 4) as usize];
+        let buffer = match gpu.reuse_buffer(bytes, Self::USAGE) {
+            Some(buffer) if poison => {
+                gpu.queue
+                    .write_buffer(&buffer, 0, bytemuck::cast_slice(&nan_words()));
+                buffer
+            }
+            Some(buffer) => {
+                let pending = gpu.pool.clear_before_next_submit(&buffer);
+                buffer.with_clear_pending(pending)
+            }
+            None => {
+                let what = format!("tensor {}", describe(shape, dtype));
+                gpu.new_buffer(&what, bytes, Self::USAGE, || {
+                    if poison {
+                        gpu.device
+                            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                                label: Some("tensor(poisoned)"),
+                                contents: bytemuck::cast_slice(&nan_words()),
+                                usage: Self::USAGE,
+                            })
+                    } else {
+                        gpu.device.create_buffer(&wgpu::BufferDescriptor {
+                            label: Some("tensor"),
+                            size: bytes,
+                            usage: Self::USAGE,
+                            mapped_at_creation: false,
+                        })
+                    }
+                })?
+            }
         };
-        Ok(Tensor {
+        Ok(Self::wrap(buffer, shape, dtype))
+    }
+
+    fn wrap(buffer: PooledBuffer, shape: &[usize], dtype: DType) -> Tensor {
+        Tensor {
             buffer: Arc::new(buffer),
             shape: shape.to_vec(),
             dtype,
             texture: None,
             texels: None,
-        })
+        }
     }
 
     fn from_words(
@@ -162,14 +180,21 @@ impl Tensor {
         dtype: DType,
         words: &[u32],
     ) -> GpuResult<Tensor> {
-        let bytes = Self::check_size(gpu, what, shape, dtype)?;
+        Self::check_size(gpu, what, shape, dtype)?;
         let mut contents = words.to_vec();
         if contents.is_empty() {
             contents.push(0);
         }
+        // The buffer is as long as the words (create_buffer_init's size), so a pooled one of
+        // that size is overwritten whole.
+        let bytes = contents.len() as u64 * 4;
+        if let Some(buffer) = gpu.reuse_buffer(bytes, Self::USAGE) {
+            gpu.queue
+                .write_buffer(&buffer, 0, bytemuck::cast_slice(&contents));
+            return Ok(Self::wrap(buffer, shape, dtype));
+        }
         let label = format!("{what} {}", describe(shape, dtype));
-        gpu.pool.note_buffer_created(bytes);
-        let buffer = gpu.allocate(&label, bytes, || {
+        let buffer = gpu.new_buffer(&label, bytes, Self::USAGE, || {
             gpu.device
                 .create_buffer_init(&wgpu::util::BufferInitDescriptor {
                     label: Some(what),
@@ -177,13 +202,7 @@ impl Tensor {
                     usage: Self::USAGE,
                 })
         })?;
-        Ok(Tensor {
-            buffer: Arc::new(buffer),
-            shape: shape.to_vec(),
-            dtype,
-            texture: None,
-            texels: None,
-        })
+        Ok(Self::wrap(buffer, shape, dtype))
     }
 
     fn check_len(what: &str, shape: &[usize], len: usize) -> GpuResult<()> {
@@ -331,6 +350,10 @@ impl Tensor {
                 ),
             ));
         }
+        if self.buffer.clear_pending() {
+            // The queued write runs before the next submission's commands, clear included.
+            gpu.submit_clears();
+        }
         gpu.queue.write_buffer(
             &self.buffer,
             (offset_elems * 4) as u64,
@@ -340,7 +363,7 @@ impl Tensor {
         if let Some(texture) = &self.texture {
             let mut encoder = gpu.device.create_command_encoder(&Default::default());
             texture.record_refresh(&mut encoder, &self.buffer);
-            gpu.queue.submit([encoder.finish()]);
+            gpu.submit([encoder.finish()]);
         }
         Ok(())
     }

@@ -156,15 +156,19 @@ impl TexelTensor {
     pub fn read_f32(&self, gpu: &Gpu) -> GpuResult<Vec<f32>> {
         let rows = self.texture.height();
         let bytes = rows as u64 * self.width as u64 * 16;
-        gpu.pool.note_buffer_created(bytes);
-        let staging = gpu.allocate("texel tensor readback", bytes, || {
-            gpu.device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("texel readback"),
-                size: bytes,
-                usage: wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC,
-                mapped_at_creation: false,
-            })
-        })?;
+        const USAGE: wgpu::BufferUsages =
+            wgpu::BufferUsages::COPY_DST.union(wgpu::BufferUsages::COPY_SRC);
+        let staging = match gpu.reuse_buffer(bytes, USAGE) {
+            Some(b) => b,
+            None => gpu.new_buffer("texel tensor readback", bytes, USAGE, || {
+                gpu.device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("texel readback"),
+                    size: bytes,
+                    usage: USAGE,
+                    mapped_at_creation: false,
+                })
+            })?,
+        };
         let mut encoder = gpu.device.create_command_encoder(&Default::default());
         encoder.copy_texture_to_buffer(
             texel_origin(&self.texture, 0, self.width as usize),
@@ -182,7 +186,7 @@ impl TexelTensor {
                 depth_or_array_layers: 1,
             },
         );
-        gpu.queue.submit([encoder.finish()]);
+        gpu.submit([encoder.finish()]);
         let words = read_buffer_words(gpu, &staging, &format!("{self:?}"))?;
         let mut all: Vec<f32> = bytemuck::cast_slice(&words).to_vec();
         all.truncate(self.numel());

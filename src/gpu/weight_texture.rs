@@ -62,7 +62,7 @@ impl WeightTexture {
         let mut encoder = gpu.device.create_command_encoder(&Default::default());
         let (texture, view) =
             record_texture_copy(gpu, &mut encoder, buffer, bytes, "weight texture")?;
-        gpu.queue.submit([encoder.finish()]);
+        gpu.submit([encoder.finish()]);
         Some(Arc::new(Self {
             texture,
             view,
