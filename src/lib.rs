@@ -3,7 +3,8 @@
 //! Layers, from the bottom (arrows only point down; no circles inside a layer):
 //! - [`gpu`]: the only code that talks to wgpu. Inside it, from the bottom: `config` (how a
 //!   device is opened, read once), `registry`, `pipelines`, `kernel_times`, `error`,
-//!   `core_keeper`; `device` (the device, its limits, allocation and readback);
+//!   `core_keeper`, `buffer_pool` (allocation counts, dropped buffers kept for reuse);
+//!   `device` (the device, its limits, allocation and readback);
 //!   `weight_texture` and `texel_tensor` (device-specific layouts); `tensor`, whose storage
 //!   owns those layouts; `recorder` (which keeps them equal to the buffers on every write) and
 //!   `profiler`; then `kernels`, one launcher file per WGSL kernel family.
