@@ -209,3 +209,38 @@ fn a_trained_adapter_extracts_on_its_own_cache_key() {
         "{e}"
     );
 }
+
+/// The shipped adapter (weights/landmark-lora, weights/README.md) is what `landmarks` uses
+/// with no flag, and on the embedded sample's first 8 instructions its phrases score against
+/// GPT-3's lists as measured when it was shipped (F1 0.698; the few-shot prompts 0.650).
+#[test]
+fn the_shipped_landmark_adapter_is_the_default() {
+    let dir = scratch("shipped-landmarks");
+    let model = model();
+    let out = dir.join("out.json");
+    let printed = ok(&navagent(&[
+        "landmarks",
+        "--limit",
+        "8",
+        "--quiet",
+        "--model",
+        model.to_str().unwrap(),
+        "--no-cache",
+        "--reference",
+        landmark_file().to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]));
+    let file = LandmarkFile::read(&out).unwrap();
+    assert!(file.prompt_template.starts_with(TRAINED_PROMPT_HEADER));
+    let f1: f64 = printed
+        .split(" F1 ")
+        .nth(1)
+        .and_then(|rest| rest.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no F1 in {printed}"));
+    assert!(
+        f1 >= 0.65,
+        "the shipped adapter's F1 on the sample fell to {f1}: {printed}"
+    );
+}

@@ -193,7 +193,8 @@ pub fn save_peft(
         "base_model_name_or_path": base_model,
         "r": set.rank,
         "lora_alpha": set.alpha,
-        "lora_dropout": set.dropout,
+        // Through its shortest decimal, so 0.05 is written as 0.05, not as the f32's f64.
+        "lora_dropout": set.dropout.to_string().parse::<f64>().unwrap_or(0.0),
         "bias": "none",
         "fan_in_fan_out": false,
         "target_modules": targets,
