@@ -27,7 +27,9 @@
 //! - `gpu` returns [`gpu::GpuError`] (`GpuResult`).
 //! - `model` returns [`model::error::ModelError`] (`ModelResult`) from every loader (one
 //!   safetensors reader, `model::loaders::safetensors`, for all the networks), config,
-//!   tokenizer and network; `From<GpuError>` wraps the gpu layer's errors (`ModelError::Gpu`).
+//!   tokenizer and network; `From<GpuError>` wraps the gpu layer's errors (`ModelError::Gpu`). Only
+//!   functions that record kernels into a caller's `Recorder` (a model's `forward(rec, …)`,
+//!   used inside `Gpu::record`) return `GpuResult`, as the recording closure does.
 //! - `nav` returns [`nav::NavError`] (`NavResult`), also for merging sharded runs; it holds
 //!   no GPU or model errors: an agent's failure reaches it through the agent trait, boxed in
 //!   `NavError::Agent`.

@@ -286,16 +286,4 @@ impl KvCache {
         }
         seq_info(rec.gpu(), &self.lens, &old)
     }
-
-    /// The `seq` tensor for queries at the current lengths minus `q_rows` (e.g. 1 after a
-    /// decode append), for layers after the first that share this cache's lengths.
-    pub fn seq_for_last(&self, gpu: &Gpu, q_rows: &[usize]) -> GpuResult<Tensor> {
-        let offsets: Vec<usize> = self
-            .lens
-            .iter()
-            .zip(q_rows)
-            .map(|(&l, &q)| l.saturating_sub(q))
-            .collect();
-        seq_info(gpu, &self.lens, &offsets)
-    }
 }

@@ -100,7 +100,7 @@ impl EfficientNetLite0 {
     }
 
     /// Upload host-side folded weights.
-    pub fn from_folded(gpu: &Arc<Gpu>, w: &FoldedWeights) -> Result<Self, GpuError> {
+    pub fn from_folded(gpu: &Arc<Gpu>, w: &FoldedWeights) -> ModelResult<Self> {
         let up = |c: &HostConv| -> Result<FoldedConv, GpuError> {
             Ok(FoldedConv {
                 weight: Tensor::from_f32(gpu, &c.shape, &c.weight)?,
@@ -188,14 +188,18 @@ impl EfficientNetLite0 {
     }
 
     /// Upload preprocessed images ([224, 224, 3] each, from [`preprocess`]) as one batch.
-    pub fn upload(&self, images: &[Vec<f32>]) -> Result<Tensor, GpuError> {
+    pub fn upload(&self, images: &[Vec<f32>]) -> ModelResult<Tensor> {
         let s = INPUT_SIZE;
         let flat: Vec<f32> = images.iter().flatten().copied().collect();
-        Tensor::from_f32(&self.gpu, &[images.len(), s, s, 3], &flat)
+        Ok(Tensor::from_f32(
+            &self.gpu,
+            &[images.len(), s, s, 3],
+            &flat,
+        )?)
     }
 
     /// Class probabilities [n][1000] for preprocessed images, in one submission.
-    pub fn classify(&self, images: &[Vec<f32>]) -> Result<Vec<Vec<f32>>, GpuError> {
+    pub fn classify(&self, images: &[Vec<f32>]) -> ModelResult<Vec<Vec<f32>>> {
         if images.is_empty() {
             return Ok(Vec::new());
         }
