@@ -4,6 +4,7 @@
 //! `cargo bench --bench kernels`.
 mod cases;
 pub mod train;
+pub mod train_pairs;
 
 use std::process::Command;
 use std::time::Instant;
