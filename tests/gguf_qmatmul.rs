@@ -1,62 +1,13 @@
 //! qmatmul (weights dequantized in-kernel, f32 accumulation) against an f64 product with the
-//! weights dequantized on the host by this file's own code (ggml's block formats written out
-//! independently of src/), for every dtype, row count, and the fused epilogues.
+//! weights dequantized on the host by the tests' own code (tests/common/quant.rs: ggml's block
+//! formats written out independently of src/), for every dtype, row count, and the fused
+//! epilogues (the fused QKV + RoPE + cache scatter: tests/qkv_rope_scatter.rs).
 mod common;
 
+use common::quant::{assert_texels_match, random_blocks, reference};
 use common::{assert_close, gpu_with, random, VARIANTS};
-use navagent_gpu::gpu::kernels::attention::{seq_info, KvRef};
-use navagent_gpu::gpu::kernels::qmatmul::{
-    fused_rope_fits, interleave_rows, qkv_rope_scatter, qmatmul, QMatmulOptions, QkvRope,
-};
-use navagent_gpu::gpu::{DType, Tensor, TexelTensor, Variant};
-use navagent_gpu::rng::SplitMix64;
-
-/// Random ggml blocks of `ty` for an [n, k] weight, and their values in f64.
-fn random_blocks(ty: DType, n: usize, k: usize, seed: u64) -> (Vec<u8>, Vec<f64>) {
-    let mut rng = SplitMix64::new(seed);
-    let mut bytes = Vec::new();
-    let mut vals = Vec::new();
-    for _ in 0..n * k / 32 {
-        let d = half::f16::from_f32(rng.uniform(0.001, 0.05) as f32);
-        bytes.extend(d.to_le_bytes());
-        let df = d.to_f64();
-        match ty {
-            DType::Q8_0 => {
-                let qs: Vec<i8> = (0..32)
-                    .map(|_| (rng.below(256) as i32 - 128) as i8)
-                    .collect();
-                bytes.extend(qs.iter().map(|&q| q as u8));
-                vals.extend(qs.iter().map(|&q| q as f64 * df));
-            }
-            DType::Q4_0 | DType::Q4_1 => {
-                let m = half::f16::from_f32(rng.uniform(-0.2, 0.2) as f32);
-                if ty == DType::Q4_1 {
-                    bytes.extend(m.to_le_bytes());
-                }
-                let nib: Vec<u8> = (0..32).map(|_| rng.below(16) as u8).collect();
-                for j in 0..16 {
-                    bytes.push(nib[j] | (nib[j + 16] << 4));
-                }
-                vals.extend(nib.iter().map(|&q| match ty {
-                    DType::Q4_0 => (q as f64 - 8.0) * df,
-                    _ => q as f64 * df + m.to_f64(),
-                }));
-            }
-            _ => unreachable!(),
-        }
-    }
-    (bytes, vals)
-}
-
-fn reference(x: &[f32], w: &[f64], m: usize, n: usize, k: usize) -> Vec<f64> {
-    let mut y = vec![0.0; m * n];
-    for r in 0..m {
-        for c in 0..n {
-            y[r * n + c] = (0..k).map(|i| x[r * k + i] as f64 * w[c * k + i]).sum();
-        }
-    }
-    y
-}
+use navagent_gpu::gpu::kernels::qmatmul::{interleave_rows, qmatmul, QMatmulOptions};
+use navagent_gpu::gpu::{DType, Tensor, Variant};
 
 #[test]
 fn quantized_products_match_host_dequantization() {
@@ -191,18 +142,6 @@ fn dense_rows_residual_and_fused_swiglu_on(gpu: &navagent_gpu::gpu::Gpu) {
         .unwrap();
     assert_eq!(got.shape(), [m, inter]);
     assert_close("swiglu q4_1", &got.read_f32(gpu).unwrap(), &want, 1e-5);
-}
-
-/// A tensor's texel copy (where the device keeps one) holds exactly its buffer's values.
-fn assert_texels_match(what: &str, t: &Tensor, gpu: &navagent_gpu::gpu::Gpu, want: bool) {
-    assert_eq!(t.texels().is_some(), want, "{what}: texel copy present");
-    if let Some(texels) = t.texels() {
-        assert_eq!(
-            texels.read_f32(gpu).unwrap(),
-            t.read_f32(gpu).unwrap(),
-            "{what}: texel copy differs from the buffer"
-        );
-    }
 }
 
 #[test]
@@ -366,168 +305,6 @@ fn texture_copy_of_a_weight_gives_the_buffer_result() {
 /// followed by qkv_rope_scatter, both against an f64 host reference (RMSNorm, product with the
 /// host-dequantized weights, interleaved-pair RoPE at each row's position, cache rows written
 /// at old_len + index), for packed rows of two sequences.
-#[test]
-fn fused_qkv_rope_and_scatter_match_f64_reference() {
-    let (heads, kv, d, k, max_len, theta, eps) = (4, 2, 8, 64, 12, 1e4f64, 1e-5f64);
-    let n = (heads + 2 * kv) * d;
-    let (bytes, wv) = random_blocks(DType::Q4_1, n, k, 31);
-    // Sequence 0 had 3 cached rows and gets 2 new ones; sequence 1 had 0 and gets 3.
-    let (old, new) = ([3usize, 0], [2usize, 3]);
-    let rows = new.iter().sum::<usize>();
-    let x = random(32, rows * k);
-    let g = random(33, k);
-    let cache_len = 2 * max_len * kv * d;
-    let (k0, v0) = (random(40, cache_len), random(41, cache_len));
-    let owners: Vec<(usize, usize)> = (0..2)
-        .flat_map(|b| (0..new[b]).map(move |i| (b, i)))
-        .collect();
-
-    // Host reference.
-    let mut xn = vec![0.0f64; rows * k];
-    for r in 0..rows {
-        let row = &x[r * k..(r + 1) * k];
-        let ms = row.iter().map(|&v| (v as f64).powi(2)).sum::<f64>() / k as f64;
-        let inv = 1.0 / (ms + eps).sqrt();
-        for i in 0..k {
-            xn[r * k + i] = row[i] as f64 * inv * g[i] as f64;
-        }
-    }
-    let mut want_q = vec![0.0f64; rows * heads * d];
-    let mut want_k: Vec<f64> = k0.iter().map(|&v| v as f64).collect();
-    let mut want_v: Vec<f64> = v0.iter().map(|&v| v as f64).collect();
-    for (r, &(b, i)) in owners.iter().enumerate() {
-        let qkv: Vec<f64> = (0..n)
-            .map(|c| (0..k).map(|t| xn[r * k + t] * wv[c * k + t]).sum())
-            .collect();
-        let pos = (old[b] + i) as f64;
-        let cache_row = b * max_len + old[b] + i;
-        for head in 0..heads + 2 * kv {
-            for pair in 0..d / 2 {
-                let (xa, xb) = (qkv[head * d + 2 * pair], qkv[head * d + 2 * pair + 1]);
-                let angle = pos * theta.powf(-((2 * pair) as f64) / d as f64);
-                let (ra, rb) = (
-                    xa * angle.cos() - xb * angle.sin(),
-                    xb * angle.cos() + xa * angle.sin(),
-                );
-                let (dst, a, bv) = if head < heads {
-                    (&mut want_q, (r * heads + head) * d, (ra, rb))
-                } else if head < heads + kv {
-                    (&mut want_k, (cache_row * kv + head - heads) * d, (ra, rb))
-                } else {
-                    (
-                        &mut want_v,
-                        (cache_row * kv + head - heads - kv) * d,
-                        (xa, xb),
-                    )
-                };
-                dst[a + 2 * pair] = bv.0;
-                dst[a + 2 * pair + 1] = bv.1;
-            }
-        }
-    }
-
-    for variant in VARIANTS {
-        let gpu = gpu_with(variant);
-        let w = Tensor::from_ggml_blocks(&gpu, &[n, k], DType::Q4_1, &bytes)
-            .unwrap()
-            .into_weight(&gpu);
-        let xt = Tensor::from_f32(&gpu, &[rows, k], &x).unwrap();
-        let gt = Tensor::from_f32(&gpu, &[k], &g).unwrap();
-        let lens: Vec<usize> = old.iter().zip(&new).map(|(a, b)| a + b).collect();
-        let seq = seq_info(&gpu, &lens, &old).unwrap();
-        let row_seq: Vec<u32> = owners
-            .iter()
-            .flat_map(|&(b, i)| [b as u32, i as u32])
-            .collect();
-        let row_seq = Tensor::from_u32(&gpu, &[rows, 2], &row_seq).unwrap();
-        let norm = Some((&gt, eps as f32));
-        let mut paths = vec![false];
-        if fused_rope_fits(&gpu) {
-            paths.push(true);
-        }
-        // Caches in storage buffers and in texel tensors (CPU adapters), fused and not.
-        let combos = paths.iter().flat_map(|&f| [(f, false), (f, true)]);
-        for (fused, textures) in combos {
-            let shape = [2, max_len, kv, d];
-            let (kb, vb, kt, vt);
-            let (kc, vc): (KvRef, KvRef) = if textures {
-                kt = TexelTensor::from_f32(&gpu, &shape, &k0).unwrap();
-                vt = TexelTensor::from_f32(&gpu, &shape, &v0).unwrap();
-                ((&kt).into(), (&vt).into())
-            } else {
-                kb = Tensor::from_f32(&gpu, &shape, &k0).unwrap();
-                vb = Tensor::from_f32(&gpu, &shape, &v0).unwrap();
-                ((&kb).into(), (&vb).into())
-            };
-            let q = gpu
-                .record(|rec| {
-                    if !fused {
-                        let qkv = qmatmul(
-                            rec,
-                            &xt,
-                            &w,
-                            QMatmulOptions {
-                                norm,
-                                ..Default::default()
-                            },
-                        )?;
-                        return qkv_rope_scatter(
-                            rec,
-                            &qkv,
-                            &seq,
-                            &row_seq,
-                            kc,
-                            vc,
-                            heads,
-                            theta as f32,
-                            false,
-                        );
-                    }
-                    let rope = QkvRope {
-                        seq: &seq,
-                        row_seq: &row_seq,
-                        k_cache: kc,
-                        v_cache: vc,
-                        n_heads: heads,
-                        theta: theta as f32,
-                    };
-                    qmatmul(
-                        rec,
-                        &xt,
-                        &w,
-                        QMatmulOptions {
-                            norm,
-                            rope: Some(rope),
-                            ..Default::default()
-                        },
-                    )
-                })
-                .unwrap();
-            assert_eq!(q.shape(), [rows, heads, d]);
-            // The fused epilogue writes a texel copy of q beside texel caches (for attention's
-            // scores) where the device keeps texel activations.
-            assert_texels_match(
-                &format!("q fused={fused} textures={textures} {variant:?}"),
-                &q,
-                &gpu,
-                fused && textures && gpu.registry.texel_activations(),
-            );
-            for (what, got, want) in [
-                ("q", q.read_f32(&gpu).unwrap(), &want_q),
-                ("k cache", kc.read_f32(&gpu).unwrap(), &want_k),
-                ("v cache", vc.read_f32(&gpu).unwrap(), &want_v),
-            ] {
-                assert_close(
-                    &format!("{what} fused={fused} textures={textures} {variant:?}"),
-                    &got,
-                    want,
-                    1e-5,
-                );
-            }
-        }
-    }
-}
-
 /// The quant plane's row tiles place every block of a tensor in its own slot, with a last
 /// partial tile packed after the full ones, and block j of a tile's rows side by side.
 #[test]

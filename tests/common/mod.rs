@@ -4,6 +4,7 @@
 
 pub mod cli;
 pub mod grad;
+pub mod quant;
 mod quiet_vulkan;
 pub mod training;
 
