@@ -1,9 +1,12 @@
 //! Backward of the GCN launchers (propagate, gcn_layer, first_layer; dense batches and
-//! block-diagonal CSR; directed graphs, isolated nodes) and of mean_pool, against central
-//! differences of f64 forwards and against the numpy fixture of analytic gradients.
+//! block-diagonal CSR; directed graphs, isolated nodes) against central differences of f64
+//! forwards, and they and mean_pool (its FD test: tests/grad_pool.rs) against the numpy
+//! fixture of analytic gradients.
 mod common;
 
-use common::grad::{central_difference, weighted_sum, FD_STEP};
+use common::grad::{
+    assert_close_at, central_difference_sampled, every, weighted_sum, Sampled, FD_STEP,
+};
 use common::*;
 use navagent_gpu::gpu::kernels::gcn::{first_layer, gcn_layer, propagate, Adjacency, GcnOptions};
 use navagent_gpu::gpu::kernels::gcn_backward::{
@@ -152,42 +155,9 @@ fn forward_f64(layer: Layer, a: &[f32], c: &Case, p: [&[f64]; 4]) -> Vec<f64> {
 }
 
 /// Reference gradients at some coordinates: (indices, values).
-type Want = (Vec<usize>, Vec<f64>);
-
-/// FD of `loss` at seeded sample coordinates of `x` (all when few); returns (indices, grads).
-fn fd_sampled(loss: &dyn Fn(&[f64]) -> f64, x: &[f64], seed: u64) -> Want {
-    let idx: Vec<usize> = if x.len() <= FD_SAMPLES {
-        (0..x.len()).collect()
-    } else {
-        // One seeded coordinate per stride: distinct (a repeat would overwrite its own probe).
-        let mut rng = SplitMix64::new(seed);
-        let stride = x.len() / FD_SAMPLES;
-        (0..FD_SAMPLES)
-            .map(|k| k * stride + (rng.next_f64() * stride as f64) as usize)
-            .collect()
-    };
-    let sub: Vec<f64> = idx.iter().map(|&i| x[i]).collect();
-    let probe = |s: &[f64]| {
-        let mut full = x.to_vec();
-        for (&i, &v) in idx.iter().zip(s) {
-            full[i] = v;
-        }
-        loss(&full)
-    };
-    let grads = central_difference(&probe, &sub, STEP);
-    (idx, grads)
-}
-
-/// Reference values at every coordinate.
-fn every(want: Vec<f64>) -> Want {
-    ((0..want.len()).collect(), want)
-}
-
-#[track_caller]
-fn check(label: &str, got: &[f32], (idx, want): &Want, tol: f64) {
-    let got: Vec<f32> = idx.iter().map(|&i| got[i]).collect();
-    eprintln!("{label}: rel err {:.2e}", rel_frobenius(&got, want));
-    assert_close(label, &got, want, tol);
+/// FD of `loss` at seeded sample coordinates of `x` (all when few), with this file's step.
+fn fd_sampled(loss: &dyn Fn(&[f64]) -> f64, x: &[f64], seed: u64) -> Sampled {
+    central_difference_sampled(loss, x, STEP, FD_SAMPLES, seed)
 }
 
 /// The block-diagonal CSR of a dense batch (how the topology encoder stacks maps), with one
@@ -357,7 +327,7 @@ fn check_graph(
     c: &Case,
     p: [&[f32]; 4],
     dy: &[f32],
-    want: &[(&str, Want)],
+    want: &[(&str, Sampled)],
 ) {
     let gpu = &gpu_with(variant);
     let dense = Tensor::from_f32(gpu, &batched(c, c.n), a).unwrap();
@@ -377,7 +347,7 @@ fn check_graph(
         let got = device_grads(gpu, layer, &adj, in_edges, c, &shape, p, dy);
         for (g, (name, want)) in got.iter().zip(want) {
             let label = format!("{name} {kind}[{}] {c:?}", variant.name());
-            check(&label, g, want, TOL);
+            assert_close_at(&label, g, want, TOL);
         }
     }
 }
@@ -395,66 +365,6 @@ fn gcn_layer_backward_matches_finite_differences() {
 #[test]
 fn first_layer_backward_matches_finite_differences() {
     check_layer(Layer::First, 9000);
-}
-
-/// sum(m x) / sum(m) per batch entry in f64, zeros when sum(m) == 0.
-fn mean_pool_f64(x: &[f64], m: &[f64], (batch, rows, d): (usize, usize, usize)) -> Vec<f64> {
-    let mut out = vec![0.0; batch * d];
-    for b in 0..batch {
-        let total: f64 = m[b * rows..(b + 1) * rows].iter().sum();
-        for r in 0..rows {
-            for c in 0..d {
-                if total != 0.0 {
-                    out[b * d + c] += m[b * rows + r] * x[(b * rows + r) * d + c] / total;
-                }
-            }
-        }
-    }
-    out
-}
-
-#[test]
-fn mean_pool_backward_matches_finite_differences() {
-    let shapes = [(1, 1, 1), (2, 3, 5), (3, 7, 8), (2, 70, 67)];
-    for (si, &(batch, rows, d)) in shapes.iter().enumerate() {
-        let seed = 600 + 10 * si as u64;
-        let x = to_f64(&random(seed, batch * rows * d));
-        let dy = random(seed + 1, batch * d);
-        let r = random(seed + 2, batch * rows);
-        // u32: about half the rows kept, the last entry none (when batch > 1); f32: weights.
-        let keep = |i: usize| r[i] > 0.0 && (batch == 1 || i / rows != batch - 1);
-        let u32_mask: Vec<u32> = (0..batch * rows).map(|i| keep(i) as u32 * 3).collect();
-        let f32_mask: Vec<f32> = (0..batch * rows)
-            .map(|i| keep(i) as u8 as f32 * (0.25 + r[i]))
-            .collect();
-        let masks = [
-            ("none", vec![1.0; batch * rows]),
-            (
-                "u32",
-                (0..batch * rows).map(|i| keep(i) as u8 as f64).collect(),
-            ),
-            ("f32", to_f64(&f32_mask)),
-        ];
-        for (kind, m) in masks {
-            let loss = |v: &[f64]| weighted_sum(&mean_pool_f64(v, &m, (batch, rows, d)), &dy);
-            let want = fd_sampled(&loss, &x, seed + 3);
-            for variant in VARIANTS {
-                let gpu = gpu_with(variant);
-                let tm = match kind {
-                    "u32" => Some(Tensor::from_u32(&gpu, &[batch, rows], &u32_mask).unwrap()),
-                    "f32" => Some(Tensor::from_f32(&gpu, &[batch, rows], &f32_mask).unwrap()),
-                    _ => None,
-                };
-                let tdy = Tensor::from_f32(&gpu, &[batch, d], &dy).unwrap();
-                let dx = gpu
-                    .record(|rec| mean_pool_backward(rec, &tdy, rows, tm.as_ref()))
-                    .unwrap();
-                assert_eq!(dx.shape(), [batch, rows, d]);
-                let label = format!("mean_pool dx {kind}[{}] {batch}x{rows}x{d}", variant.name());
-                check(&label, &dx.read_f32(&gpu).unwrap(), &want, TOL);
-            }
-        }
-    }
 }
 
 /// The numpy fixture (scripts/reference/grad_gcn_fixtures.py): analytic gradients of directed
@@ -508,7 +418,7 @@ fn backward_matches_numpy_fixture() {
                 .unwrap();
             let label = format!("{} [{}]", fx["name"], variant.name());
             let want = every(json_f64(&fx, "d_x"));
-            check(&label, &dx.read_f32(&gpu).unwrap(), &want, TOL);
+            assert_close_at(&label, &dx.read_f32(&gpu).unwrap(), &want, TOL);
         }
     }
 }
