@@ -3,6 +3,7 @@
 //! seeded weights w (so the upstream gradient dY is w, dense and sign-mixed).
 #![allow(dead_code)]
 
+use navagent_gpu::gpu::{Gpu, GpuResult, Recorder, Tensor};
 use navagent_gpu::rng::SplitMix64;
 
 use super::{assert_close, rel_frobenius};
@@ -78,4 +79,19 @@ pub fn assert_close_at(label: &str, got: &[f32], (idx, want): &Sampled, tol: f64
     let got: Vec<f32> = idx.iter().map(|&i| got[i]).collect();
     eprintln!("{label}: rel err {:.2e}", rel_frobenius(&got, want));
     assert_close(label, &got, want, tol);
+}
+
+/// An f32 upload, unwrapped (inputs of a gradient check).
+pub fn upload(gpu: &Gpu, shape: &[usize], data: &[f32]) -> Tensor {
+    Tensor::from_f32(gpu, shape, data).unwrap()
+}
+
+/// One recorded submission, unwrapped.
+pub fn run<T>(gpu: &Gpu, f: impl FnOnce(&mut Recorder) -> GpuResult<T>) -> T {
+    gpu.record(f).unwrap()
+}
+
+/// A tensor's values, unwrapped.
+pub fn read(gpu: &Gpu, t: &Tensor) -> Vec<f32> {
+    t.read_f32(gpu).unwrap()
 }
