@@ -1,82 +1,20 @@
 //! attention and KvCache against an f64 CPU reference on seeded random inputs: head_dim 1, 5,
 //! 64 (and other non-multiples of 4), key lengths 1, 7 and past one 64-key tile, GQA ratios 1
-//! and 3, causal and padded, cross-attention, batches of different lengths, packed rows of
-//! sequences of different lengths, both variants, keys and values in buffers and in texel
-//! tensors (the LLM's cache on CPU adapters).
+//! and 3, causal and padded, cross-attention, batches of different lengths, every device
+//! setup, keys and values in buffers and in texel tensors (the LLM's cache on CPU adapters).
+//! Packed rows of sequences of different lengths: tests/kernels_attention_packed.rs.
 mod common;
 
+use common::attention::{attention_f64, shape, Shape};
 use common::*;
 use navagent_gpu::gpu::kernels::attention::{
-    attention, attention_packed, attention_with_lse, seq_info, AttentionOptions, KvCache,
+    attention, attention_with_lse, seq_info, AttentionOptions, KvCache,
 };
 use navagent_gpu::gpu::{Gpu, Tensor, TexelTensor, Variant};
 
 /// f32 dot products over head_dim <= 64 and a softmax over <= 300 keys of values in [-1, 1):
 /// rounding stays near 1e-6 relative; the online rescaling adds no more than a few ulps.
 const TOL_F32: f64 = 2e-5;
-
-struct Shape {
-    batch: usize,
-    q_len: usize,
-    n_heads: usize,
-    n_kv_heads: usize,
-    head_dim: usize,
-    kv_cap: usize,
-}
-
-/// (out, lse) in f64 with the layouts of the launcher; `seq` = (kv_len, q_offset) per sequence.
-fn attention_f64(
-    s: &Shape,
-    q: &[f32],
-    k: &[f32],
-    v: &[f32],
-    seq: &[(usize, usize)],
-    causal: bool,
-    scale: f64,
-) -> (Vec<f64>, Vec<f64>) {
-    let d = s.head_dim;
-    let group = s.n_heads / s.n_kv_heads;
-    let mut out = vec![0.0; s.batch * s.q_len * s.n_heads * d];
-    let mut lse = vec![f64::NEG_INFINITY; s.batch * s.q_len * s.n_heads];
-    for (b, &(kv_len, q_off)) in seq.iter().enumerate().take(s.batch) {
-        for i in 0..s.q_len {
-            let n = if causal {
-                kv_len.min(q_off + i + 1)
-            } else {
-                kv_len
-            };
-            for h in 0..s.n_heads {
-                let row = (b * s.q_len + i) * s.n_heads + h;
-                let qr = &q[row * d..(row + 1) * d];
-                let kvh = h / group;
-                let kv_row = |j: usize| ((b * s.kv_cap + j) * s.n_kv_heads + kvh) * d;
-                let scores: Vec<f64> = (0..n)
-                    .map(|j| {
-                        let kr = &k[kv_row(j)..kv_row(j) + d];
-                        scale
-                            * qr.iter()
-                                .zip(kr)
-                                .map(|(&a, &b)| a as f64 * b as f64)
-                                .sum::<f64>()
-                    })
-                    .collect();
-                if n == 0 {
-                    continue;
-                }
-                let m = scores.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-                let z: f64 = scores.iter().map(|s| (s - m).exp()).sum();
-                lse[row] = m + z.ln();
-                for (j, sc) in scores.iter().enumerate() {
-                    let p = (sc - m).exp() / z;
-                    for t in 0..d {
-                        out[row * d + t] += p * v[kv_row(j) + t] as f64;
-                    }
-                }
-            }
-        }
-    }
-    (out, lse)
-}
 
 struct Case {
     shape: Shape,
@@ -172,24 +110,6 @@ fn check_output(
                 "{label}: lse[{i}] = {g}, want -inf"
             );
         }
-    }
-}
-
-fn shape(
-    batch: usize,
-    q_len: usize,
-    n_heads: usize,
-    n_kv_heads: usize,
-    head_dim: usize,
-    kv_cap: usize,
-) -> Shape {
-    Shape {
-        batch,
-        q_len,
-        n_heads,
-        n_kv_heads,
-        head_dim,
-        kv_cap,
     }
 }
 
@@ -452,127 +372,6 @@ fn attention_matches_numpy_fixture() {
             );
             // The fixture holds f64 values printed to 17 digits; inputs round to f32 here.
             assert_close(&label, &out.read_f32(&gpu).unwrap(), &want, TOL_F32);
-        }
-    }
-}
-
-/// Packed rows (sequences with 5, 0, 1 and 3 new rows back to back, no padding; then 13, 1,
-/// 20 and 6, enough rows for the subgroup kernel, whose 8-lane groups then straddle sequences)
-/// equal the padded f64 reference row for row, in both variants; a bad row table is refused.
-#[test]
-fn packed_rows_of_different_lengths_match_padded_reference() {
-    packed_case([5, 0, 1, 3], [2, 7, 70, 0]);
-    packed_case([13, 1, 20, 6], [2, 7, 50, 0]);
-}
-
-fn packed_case(new_rows: [usize; 4], old_lens: [usize; 4]) {
-    let s = Shape {
-        batch: 4,
-        q_len: *new_rows.iter().max().unwrap(),
-        n_heads: 6,
-        n_kv_heads: 2,
-        head_dim: 64,
-        kv_cap: 80,
-    };
-    let (h, d) = (s.n_heads, s.head_dim);
-    let q_pad = random(31, s.batch * s.q_len * h * d);
-    let k = random(32, s.batch * s.kv_cap * s.n_kv_heads * d);
-    let v = random(33, k.len());
-    let seq: Vec<(usize, usize)> = old_lens
-        .iter()
-        .zip(&new_rows)
-        .map(|(&o, &n)| (o + n, o))
-        .collect();
-    let (want_pad, _) = attention_f64(&s, &q_pad, &k, &v, &seq, true, 1.0 / 8.0);
-    let (mut q, mut want, mut table) = (Vec::new(), Vec::new(), Vec::new());
-    for (b, &n) in new_rows.iter().enumerate() {
-        for i in 0..n {
-            let r = (b * s.q_len + i) * h * d;
-            q.extend_from_slice(&q_pad[r..r + h * d]);
-            want.extend_from_slice(&want_pad[r..r + h * d]);
-            table.extend([b as u32, i as u32]);
-        }
-    }
-    let rows = table.len() / 2;
-    let kv_shape = [s.batch, s.kv_cap, s.n_kv_heads, d];
-    for variant in VARIANTS {
-        let gpu = gpu_with(variant);
-        let tq = Tensor::from_f32(&gpu, &[rows, h, d], &q).unwrap();
-        let tk = Tensor::from_f32(&gpu, &kv_shape, &k).unwrap();
-        let tv = Tensor::from_f32(&gpu, &kv_shape, &v).unwrap();
-        let lens: Vec<usize> = seq.iter().map(|x| x.0).collect();
-        let offs: Vec<usize> = seq.iter().map(|x| x.1).collect();
-        let tseq = seq_info(&gpu, &lens, &offs).unwrap();
-        let trows = Tensor::from_u32(&gpu, &[rows, 2], &table).unwrap();
-        let opts = AttentionOptions {
-            causal: true,
-            scale: None,
-            max_keys: None,
-        };
-        let out = gpu
-            .record(|rec| attention_packed(rec, &tq, &tk, &tv, &tseq, &trows, opts))
-            .unwrap();
-        assert_eq!(out.shape(), &[rows, h, d]);
-        let label = format!("packed attention[{}] {new_rows:?}", variant.name());
-        assert_close(&label, &out.read_f32(&gpu).unwrap(), &want, TOL_F32);
-        let short = Tensor::from_u32(&gpu, &[rows - 1, 2], &table[2..]).unwrap();
-        let err = gpu
-            .record(|rec| attention_packed(rec, &tq, &tk, &tv, &tseq, &short, opts))
-            .unwrap_err()
-            .to_string();
-        assert!(err.contains("row_seq"), "{err}");
-    }
-}
-
-/// `max_keys` sizes the few-rows path's score rows; a row that sees more keys than the bound
-/// comes out NaN (never a plausible wrong answer), the others exact.
-#[test]
-fn a_max_keys_bound_below_a_rows_keys_gives_nan_not_a_wrong_answer() {
-    let gpu = gpu_with(Variant::Register);
-    let (heads, kv_heads, d, cap) = (6, 2, 16, 24);
-    let kv_shape = [2, cap, kv_heads, d];
-    let q = random(91, 2 * heads * d);
-    let k = random(92, kv_shape.iter().product());
-    let v = random(93, kv_shape.iter().product());
-    let seq = [(5, 4), (20, 19)];
-    let shape = shape(2, 1, heads, kv_heads, d, cap);
-    let (want, _) = attention_f64(&shape, &q, &k, &v, &seq, true, 1.0 / (d as f64).sqrt());
-    let tq = Tensor::from_f32(&gpu, &[2, 1, heads, d], &q).unwrap();
-    let tk = Tensor::from_f32(&gpu, &kv_shape, &k).unwrap();
-    let tv = Tensor::from_f32(&gpu, &kv_shape, &v).unwrap();
-    let tseq = seq_info(&gpu, &[5, 20], &[4, 19]).unwrap();
-    for (max_keys, long_row_ok) in [(20, true), (8, false)] {
-        let opts = AttentionOptions {
-            causal: true,
-            scale: None,
-            max_keys: Some(max_keys),
-        };
-        let out = gpu
-            .record(|rec| attention(rec, &tq, &tk, &tv, Some(&tseq), opts))
-            .unwrap()
-            .read_f32(&gpu)
-            .unwrap();
-        let row = heads * d;
-        let label = format!("max_keys {max_keys}");
-        assert_close(
-            &format!("{label}: 5-key row"),
-            &out[..row],
-            &want[..row],
-            TOL_F32,
-        );
-        if long_row_ok {
-            assert_close(
-                &format!("{label}: 20-key row"),
-                &out[row..],
-                &want[row..],
-                TOL_F32,
-            );
-        } else {
-            assert!(
-                out[row..].iter().all(|x| x.is_nan()),
-                "{label}: the 20-key row must be NaN, got {:?}",
-                &out[row..row + 4]
-            );
         }
     }
 }

@@ -2,6 +2,7 @@
 //! and the comparison every test uses (relative Frobenius error, NaN never passes).
 #![allow(dead_code)]
 
+pub mod attention;
 pub mod cli;
 pub mod grad;
 pub mod quant;
