@@ -4,6 +4,7 @@
 //! both variants. The GPU backward is fed the GPU forward's out and lse, as in training.
 mod common;
 
+use common::attention::Shape;
 use common::grad::{central_difference, weighted_sum, FD_STEP};
 use common::*;
 use navagent_gpu::gpu::kernels::attention::{attention_with_lse, seq_info, AttentionOptions};
@@ -31,25 +32,6 @@ fn assert_grad(what: &str, got: &[f32], want: &[f64]) {
     }
     eprintln!("{what}: rel err {:.2e}", rel_frobenius(got, want));
     assert_close(what, got, want, TOL_GRAD);
-}
-
-#[derive(Clone, Copy, Debug)]
-struct Shape {
-    batch: usize,
-    q_len: usize,
-    n_heads: usize,
-    n_kv_heads: usize,
-    head_dim: usize,
-    kv_cap: usize,
-}
-
-impl Shape {
-    fn q_shape(&self) -> [usize; 4] {
-        [self.batch, self.q_len, self.n_heads, self.head_dim]
-    }
-    fn kv_shape(&self) -> [usize; 4] {
-        [self.batch, self.kv_cap, self.n_kv_heads, self.head_dim]
-    }
 }
 
 struct Case {

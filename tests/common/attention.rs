@@ -1,6 +1,7 @@
 //! The attention tests' f64 reference (the launcher's layouts: q [batch, q_len, heads, d],
 //! k and v [batch, kv_cap, kv_heads, d]) and their shape.
 
+#[derive(Clone, Copy, Debug)]
 pub struct Shape {
     pub batch: usize,
     pub q_len: usize,
@@ -8,6 +9,15 @@ pub struct Shape {
     pub n_kv_heads: usize,
     pub head_dim: usize,
     pub kv_cap: usize,
+}
+
+impl Shape {
+    pub fn q_shape(&self) -> [usize; 4] {
+        [self.batch, self.q_len, self.n_heads, self.head_dim]
+    }
+    pub fn kv_shape(&self) -> [usize; 4] {
+        [self.batch, self.kv_cap, self.n_kv_heads, self.head_dim]
+    }
 }
 
 /// (out, lse) in f64 with the layouts of the launcher; `seq` = (kv_len, q_offset) per sequence.
