@@ -211,20 +211,18 @@ fn a_trained_adapter_extracts_on_its_own_cache_key() {
 }
 
 /// The shipped adapter (weights/landmark-lora, weights/README.md) is what `landmarks` uses
-/// with no flag, and on the embedded sample's first 8 instructions its phrases score against
+/// with no flag (the default model; another --model gets the few-shot prompts), and on the embedded sample's first 8 instructions its phrases score against
 /// GPT-3's lists as measured when it was shipped (F1 0.698; the few-shot prompts 0.650).
 #[test]
 fn the_shipped_landmark_adapter_is_the_default() {
     let dir = scratch("shipped-landmarks");
-    let model = model();
+    model(); // the default model, fetched when missing
     let out = dir.join("out.json");
     let printed = ok(&navagent(&[
         "landmarks",
         "--limit",
         "8",
         "--quiet",
-        "--model",
-        model.to_str().unwrap(),
         "--no-cache",
         "--reference",
         landmark_file().to_str().unwrap(),
@@ -242,5 +240,60 @@ fn the_shipped_landmark_adapter_is_the_default() {
     assert!(
         f1 >= 0.65,
         "the shipped adapter's F1 on the sample fell to {f1}: {printed}"
+    );
+    // Another --model (here the same file, named) gets the few-shot prompts.
+    ok(&navagent(&[
+        "landmarks",
+        "--limit",
+        "1",
+        "--quiet",
+        "--no-cache",
+        "--model",
+        model().to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]));
+    let file = LandmarkFile::read(&out).unwrap();
+    assert!(!file.prompt_template.starts_with(TRAINED_PROMPT_HEADER));
+}
+
+/// `run --panoramas` without a --landmarks file extracts the phrases itself, with the shipped
+/// extractor adapter on the default model (both named on stderr).
+#[test]
+fn a_run_that_extracts_its_landmarks_uses_the_shipped_adapter() {
+    for (file, script) in [
+        (
+            "weights/cache/efficientnet/efficientnet-lite0-57934424.pth",
+            "fetch_efficientnet.sh",
+        ),
+        ("weights/cache/minilm/model.safetensors", "fetch_minilm.sh"),
+    ] {
+        common::fetched(file, script);
+    }
+    model();
+    let dir = scratch("run-extracts-landmarks");
+    let panoramas = dir.join("panoramas");
+    std::fs::create_dir_all(&panoramas).unwrap();
+    let o = navagent(&[
+        "run",
+        "--limit",
+        "1",
+        "--batch",
+        "1",
+        "--quiet",
+        "--panoramas",
+        panoramas.to_str().unwrap(),
+        "--missing-panorama",
+        "blind",
+        "--out",
+        dir.join("traj.jsonl").to_str().unwrap(),
+    ]);
+    ok(&o);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        stderr.contains("landmark extraction: LoRA adapter")
+            && stderr.contains("weights/landmark-lora")
+            && stderr.contains("landmarks: 1 instructions"),
+        "{stderr}"
     );
 }

@@ -5,14 +5,15 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use navagent_gpu::agent::landmarks::{
-    fnv1a64, prompt_template, read_landmarks, Extracted, ExtractorConfig, LandmarkExtractor,
-    LandmarkFile, LandmarkRecord, ListScores, PromptChoice, TrainedAdapter, DEFAULT_MAX_TOKENS,
-    TRAINED_PROMPT,
+    prompt_template, read_landmarks, Extracted, ExtractorConfig, LandmarkExtractor, LandmarkFile,
+    LandmarkRecord, ListScores, PromptChoice, DEFAULT_MAX_TOKENS, TRAINED_PROMPT,
 };
 use navagent_gpu::gpu::Gpu;
 use navagent_gpu::model::llama::{Llama, LoadOptions};
 use navagent_gpu::nav::dataset::{dataset_dir, json_id};
 use navagent_gpu::nav::shard::Shard;
+
+use super::navagent::{landmark_adapter, shipped_adapter, SHIPPED_LANDMARK_LORA};
 
 #[derive(clap::Args)]
 pub struct LandmarksArgs {
@@ -30,7 +31,8 @@ pub struct LandmarksArgs {
     #[arg(long)]
     pub model: Option<PathBuf>,
     /// A landmark adapter (PEFT folder, `train --task landmarks`): the extractor then prompts
-    /// without worked examples. Default: weights/landmark-lora when it exists.
+    /// without worked examples. Default: the shipped weights/landmark-lora, for the default
+    /// model.
     #[arg(long, conflicts_with = "few_shot")]
     pub lora: Option<PathBuf>,
     /// The base model with the few-shot prompts, even when a landmark adapter is shipped.
@@ -65,29 +67,6 @@ pub struct LandmarksArgs {
     pub quiet: bool,
     #[command(flatten)]
     pub adapter: super::info::AdapterArgs,
-}
-
-/// The shipped landmark adapter (`weights/README.md` says how it was trained).
-pub const DEFAULT_LANDMARK_LORA: &str = "weights/landmark-lora";
-/// Its name in the LLM's adapter set.
-const ADAPTER_NAME: &str = "landmarks";
-
-/// The adapter by name and a digest of its files (the extraction cache's key).
-fn trained_adapter(dir: &Path) -> anyhow::Result<TrainedAdapter> {
-    let mut bytes = Vec::new();
-    for name in ["adapter_config.json", "adapter_model.safetensors"] {
-        let path = dir.join(name);
-        bytes.extend(std::fs::read(&path).with_context(|| {
-            format!(
-                "reading the landmark adapter's {} (a PEFT folder from `train --task landmarks`)",
-                path.display()
-            )
-        })?);
-    }
-    Ok(TrainedAdapter {
-        name: ADAPTER_NAME.to_string(),
-        digest: fnv1a64(&bytes),
-    })
 }
 
 /// Map2seq `instructions_id` per `id`, from the split file when it can be read (the embedded
@@ -131,21 +110,21 @@ pub fn landmarks(args: &LandmarksArgs) -> anyhow::Result<()> {
         Some(p) => p.clone(),
         None => super::navagent::default_model()?,
     };
-    let lora = match (&args.lora, args.few_shot) {
+    // The shipped adapter fits only the default model it was trained on.
+    let lora = match (&args.lora, args.few_shot || args.model.is_some()) {
         (Some(dir), _) => Some(dir.clone()),
-        (None, false) => {
-            Some(Path::new(DEFAULT_LANDMARK_LORA).to_path_buf()).filter(|d| d.is_dir())
-        }
+        (None, false) => shipped_adapter(SHIPPED_LANDMARK_LORA),
         (None, true) => None,
     };
-    let adapter = lora.as_deref().map(trained_adapter).transpose()?;
+    let landmark = lora.as_deref().map(landmark_adapter).transpose()?;
     let load = LoadOptions {
-        adapters: lora
+        adapters: landmark
             .iter()
-            .map(|d| (ADAPTER_NAME.to_string(), d.clone()))
+            .map(|(name, dir, _)| (name.clone(), dir.clone()))
             .collect(),
         ..Default::default()
     };
+    let adapter = landmark.map(|(_, _, a)| a);
     let gpu = Gpu::new(&args.adapter.config())?;
     let llm = Llama::load(gpu, &model, &load).with_context(|| match &lora {
         Some(d) => format!(

@@ -3,6 +3,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use navagent_gpu::agent::choice::DecisionRule;
+use navagent_gpu::agent::landmarks::{fnv1a64, TrainedAdapter};
 use navagent_gpu::agent::vision::{MissingPanorama, VisionObserver};
 use navagent_gpu::agent::{NavAgent, NavAgentConfig};
 use navagent_gpu::gpu::Gpu;
@@ -118,6 +119,8 @@ pub struct Models {
     pub model_path: PathBuf,
     pub map: Option<TopoEncoder>,
     pub vision: Option<VisionModels>,
+    /// The extractor adapter loaded into `llm`, for runs that extract their landmarks.
+    pub landmark_adapter: Option<TrainedAdapter>,
 }
 
 /// A fetched weight file: the flag's value, else the fetch script's output path.
@@ -181,13 +184,44 @@ pub fn decision_lora(args: &NavAgentArgs) -> Option<PathBuf> {
     if args.model.is_some() {
         return None;
     }
+    shipped_adapter(SHIPPED_LORA)
+}
+
+/// The landmark extractor's adapter `train --task landmarks` made for the default model
+/// (weights/README.md).
+pub const SHIPPED_LANDMARK_LORA: &str = "weights/landmark-lora";
+/// Its name among the LLM's adapters.
+const LANDMARK_ADAPTER: &str = "landmarks";
+
+/// A shipped adapter folder (`weights/…`), from the working directory or else the checkout.
+pub fn shipped_adapter(relative: &str) -> Option<PathBuf> {
     [
         PathBuf::from("."),
         PathBuf::from(env!("CARGO_MANIFEST_DIR")),
     ]
     .iter()
-    .map(|root| root.join(SHIPPED_LORA))
+    .map(|root| root.join(relative))
     .find(|p| p.join("adapter_config.json").exists())
+}
+
+/// The landmark adapter in `dir` by the name it is loaded under and a digest of its files (the
+/// extraction cache's key).
+pub fn landmark_adapter(dir: &Path) -> anyhow::Result<(String, PathBuf, TrainedAdapter)> {
+    let mut bytes = Vec::new();
+    for name in ["adapter_config.json", "adapter_model.safetensors"] {
+        let path = dir.join(name);
+        bytes.extend(std::fs::read(&path).with_context(|| {
+            format!(
+                "reading the landmark adapter's {} (a PEFT folder from `train --task landmarks`)",
+                path.display()
+            )
+        })?);
+    }
+    let adapter = TrainedAdapter {
+        name: LANDMARK_ADAPTER.to_string(),
+        digest: fnv1a64(&bytes),
+    };
+    Ok((LANDMARK_ADAPTER.to_string(), dir.to_path_buf(), adapter))
 }
 
 impl Models {
@@ -204,6 +238,18 @@ impl Models {
                 opts.adapters.push(("decisions".into(), dir));
             }
             None => eprintln!("decisions: the base model (zero-shot)"),
+        }
+        // With panoramas and no --landmarks file, the run extracts the phrases itself: with the
+        // shipped extractor adapter for the default model, unless --zero-shot.
+        let extracts = args.panoramas.is_some() && !args.no_recognizer && args.landmarks.is_none();
+        let landmark_lora = match extracts && args.model.is_none() && !args.zero_shot {
+            true => shipped_adapter(SHIPPED_LANDMARK_LORA),
+            false => None,
+        };
+        let landmark = landmark_lora.as_deref().map(landmark_adapter).transpose()?;
+        if let Some((name, dir, _)) = &landmark {
+            eprintln!("landmark extraction: LoRA adapter {}", dir.display());
+            opts.adapters.push((name.clone(), dir.clone()));
         }
         let llm = Llama::load(gpu.clone(), &model, &opts)
             .with_context(|| format!("loading {}", model.display()))?;
@@ -240,6 +286,7 @@ impl Models {
             model_path: model,
             map,
             vision,
+            landmark_adapter: landmark.map(|(_, _, a)| a),
         })
     }
 
@@ -277,6 +324,7 @@ impl Models {
         use navagent_gpu::agent::landmarks::{ExtractorConfig, LandmarkExtractor};
         let config = ExtractorConfig {
             cache_dir: Some(PathBuf::from("weights/cache/landmarks")),
+            adapter: self.landmark_adapter.clone(),
             ..Default::default()
         };
         let extractor = LandmarkExtractor::new(&self.llm, &self.model_path, config)?;
