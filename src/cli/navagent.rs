@@ -30,7 +30,8 @@ pub struct NavAgentArgs {
     /// default model and shipped in weights/navagent-lora (see weights/README.md), when present.
     #[arg(long)]
     pub lora: Option<PathBuf>,
-    /// The paper's zero-shot setting: the base model without the shipped adapter.
+    /// The paper's zero-shot setting: the base model without the shipped adapters (decisions,
+    /// and the landmark extractor of a run with --panoramas and no --landmarks file).
     #[arg(long, conflicts_with = "lora")]
     pub zero_shot: bool,
     /// Trained topology-map encoder weights (safetensors). Without them the map is off: an
