@@ -9,15 +9,7 @@ use std::process::Command;
 fn run_with_panoramas(extra: &[&str]) -> std::process::Output {
     let root = env!("CARGO_MANIFEST_DIR");
     // Fetched on first use, as on a fresh clone.
-    for (file, script) in [
-        (
-            "weights/cache/efficientnet/efficientnet-lite0-57934424.pth",
-            "fetch_efficientnet.sh",
-        ),
-        ("weights/cache/minilm/model.safetensors", "fetch_minilm.sh"),
-    ] {
-        common::fetched(file, script);
-    }
+    common::fetch_recognizer_weights();
     let dir = std::env::temp_dir().join(format!(
         "navagent-vision-{}-{}",
         std::process::id(),

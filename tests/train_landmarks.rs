@@ -261,15 +261,7 @@ fn the_shipped_landmark_adapter_is_the_default() {
 /// extractor adapter on the default model (both named on stderr).
 #[test]
 fn a_run_that_extracts_its_landmarks_uses_the_shipped_adapter() {
-    for (file, script) in [
-        (
-            "weights/cache/efficientnet/efficientnet-lite0-57934424.pth",
-            "fetch_efficientnet.sh",
-        ),
-        ("weights/cache/minilm/model.safetensors", "fetch_minilm.sh"),
-    ] {
-        common::fetched(file, script);
-    }
+    common::fetch_recognizer_weights();
     model();
     let dir = scratch("run-extracts-landmarks");
     let panoramas = dir.join("panoramas");

@@ -236,6 +236,20 @@ pub fn json_usize(case: &serde_json::Value, key: &str) -> Vec<usize> {
         .collect()
 }
 
+/// The landmark recognizer's real weights (EfficientNet-Lite0 and MiniLM), fetched when
+/// missing: what a `run --panoramas` loads.
+pub fn fetch_recognizer_weights() {
+    for (file, script) in [
+        (
+            "weights/cache/efficientnet/efficientnet-lite0-57934424.pth",
+            "fetch_efficientnet.sh",
+        ),
+        ("weights/cache/minilm/model.safetensors", "fetch_minilm.sh"),
+    ] {
+        fetched(file, script);
+    }
+}
+
 /// A real-weights file or folder at a fetch script's output (relative to the crate root),
 /// fetched with `weights/<script>` when it is absent, so `cargo test` works on a fresh clone.
 /// Fails (never skips) with what to do when the fetch fails (offline, no pip) or when
