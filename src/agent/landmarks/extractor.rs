@@ -186,17 +186,6 @@ impl<'m> LandmarkExtractor<'m> {
         &self.config
     }
 
-    /// Token ids of `text` without bos (a continuation of the prefix).
-    fn encode_plain(&self, text: &str) -> ModelResult<Vec<u32>> {
-        let tok = self.llm.tokenizer.as_ref().expect("checked in new");
-        Ok(tok
-            .inner
-            .encode(text, false)
-            .map_err(|e| ModelError::Tokenizer(e.to_string()))?
-            .get_ids()
-            .to_vec())
-    }
-
     /// Greedy continuations of `prefixes[s]` (one-sequence caches) + `queries[s]`, all
     /// slots stepping together: each prefix's rows are copied into its slot, then one forward
     /// per step for the batch, until a stop token or `max_tokens`.
@@ -358,7 +347,8 @@ impl<'m> LandmarkExtractor<'m> {
             }
             let queries = batch
                 .iter()
-                .map(|(i, _, _)| self.encode_plain(&prompt_query(&items[*i].1)))
+                // The query continues the prefix: no BOS, as the training layout feeds it.
+                .map(|(i, _, _)| tok.encode_piece(&prompt_query(&items[*i].1)))
                 .collect::<ModelResult<Vec<_>>>()?;
             let slots: Vec<&LlamaCache> = batch.iter().map(|(_, set, _)| &prefixes[set]).collect();
             let gens = self.generate_after(&slots, &queries)?;
