@@ -116,15 +116,15 @@ pub fn landmarks(args: &LandmarksArgs) -> anyhow::Result<()> {
         (None, false) => shipped_adapter(SHIPPED_LANDMARK_LORA),
         (None, true) => None,
     };
-    let landmark = lora.as_deref().map(landmark_adapter).transpose()?;
+    let adapter = lora.as_deref().map(landmark_adapter).transpose()?;
     let load = LoadOptions {
-        adapters: landmark
+        adapters: adapter
             .iter()
-            .map(|(name, dir, _)| (name.clone(), dir.clone()))
+            .zip(&lora)
+            .map(|(a, dir)| (a.name.clone(), dir.clone()))
             .collect(),
         ..Default::default()
     };
-    let adapter = landmark.map(|(_, _, a)| a);
     let gpu = Gpu::new(&args.adapter.config())?;
     let llm = Llama::load(gpu, &model, &load).with_context(|| match &lora {
         Some(d) => format!(

@@ -207,7 +207,7 @@ pub fn shipped_adapter(relative: &str) -> Option<PathBuf> {
 
 /// The landmark adapter in `dir` by the name it is loaded under and a digest of its files (the
 /// extraction cache's key).
-pub fn landmark_adapter(dir: &Path) -> anyhow::Result<(String, PathBuf, TrainedAdapter)> {
+pub fn landmark_adapter(dir: &Path) -> anyhow::Result<TrainedAdapter> {
     let mut bytes = Vec::new();
     for name in ["adapter_config.json", "adapter_model.safetensors"] {
         let path = dir.join(name);
@@ -218,11 +218,10 @@ pub fn landmark_adapter(dir: &Path) -> anyhow::Result<(String, PathBuf, TrainedA
             )
         })?);
     }
-    let adapter = TrainedAdapter {
+    Ok(TrainedAdapter {
         name: LANDMARK_ADAPTER.to_string(),
         digest: fnv1a64(&bytes),
-    };
-    Ok((LANDMARK_ADAPTER.to_string(), dir.to_path_buf(), adapter))
+    })
 }
 
 impl Models {
@@ -248,9 +247,9 @@ impl Models {
             false => None,
         };
         let landmark = landmark_lora.as_deref().map(landmark_adapter).transpose()?;
-        if let Some((name, dir, _)) = &landmark {
+        if let (Some(a), Some(dir)) = (&landmark, &landmark_lora) {
             eprintln!("landmark extraction: LoRA adapter {}", dir.display());
-            opts.adapters.push((name.clone(), dir.clone()));
+            opts.adapters.push((a.name.clone(), dir.clone()));
         }
         let llm = Llama::load(gpu.clone(), &model, &opts)
             .with_context(|| format!("loading {}", model.display()))?;
@@ -287,7 +286,7 @@ impl Models {
             model_path: model,
             map,
             vision,
-            landmark_adapter: landmark.map(|(_, _, a)| a),
+            landmark_adapter: landmark,
         })
     }
 

@@ -411,7 +411,8 @@ fn sanitize(id: &str) -> String {
 
 /// The seed of the adapters' dropout masks for example `example` at optimizer step `step`
 /// (0-based): a function of the run's seed and the position, so a resumed run redraws the
-/// masks of an uninterrupted one.
+/// masks of an uninterrupted one. The constant keeps this stream apart from the seed's other
+/// draws (adapter init, data order).
 fn dropout_seed(seed: u64, step: usize, example: usize) -> u64 {
     let mut rng = SplitMix64::new(seed ^ 0xd5a6_1266_f0c9_392c);
     let base = rng.next_u64();
