@@ -1,6 +1,6 @@
 //! Device layer: adapter choice, limits, errors for missing adapters and oversized tensors,
 //! NaN poisoning, f16 packing, texel tensors (upload, read-back, copies that wrap texture
-//! rows), per-kernel profiling, and the `info` command.
+//! rows, copies of buffers), per-kernel profiling, and the `info` command.
 mod common;
 
 use navagent_gpu::gpu::{
@@ -279,6 +279,35 @@ fn texel_tensor_copies_match_host_copies() {
     );
     let err = TexelTensor::from_f32(&gpu, &[3], &[0.0; 3]).unwrap_err();
     assert!(err.to_string().contains("multiple of 4"), "{err}");
+}
+
+/// A buffer's texel copy (what attention reads keys and values from on CPU adapters) holds its
+/// elements: several whole rows and a partial one, exactly whole rows, one narrow row; a tensor
+/// the layout cannot hold (not whole texels) or that is not f32 gets none.
+#[test]
+fn texel_copies_of_buffers_hold_their_elements() {
+    let gpu = common::gpu_with(Variant::Register);
+    for (seed, shape) in [
+        (7u64, [3, 4000, 2, 4]),
+        (8, [2, 4096, 1, 8]),
+        (9, [1, 13, 3, 4]),
+    ] {
+        let data = common::random(seed, shape.iter().product());
+        let t = Tensor::from_f32(&gpu, &shape, &data).unwrap();
+        let mut rec = Recorder::new(&gpu);
+        let copy = rec.texel_copy(&t).expect("whole texels fit");
+        rec.submit();
+        assert_eq!(copy.shape(), &shape[..]);
+        assert_eq!(copy.read_f32(&gpu).unwrap(), data, "shape {shape:?}");
+    }
+    let mut rec = Recorder::new(&gpu);
+    let odd = Tensor::from_f32(&gpu, &[3, 5], &[1.0; 15]).unwrap();
+    assert!(
+        rec.texel_copy(&odd).is_none(),
+        "15 elements are no whole texels"
+    );
+    let words = Tensor::from_u32(&gpu, &[8], &[1; 8]).unwrap();
+    assert!(rec.texel_copy(&words).is_none(), "u32 is not f32");
 }
 
 /// With profiling on, every dispatch is timed once under its kernel and grid, results are the

@@ -304,6 +304,18 @@ impl<'g> Recorder<'g> {
         TexelTensor::record_copy(self.encoder(), src, src_at, dst, dst_at, count)
     }
 
+    /// A texel tensor holding `t`'s values, for kernels that read them cheaper from one: a
+    /// copy of the buffer recorded before the dispatches that follow. None when `t` is not
+    /// f32 or the texel layout cannot hold it.
+    pub fn texel_copy(&mut self, t: &Tensor) -> Option<TexelTensor> {
+        if t.dtype() != super::DType::F32 {
+            return None;
+        }
+        let copy = TexelTensor::zeros(self.gpu, t.shape())?;
+        copy.record_fill(self.encoder(), t.buffer());
+        Some(copy)
+    }
+
     /// A texture copy of `t` (see gpu::weight_texture), recorded before the dispatches that
     /// follow: lavapipe fetches a texel with one gather where a storage load loops over the
     /// lanes. None when `t` does not fit the layout; the caller reads the buffer then.

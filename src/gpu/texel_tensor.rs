@@ -111,6 +111,38 @@ impl TexelTensor {
         &self.view
     }
 
+    /// Record a copy of a buffer's first `numel` f32s (the buffer of an f32 tensor of this
+    /// shape) into this tensor: whole rows at once, then the part of the last row.
+    pub(crate) fn record_fill(&self, encoder: &mut wgpu::CommandEncoder, buffer: &wgpu::Buffer) {
+        let texels = self.numel() / 4;
+        let width = self.width as usize;
+        let (full_rows, rest) = (texels / width, texels % width);
+        let mut copy = |first_row: usize, cols: usize, rows: usize| {
+            encoder.copy_buffer_to_texture(
+                wgpu::TexelCopyBufferInfo {
+                    buffer,
+                    layout: wgpu::TexelCopyBufferLayout {
+                        offset: (first_row * width * 16) as u64,
+                        bytes_per_row: Some(self.width * 16),
+                        rows_per_image: None,
+                    },
+                },
+                texel_origin(&self.texture, first_row * width, width),
+                wgpu::Extent3d {
+                    width: cols as u32,
+                    height: rows as u32,
+                    depth_or_array_layers: 1,
+                },
+            );
+        };
+        if full_rows > 0 {
+            copy(0, width, full_rows);
+        }
+        if rest > 0 {
+            copy(full_rows, rest, 1);
+        }
+    }
+
     /// Record a copy of `count` vec4s from vec4 `src_at` of `src` to vec4 `dst_at` of `dst`
     /// (rows of a KV cache, say), as rectangles that follow each texture's rows.
     pub(crate) fn record_copy(

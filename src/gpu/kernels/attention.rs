@@ -185,6 +185,21 @@ fn record(
         )?;
     }
     let gpu = rec.gpu();
+    // CPU adapters read keys and values faster from texel tensors (gpu::texel_tensor): ones
+    // handed over in buffers (the training blocks, the map encoder) are copied into texel
+    // tensors first, a copy far cheaper than the per-lane loads of every row it saves.
+    let kv_texels = match (k, v) {
+        (KvRef::Buffer(kb), KvRef::Buffer(vb))
+            if gpu.registry.texture_weights() && head_dim.is_multiple_of(4) =>
+        {
+            rec.texel_copy(kb).zip(rec.texel_copy(vb))
+        }
+        _ => None,
+    };
+    let (k, v) = match &kv_texels {
+        Some((kt, vt)) => (KvRef::Texture(kt), KvRef::Texture(vt)),
+        None => (k, v),
+    };
     let lse = if want_lse {
         Tensor::empty(gpu, &[batch, q_len, n_heads], DType::F32)?
     } else {
