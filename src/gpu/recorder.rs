@@ -14,6 +14,7 @@ use super::tensor::Tensor;
 use super::texel_tensor::TexelTensor;
 
 /// What one binding of a dispatch refers to.
+#[derive(Clone, Copy)]
 pub enum Binding<'a> {
     Tensor(&'a Tensor),
     Texture(&'a wgpu::TextureView),

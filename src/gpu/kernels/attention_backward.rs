@@ -4,7 +4,9 @@
 //!
 //! Layouts are the forward's (gpu::kernels::attention): q, out, d_out and dq
 //! `[batch, q_len, n_heads, head_dim]`; k, v, dk and dv `[batch, kv_cap, n_kv_heads, head_dim]`
-//! (plain storage tensors); lse `[batch, q_len, n_heads]`; `seq` u32 `[batch, 2]` =
+//! (storage tensors; on CPU adapters the register kernels read q, k, v and d_out from texel
+//! copies made here, which lavapipe loads with one gather where a buffer load loops over the
+//! lanes); lse `[batch, q_len, n_heads]`; `seq` u32 `[batch, 2]` =
 //! `(kv_len, q_offset)`. Keys at `j >= kv_len` get zero gradients; so do query rows that see no key.
 //!
 //! The variant follows the forward's family ("attention"), so one switch picks both.
@@ -13,8 +15,10 @@
 use super::attention::AttentionOptions;
 use super::u32_of;
 use crate::gpu::error::{guard, GpuResult};
+use crate::gpu::texel_tensor::wgsl_load;
 use crate::gpu::{
-    grid_1d, DType, Defines, EntryPoint, KernelSpec, Recorder, Slot, Tensor, Variant,
+    grid_1d, Binding, DType, Defines, EntryPoint, KernelSpec, Recorder, Slot, Tensor, TexelTensor,
+    Variant,
 };
 
 const SOURCE: &str = include_str!("../../../shaders/attention_backward.wgsl");
@@ -141,34 +145,46 @@ pub fn attention_backward(
         && gpu.info.subgroup_min_size == 8
         && gpu.info.subgroup_max_size == 8
         && head_dim.is_multiple_of(32);
-    let build = || backward_defines(head_dim, share);
+    // The register kernels loop over rows of the other side (k and v for dq, q and d_out for
+    // dk and dv): on CPU adapters they read all four from texel copies.
+    let texels = match variant == Variant::Register
+        && gpu.registry.texture_weights()
+        && head_dim.is_multiple_of(4)
+    {
+        true => texel_copies(rec, [d_out, q, k, v]),
+        false => None,
+    };
+    let with_texels = texels.is_some();
+    let build = || backward_defines(head_dim, share, with_texels);
     let dispatch =
-        |rec: &mut Recorder, entry: EntryPoint, tensors: &[&Tensor], groups: [u32; 3]| {
+        |rec: &mut Recorder, entry: EntryPoint, tensors: &[Binding], groups: [u32; 3]| {
             let spec = KernelSpec {
                 family: KERNEL,
                 source: SOURCE,
                 entry: entry.name,
                 defines: Defines::Generated {
-                    key: format!("head_dim {head_dim} share {share}"),
+                    key: format!("head_dim {head_dim} share {share} texels {with_texels}"),
                     build: &build,
                 },
                 bindings: entry.bindings,
             };
-            rec.dispatch(&spec, &params, tensors, groups)
+            rec.dispatch_bindings(&spec, &params, tensors, groups)
         };
+    let t = Binding::Tensor;
     dispatch(
         rec,
         DELTA,
-        &[d_out, &stats, lse, out],
+        &[t(d_out), t(&stats), t(lse), t(out)],
         grid_1d(gpu, rows.div_ceil(64)),
     )?;
     // Without seq, q stands in for the unused (read-only) binding.
     let seq_t = seq.unwrap_or(q);
+    let [_, dq_entry, dkv_entry, _, _] = entry_points(with_texels);
     let (dq_entry, dkv_entry, dq_groups, dkv_groups) = match variant {
         // One workgroup per (sequence, head) and block of 64 rows.
         Variant::Register => (
-            DQ_REGISTER,
-            DKV_REGISTER,
+            dq_entry,
+            dkv_entry,
             u32_of(batch * n_heads * q_len.div_ceil(BLOCK), KERNEL, "dq blocks")?,
             u32_of(
                 batch * n_kv_heads * kv_cap.div_ceil(BLOCK),
@@ -178,19 +194,29 @@ pub fn attention_backward(
         ),
         Variant::Workgroup => (DQ_WORKGROUP, DKV_WORKGROUP, rows, kv_rows),
     };
+    let [d_out_b, q_b, k_b, v_b] = match &texels {
+        Some([a, b, c, d]) => [a, b, c, d].map(|x| Binding::Texture(x.view())),
+        None => [d_out, q, k, v].map(t),
+    };
     dispatch(
         rec,
         dq_entry,
-        &[d_out, &stats, q, k, v, seq_t, &dq],
+        &[d_out_b, t(&stats), q_b, k_b, v_b, t(seq_t), t(&dq)],
         grid_1d(gpu, dq_groups),
     )?;
     dispatch(
         rec,
         dkv_entry,
-        &[d_out, &stats, q, k, v, seq_t, &dk, &dv],
+        &[d_out_b, t(&stats), q_b, k_b, v_b, t(seq_t), t(&dk), t(&dv)],
         grid_1d(gpu, dkv_groups),
     )?;
     Ok((dq, dk, dv))
+}
+
+/// Texel copies of all four tensors, or None when one does not fit the layout.
+fn texel_copies(rec: &mut Recorder, tensors: [&Tensor; 4]) -> Option<[TexelTensor; 4]> {
+    let [a, b, c, d] = tensors.map(|x| rec.texel_copy(x));
+    Some([a?, b?, c?, d?])
 }
 
 /// The delta pass writes the stats (lse, D) from lse and the forward's output.
@@ -219,29 +245,59 @@ const DKV_BINDINGS: &[Slot] = &[
     Slot::read_write("dk"),
     Slot::read_write("dv"),
 ];
+/// The register passes reading d_out, q, k and v from texel copies (see [`io_fns`]).
+const DQ_TEXEL_BINDINGS: &[Slot] = &[
+    Slot::texture("do_tex"),
+    Slot::read("stats"),
+    Slot::texture("q_tex"),
+    Slot::texture("k_tex"),
+    Slot::texture("v_tex"),
+    Slot::read("seq"),
+    Slot::read_write("dq"),
+];
+const DKV_TEXEL_BINDINGS: &[Slot] = &[
+    Slot::texture("do_tex"),
+    Slot::read("stats"),
+    Slot::texture("q_tex"),
+    Slot::texture("k_tex"),
+    Slot::texture("v_tex"),
+    Slot::read("seq"),
+    Slot::read_write("dk"),
+    Slot::read_write("dv"),
+];
 const DELTA: EntryPoint = EntryPoint::new("attention_backward_delta", DELTA_BINDINGS);
 const DQ_REGISTER: EntryPoint = EntryPoint::new("attention_backward_dq_register", DQ_BINDINGS);
 const DKV_REGISTER: EntryPoint = EntryPoint::new("attention_backward_dkv_register", DKV_BINDINGS);
 const DQ_WORKGROUP: EntryPoint = EntryPoint::new("attention_backward_dq_workgroup", DQ_BINDINGS);
 const DKV_WORKGROUP: EntryPoint = EntryPoint::new("attention_backward_dkv_workgroup", DKV_BINDINGS);
-/// Every entry point this launcher dispatches, for the WGSL variants test.
-#[cfg(test)]
-pub(super) const ENTRY_POINTS: &[EntryPoint] = &[
-    DELTA,
-    DQ_REGISTER,
-    DKV_REGISTER,
-    DQ_WORKGROUP,
-    DKV_WORKGROUP,
-];
+const DQ_REGISTER_TEXELS: EntryPoint =
+    EntryPoint::new("attention_backward_dq_register", DQ_TEXEL_BINDINGS);
+const DKV_REGISTER_TEXELS: EntryPoint =
+    EntryPoint::new("attention_backward_dkv_register", DKV_TEXEL_BINDINGS);
+
+/// The entry points of the shader built by `backward_defines(.., texels)`, in dispatch order
+/// (delta, the register dq and dk/dv passes, the workgroup ones); the register passes bind
+/// texel copies when `texels`. The WGSL variants test checks each against naga's reflection.
+pub(super) fn entry_points(texels: bool) -> [EntryPoint; 5] {
+    let (dq, dkv) = match texels {
+        true => (DQ_REGISTER_TEXELS, DKV_REGISTER_TEXELS),
+        false => (DQ_REGISTER, DKV_REGISTER),
+    };
+    [DELTA, dq, dkv, DQ_WORKGROUP, DKV_WORKGROUP]
+}
 
 /// The defines of shaders/attention_backward.wgsl for one head size, with or without loads
-/// shared across 8 subgroup lanes.
-pub(super) fn backward_defines(head_dim: usize, share: bool) -> Vec<(&'static str, String)> {
+/// shared across 8 subgroup lanes, the register passes reading buffers or texel copies.
+pub(super) fn backward_defines(
+    head_dim: usize,
+    share: bool,
+    texels: bool,
+) -> Vec<(&'static str, String)> {
     let mut defines = vec![
         ("HEAD_DIM", head_dim.to_string()),
         ("HEAD_DIM4", head_dim.div_ceil(4).to_string()),
         ("HEAD_CHUNKS", head_dim.div_ceil(64).to_string()),
-        ("LOAD_FNS", io_fns(head_dim)),
+        ("LOAD_FNS", io_fns(head_dim, texels)),
     ];
     defines.extend(register_code(head_dim, share));
     defines
@@ -332,8 +388,10 @@ fn register_code(head_dim: usize, share: bool) -> Vec<(&'static str, String)> {
 
 /// The shader's `{{LOAD_FNS}}`: `load_{q,k,v,do}4(base, c)` reading dims 4c..4c+3 of a row
 /// (vec4 views of bindings 3, 4, 5 and 1 when head_dim is a multiple of 4, else guarded
-/// scalar loads) and `store_{dq,dk,dv}4(base, c, x)` writing the dims below head_dim.
-fn io_fns(head_dim: usize) -> String {
+/// scalar loads) and `store_{dq,dk,dv}4(base, c, x)` writing the dims below head_dim. With
+/// `texels` (head_dim a multiple of 4) the loads read `{q,k,v,do}_tex`, texel copies bound
+/// at the same numbers; the workgroup passes, which index the buffers directly, are unchanged.
+fn io_fns(head_dim: usize, texels: bool) -> String {
     let mut text = String::new();
     for (name, array, binding) in [
         ("q", "q", 3),
@@ -341,7 +399,11 @@ fn io_fns(head_dim: usize) -> String {
         ("v", "v", 5),
         ("do", "d_out", 1),
     ] {
-        let body = if head_dim.is_multiple_of(4) {
+        let body = if texels && head_dim.is_multiple_of(4) {
+            let texel = format!("{name}_texel");
+            text += &wgsl_load(binding, &format!("{name}_tex"), &texel);
+            format!("return {texel}((base >> 2u) + c);")
+        } else if head_dim.is_multiple_of(4) {
             text += &format!(
                 "@group(0) @binding({binding}) var<storage, read> {array}4: array<vec4<f32>>;\n"
             );

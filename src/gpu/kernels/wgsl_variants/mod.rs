@@ -12,7 +12,7 @@
 //! public API that only tests would use.
 mod check;
 
-use super::attention_backward::backward_defines;
+use super::attention_backward::{backward_defines, entry_points};
 use super::attention_wgsl::{scores_slots, AttentionShader};
 use super::linear_input_grad::LinearKernel;
 use super::qkv_rope::{scatter_defines, scatter_entry};
@@ -227,12 +227,12 @@ fn attention_backward_and_scatter_variants_validate() {
     const SCATTER: &str = include_str!("../../../../shaders/qkv_rope_scatter.wgsl");
     let mut checker = Checker::default();
     for head_dim in [6, 16, 32, 64, 96] {
-        for share in [false, true] {
-            if share && head_dim % 32 != 0 {
+        for (share, texels) in [(false, false), (true, false), (false, true), (true, true)] {
+            if (share && head_dim % 32 != 0) || (texels && head_dim % 4 != 0) {
                 continue;
             }
-            let defines = backward_defines(head_dim, share);
-            for entry in super::attention_backward::ENTRY_POINTS {
+            let defines = backward_defines(head_dim, share, texels);
+            for entry in entry_points(texels) {
                 let bindings = entry.bindings.slots();
                 let spec = spec(
                     "attention_backward",
@@ -241,7 +241,8 @@ fn attention_backward_and_scatter_variants_validate() {
                     &defines,
                     bindings,
                 );
-                let label = format!("attention_backward head_dim {head_dim} share {share}");
+                let label =
+                    format!("attention_backward head_dim {head_dim} share {share} texels {texels}");
                 checker.check(&spec, &label, share);
             }
         }
