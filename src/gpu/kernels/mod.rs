@@ -5,8 +5,9 @@
 //!   recorder), bindings 1.. are tensors in `KernelSpec::bindings` order;
 //! - each entry point a launcher dispatches is declared once, as an `EntryPoint` constant
 //!   (its name and its bindings' WGSL names and kinds; generated shaders build theirs from
-//!   their description), and listed in the launcher's `ENTRY_POINTS`, which the WGSL variants
-//!   test checks against naga's reflection of the shader;
+//!   their description), and listed in the launcher's `ENTRY_POINTS` (or, where the bindings
+//!   follow the define set, a function of it such as attention_backward's `entry_points`),
+//!   which the WGSL variants test checks against naga's reflection of the shader;
 //! - outputs are allocated with `Tensor::empty` (NaN-poisoned under test) and returned;
 //! - shape/dtype guards run before anything is recorded and name the caller's location.
 pub mod attention;
