@@ -7,6 +7,9 @@
 //! `--target all` runs every reader in turn; `--max-seconds T` stops a target after the chunk
 //! of 10,000 cases that passes T seconds (the count printed is the number run). Findings (panics, slow cases, heap beyond the
 //! bound, errors that name no file) are saved under `--findings` (default target/fuzz-findings).
+//! `--first C` starts at case C (a run cut short goes on where it stopped). The readers that
+//! take a path write each case to a scratch folder under the temp dir: `TMPDIR=/dev/shm` (tmpfs)
+//! made them about 10x faster than a disk on the 2-core box.
 #[path = "../tests/fuzz/mod.rs"]
 mod fuzz;
 
