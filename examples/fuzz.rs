@@ -9,7 +9,7 @@
 //! bound, errors that name no file) are saved under `--findings` (default target/fuzz-findings).
 //! `--first C` starts at case C (a run cut short goes on where it stopped). The readers that
 //! take a path write each case to a scratch folder under the temp dir: `TMPDIR=/dev/shm` (tmpfs)
-//! ran them 3-13x faster on the 2-core box (less loaded then, too: BENCHMARKS.md).
+//! ran them 6-21x faster on the 2-core box (less loaded then, too: BENCHMARKS.md).
 #[path = "../tests/fuzz/mod.rs"]
 mod fuzz;
 
