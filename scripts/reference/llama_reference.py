@@ -238,7 +238,10 @@ PROMPTS = [
 N_NEW = 8
 
 
-def smollm2(path):
+def load_smollm2(path):
+    """Dequantized float64 weights of a GGUF LLaMA in its own (interleaved RoPE) layout, the
+    config, the GGUF tokenizer's tokens, merges and special tokens, and the reader and the
+    dequantizer (for the fixture of raw blocks)."""
     import gguf
     from gguf import quants
     rd = gguf.GGUFReader(path)
@@ -254,19 +257,6 @@ def smollm2(path):
         a = quants.dequantize(t.data, t.tensor_type)
         return np.asarray(a, dtype=np.float64).reshape(list(reversed([int(d) for d in t.shape])))
 
-    fx = {"made_by": "python3 scripts/reference/llama_reference.py smollm2 (numpy %s, gguf %s)"
-          % (np.__version__, getattr(gguf, "__version__", "0.17.1")), "blocks": []}
-    # Dequantization fixture: the first 4 blocks (128 values) of row 0 and of the last row.
-    seen = set()
-    for t in rd.tensors:
-        ty = t.tensor_type.name
-        if ty in ("F32",) or (ty in seen and len([b for b in fx["blocks"] if b["type"] == ty]) >= 2):
-            continue
-        seen.add(ty)
-        full = deq(t.name)
-        rows = full.reshape(-1, full.shape[-1])
-        fx["blocks"].append({"tensor": t.name, "type": ty, "shape": list(full.shape),
-                             "row0": rows[0, :128].tolist(), "last_row": rows[-1, :128].tolist()})
     cfg = dict(layers=int(meta("llama.block_count")), heads=int(meta("llama.attention.head_count")),
                kv_heads=int(meta("llama.attention.head_count_kv")),
                head_dim=int(meta("llama.embedding_length")) // int(meta("llama.attention.head_count")),
@@ -286,6 +276,25 @@ def smollm2(path):
     merges = meta("tokenizer.ggml.merges")
     types = meta("tokenizer.ggml.token_type")
     specials = sorted([t for t, ty in zip(toks, types) if ty in (3, 4)], key=len, reverse=True)
+    return W, cfg, (toks, merges, specials), rd, deq
+
+
+def smollm2(path):
+    import gguf
+    W, cfg, (toks, merges, specials), rd, deq = load_smollm2(path)
+    fx = {"made_by": "python3 scripts/reference/llama_reference.py smollm2 (numpy %s, gguf %s)"
+          % (np.__version__, getattr(gguf, "__version__", "0.17.1")), "blocks": []}
+    # Dequantization fixture: the first 4 blocks (128 values) of row 0 and of the last row.
+    seen = set()
+    for t in rd.tensors:
+        ty = t.tensor_type.name
+        if ty in ("F32",) or (ty in seen and len([b for b in fx["blocks"] if b["type"] == ty]) >= 2):
+            continue
+        seen.add(ty)
+        full = deq(t.name)
+        rows = full.reshape(-1, full.shape[-1])
+        fx["blocks"].append({"tensor": t.name, "type": ty, "shape": list(full.shape),
+                             "row0": rows[0, :128].tolist(), "last_row": rows[-1, :128].tolist()})
     fx["greedy"] = []
     for name, text in PROMPTS:
         ids = bpe_tokenize(text, toks, merges, specials)

@@ -193,14 +193,7 @@ pub fn transpose<T: Copy>(x: &[T], rows: usize, cols: usize) -> Vec<T> {
 /// The cases of `kind` in tests/fixtures/`file` (written by scripts/reference/*.py), after
 /// checking the file says how it was made.
 pub fn fixture_cases(file: &str, kind: &str) -> Vec<serde_json::Value> {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures")
-        .join(file);
-    let text = std::fs::read_to_string(&path)
-        .unwrap_or_else(|e| panic!("reading fixture {}: {e}", path.display()));
-    let doc: serde_json::Value = serde_json::from_str(&text)
-        .unwrap_or_else(|e| panic!("parsing fixture {}: {e}", path.display()));
-    assert!(doc.get("made_by").is_some(), "{file} has no made_by field");
+    let doc = fixture_doc(file);
     let cases: Vec<serde_json::Value> = doc["cases"]
         .as_array()
         .unwrap_or_else(|| panic!("{file} has no cases array"))
@@ -210,6 +203,19 @@ pub fn fixture_cases(file: &str, kind: &str) -> Vec<serde_json::Value> {
         .collect();
     assert!(!cases.is_empty(), "{file} has no {kind:?} cases");
     cases
+}
+
+/// The whole of tests/fixtures/`file`, after checking it says how it was made.
+pub fn fixture_doc(file: &str) -> serde_json::Value {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(file);
+    let text = std::fs::read_to_string(&path)
+        .unwrap_or_else(|e| panic!("reading fixture {}: {e}", path.display()));
+    let doc: serde_json::Value = serde_json::from_str(&text)
+        .unwrap_or_else(|e| panic!("parsing fixture {}: {e}", path.display()));
+    assert!(doc.get("made_by").is_some(), "{file} has no made_by field");
+    doc
 }
 
 /// A fixture field as numbers (f64 exactly as written).
